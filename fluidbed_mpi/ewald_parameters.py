@@ -1,0 +1,341 @@
+"""Choice of every Ewald accuracy knob from ONE requested tolerance.
+
+The periodic RPY mobility (physics.md §3.2) is split by the parameter xi into a
+real-space sum truncated at ``real_cutoff`` and a reciprocal sum truncated at
+|k| <= k_max, which the spectral-Ewald method evaluates on an FFT grid with a
+Gaussian window of ``support`` points per axis.  A mismatched xi / cut-off /
+grid silently gives nonsense, so all of them are derived here together:
+
+* real-space truncation error (random-force estimate, Kolafa-Perram style)::
+
+      e_real^2 = n/3 int_rc^inf 4 pi r^2 (2 F^2 + (F+G)^2) dr + (n int_rc^inf 4 pi r^2 (F + G/3) dr)^2
+
+  the first term for independent forces, the second for equal forces
+  (sedimentation), n = N/V the number density;
+* reciprocal truncation error::
+
+      e_recip^2 = n/(8 pi^3) int_kmax^inf 4 pi k^2 (2/3) m(k)^2 dk
+
+  with m(k) the scalar part of Mrecip; the grid M_i >= k_max L_i / pi per
+  axis (Nyquist), so any box shape is covered;
+* window (spreading/quadrature) error of the Gaussian of shape parameter
+  m = 0.976 sqrt(pi P): ~ exp(-1.5 P) relative (Lindbo & Tornberg 2010,
+  calibrated against the direct sum in tests/test_farfield.py);
+
+each set to ``tol / 2`` (relative to the velocity of an isolated sphere,
+which is 1 in our units).  Among all xi meeting the targets, the one with the
+smallest modelled cost per apply is taken.  Every knob may be forced by hand;
+the chosen values and the error estimates are reported by `describe`.
+
+Units: lengths in sphere radii a, xi in 1/a, k in 1/a.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.special import erfc
+
+from .errors import InputError
+
+SHAPE_C = 0.976     # Gaussian shape factor m = SHAPE_C sqrt(pi P)
+WINDOW_PREFACTOR = 4.0  # calibrated prefactor of the window error estimates
+
+# Cost model constants (seconds, one core), measured on the CI-class machine
+# with bench/bench_farfield.py; only their ratios matter for the choice of xi.
+COST_BLOCK = 2.5e-8     # one 3x3 block of the real-space SpMV
+COST_FFT = 6e-10       # per grid point per log2(points) per scalar transform
+COST_SPREAD = 3.5e-9    # per particle per window point (3 components), spread or gather
+
+
+@dataclass(frozen=True)
+class EwaldParameters:
+    """All knobs of the periodic far field.
+
+    Attributes
+    ----------
+    xi : float            splitting parameter (1/a)
+    real_cutoff : float   real-space cut-off radius (a)
+    grid : tuple[int,int,int]   FFT grid points per axis
+    support : int         Gaussian window support, grid points per axis
+    tol : float           the requested tolerance they were derived from
+    k_max : float         reciprocal truncation radius implied (1/a)
+    shape : float         Gaussian shape parameter m
+    eta : float           Gaussian width parameter (the window is exp(-2 xi^2 r^2/eta))
+    est_real, est_recip, est_window : float   error estimates (relative)
+    """
+
+    xi: float
+    real_cutoff: float
+    grid: tuple
+    support: int
+    tol: float
+    k_max: float = 0.0
+    shape: float = 0.0
+    eta: float = 0.0
+    est_real: float = 0.0
+    est_recip: float = 0.0
+    est_window: float = 0.0
+    box_lengths: tuple = ()
+    by_hand: tuple = field(default_factory=tuple)
+
+    @property
+    def support_axes(self) -> tuple:
+        """Window points per axis: the Gaussian is isotropic, so an axis with a finer
+        grid spacing needs more points to cover the same width P * max(h)."""
+        L = np.asarray(self.box_lengths) if self.box_lengths else None
+        if L is None:
+            return (self.support,) * 3
+        h = L / np.asarray(self.grid)
+        return tuple(int(np.ceil(self.support * h.max() / hi - 1e-9)) for hi in h)
+
+    def describe(self) -> str:
+        g = "x".join(str(m) for m in self.grid)
+        return (f"xi={self.xi:.5g} real_cutoff={self.real_cutoff:.5g} grid={g} "
+                f"support={self.support} (per axis {self.support_axes}) eta={self.eta:.4g} (tol={self.tol:.3g}; est real "
+                f"{self.est_real:.2e} recip {self.est_recip:.2e} window {self.est_window:.2e}"
+                + (f"; set by hand: {','.join(self.by_hand)}" if self.by_hand else "") + ")")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["grid"] = list(self.grid)
+        d["by_hand"] = list(self.by_hand)
+        d["box_lengths"] = list(self.box_lengths)
+        d["support_axes"] = list(self.support_axes)
+        return d
+
+
+# -- kernels used by the estimates (same formulas as farfield_real) -----------
+
+def real_space_FG(r: np.ndarray, xi: float):
+    """Scalar functions F(r), G(r) of the real-space Ewald RPY kernel (physics.md §3.2).
+
+    Mreal(r) = F I + G rr/r^2; r in a (> 0), xi in 1/a; arrays of r's shape.
+    """
+    r = np.asarray(r, dtype=float)
+    x2 = (xi * r) ** 2
+    e = np.exp(-x2) / np.sqrt(np.pi)
+    c = erfc(xi * r)
+    r2 = r * r
+    F = c * (0.75 / r + 0.5 / (r2 * r)) + e * (
+        4 * xi**7 * r2 * r2 + 3 * xi**3 * r2 - 20 * xi**5 * r2 - 4.5 * xi + 14 * xi**3 + xi / r2)
+    G = c * (0.75 / r - 1.5 / (r2 * r)) + e * (
+        -4 * xi**7 * r2 * r2 - 3 * xi**3 * r2 + 16 * xi**5 * r2 + 1.5 * xi - 2 * xi**3 - 3 * xi / r2)
+    return F, G
+
+
+def reciprocal_scalar(k2: np.ndarray, xi: float) -> np.ndarray:
+    """Scalar factor of Mrecip(k) = m(k) (I - kk/k^2), as a function of k^2 (k != 0)."""
+    k2 = np.asarray(k2, dtype=float)
+    q = k2 / (4 * xi * xi)
+    return 6 * np.pi * (1 - k2 / 3) * (1 + q + 2 * q * q) * np.exp(-q) / k2
+
+
+def self_term(xi: float) -> float:
+    """Diagonal (self) part of the Ewald sum: 1 - (6 xi - 40/3 xi^3)/sqrt(pi)."""
+    return 1.0 - (6 * xi - 40.0 / 3.0 * xi**3) / np.sqrt(np.pi)
+
+
+# -- error estimates -------------------------------------------------------------
+
+def _tail(integrand_x, x):
+    """int_x^inf integrand for every grid point x (reverse cumulative trapezoid)."""
+    dx = np.diff(x)
+    seg = 0.5 * (integrand_x[1:] + integrand_x[:-1]) * dx
+    out = np.zeros_like(x)
+    out[:-1] = np.cumsum(seg[::-1])[::-1]
+    return out
+
+
+def real_error_curve(xi: float, density: float):
+    """(rc grid, estimated relative real-space error at each rc)."""
+    r = np.linspace(2.0, 2.0 + 12.0 / xi, 4000)
+    F, G = real_space_FG(r, xi)
+    inc = _tail(4 * np.pi * r**2 * (2 * F**2 + (F + G) ** 2) / 3.0, r)
+    coh = _tail(4 * np.pi * r**2 * (F + G / 3.0), r)
+    return r, np.sqrt(density * inc + (density * coh) ** 2)
+
+
+def recip_error_curve(xi: float, density: float):
+    """(k grid, estimated relative reciprocal truncation error at each k_max)."""
+    k = np.linspace(1e-3, 14.0 * xi + 4.0, 4000)
+    m = reciprocal_scalar(k * k, xi)
+    inc = _tail(4 * np.pi * k**2 * (2.0 / 3.0) * m**2, k)
+    return k, np.sqrt(density * inc / (8 * np.pi**3))
+
+
+def _first_below(x, e, target):
+    ok = np.flatnonzero(e <= target)
+    if ok.size == 0:
+        return x[-1]
+    i = ok[0]
+    return x[max(i, 0)]
+
+
+_NICE = None
+
+
+def nice_fft_size(m: int) -> int:
+    """Smallest n >= m of the form 2^a 3^b 5^c 7^d (fast for FFTW)."""
+    global _NICE
+    if _NICE is None:
+        s = set()
+        for a in range(0, 15):
+            for b in range(0, 10):
+                for c in range(0, 7):
+                    for d in range(0, 5):
+                        v = 2**a * 3**b * 5**c * 7**d
+                        if v <= 20000:
+                            s.add(v)
+        _NICE = np.array(sorted(s))
+    return int(_NICE[np.searchsorted(_NICE, m)])
+
+
+def support_for(tol: float) -> int:
+    """Smallest window support P whose Gaussian truncation error is <= tol/5."""
+    for P in range(3, 40):
+        m = SHAPE_C * np.sqrt(np.pi * P)
+        if WINDOW_PREFACTOR * erfc(m / np.sqrt(2.0)) <= tol / 5.0:
+            return P
+    return 40
+
+
+@functools.lru_cache(maxsize=64)
+def _choose_cached(L3, n_particles, tol, xi, real_cutoff, grid, support):
+    return _choose(L3, n_particles, tol, xi=xi, real_cutoff=real_cutoff, grid=grid, support=support)
+
+
+def choose_parameters(box_lengths, n_particles: int, tol: float = 1e-6, *, xi=None, real_cutoff=None,
+                      grid=None, support=None) -> "EwaldParameters":
+    """Derive (xi, real_cutoff, grid, support) from one tolerance (cached); see `_choose`."""
+    g = None if grid is None else tuple(int(v) for v in grid)
+    return _choose_cached(tuple(float(v) for v in np.asarray(box_lengths).reshape(-1)), int(n_particles),
+                          float(tol), xi, real_cutoff, g, support)
+
+
+def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
+                      xi: float | None = None, real_cutoff: float | None = None,
+                      grid=None, support: int | None = None) -> EwaldParameters:
+    """Derive (xi, real_cutoff, grid, support) from one tolerance, for any box.
+
+    Parameters
+    ----------
+    box_lengths : (3,) side lengths (a)
+    n_particles : number of spheres N (sets the density in the estimates)
+    tol : requested relative accuracy of the far-field velocities, 1e-12..1e-1
+    xi, real_cutoff, grid, support : optional hand-set values (None/0 = automatic);
+        the others are still derived to meet ``tol`` given the hand-set ones.
+    """
+    if not (np.isfinite(tol) and 1e-12 <= tol <= 1e-1):
+        raise InputError(f"tol = {tol}: must be in [1e-12, 1e-1] (relative far-field accuracy)")
+    L = np.asarray(box_lengths, dtype=float)
+    V = float(np.prod(L))
+    n = max(n_particles, 1) / V
+    by_hand = []
+    if xi:
+        if not (np.isfinite(xi) and xi > 0):
+            raise InputError(f"ewald_xi = {xi}: must be > 0 (1/a)")
+        by_hand.append("xi")
+    if real_cutoff:
+        if not (np.isfinite(real_cutoff) and real_cutoff > 0):
+            raise InputError(f"real_cutoff = {real_cutoff}: must be > 0 (a)")
+        by_hand.append("real_cutoff")
+    if support:
+        if not (3 <= int(support) <= 32):
+            raise InputError(f"support = {support}: must be in 3..32 grid points")
+        by_hand.append("support")
+    if grid is not None and any(int(g) for g in grid):
+        if len(grid) != 3 or any(int(g) < 4 for g in grid):
+            raise InputError(f"grid = {tuple(grid)}: need 3 values, each >= 4 (or all 0 = automatic)")
+        by_hand.append("grid")
+        grid = tuple(int(g) for g in grid)
+    else:
+        grid = None
+
+    # each of the three error sources gets tol/5: the estimates are
+    # statistical, and measured totals reach ~2x the largest single estimate
+    target = tol / 5.0
+    if support:
+        P_cands = [int(support)]
+    else:
+        P0 = support_for(tol)
+        P_cands = list(range(P0, P0 + 9))
+
+    def window_errors(P, u):
+        """(truncation, aliasing) window error estimates for support P, u = h_max xi."""
+        m = SHAPE_C * np.sqrt(np.pi * P)
+        trunc = WINDOW_PREFACTOR * erfc(m / np.sqrt(2.0))
+        eta = (P * u / m) ** 2
+        if eta >= 1.0:
+            expo = np.pi**2 / (4 * u * u)          # Q: aliasing as strong as the envelope
+        else:
+            expo = np.pi**2 * P**2 / (2 * m**2) - np.pi**2 * P**4 * u**2 / (4 * m**4)
+        return trunc, WINDOW_PREFACTOR * np.exp(-expo), eta
+
+    def design(x):
+        r, e = real_error_curve(x, n)
+        if real_cutoff:
+            rc = float(real_cutoff)
+            er = float(np.interp(rc, r, e)) if rc < r[-1] else 0.0
+        else:
+            rc = float(_first_below(r, e, target))
+            er = float(np.interp(rc, r, e))
+        k, e = recip_error_curve(x, n)
+        options = []
+        for P in P_cands:
+            m = SHAPE_C * np.sqrt(np.pi * P)
+            if grid is not None:
+                M = np.array(grid)
+            else:
+                kmax = float(_first_below(k, e, target))
+                # largest u = h xi with aliasing below target (eta < 1 branch), by bisection
+                lo_u, hi_u = 1e-3, m / P          # eta = 1 at hi_u
+                if window_errors(P, lo_u)[1] > target:
+                    continue
+                for _ in range(60):
+                    mid = 0.5 * (lo_u + hi_u)
+                    if window_errors(P, mid)[1] <= target:
+                        lo_u = mid
+                    else:
+                        hi_u = mid
+                hmax = min(lo_u / x, np.pi / kmax)
+                M = np.array([nice_fft_size(int(max(4, np.ceil(Li / hmax - 1e-9)))) for Li in L])
+            h = L / M
+            kmax_eff = float(np.min(np.pi * M / L))
+            ek = float(np.interp(kmax_eff, k, e)) if kmax_eff < k[-1] else 0.0
+            wt, wa, eta = window_errors(P, float(np.max(h)) * x)
+            PP = np.ceil(P * np.max(h) / h - 1e-9)
+            N_eff = max(n_particles, 1)
+            nblock = N_eff * (1 + n * 4 * np.pi / 3 * rc**3)
+            Mtot = float(np.prod(M))
+            cost = (COST_BLOCK * nblock + COST_FFT * 6 * Mtot * np.log2(max(Mtot, 2))
+                    + COST_SPREAD * 2 * N_eff * float(np.prod(PP)))
+            options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
+                                k_max=kmax_eff, est_real=er, est_recip=ek, est_window=wt + wa,
+                                eta=eta, cost=cost, support=P, shape=m))
+        if not options:
+            return None
+        return min(options, key=lambda d: d["cost"])
+
+    if xi:
+        best = design(float(xi))
+        if best is None:
+            raise InputError(f"ewald_xi = {xi}: no grid/support meets tol = {tol}")
+    else:
+        # scan xi; the lower end keeps the grid small, the upper end the cut-off
+        lo = max(0.05, 1.0 / np.min(L) * 0.5) if n_particles > 0 else 0.05
+        cands = np.geomspace(min(lo, 0.3), 3.0, 48)
+        designs = [d for d in (design(x) for x in cands) if d is not None]
+        designs = [d for d in designs if d["eta"] <= 1.0 + 1e-12] or designs
+        best = min(designs, key=lambda d: d["cost"])
+    if best["eta"] > 1.0 + 1e-12:
+        raise InputError(
+            f"grid = {best['grid']} with support = {best['support']} and xi = {best['xi']:.4g} gives a Gaussian "
+            f"window parameter eta = {best['eta']:.3g} > 1 (window wider than the reciprocal "
+            "envelope); use a finer grid, a smaller support or a smaller xi")
+    return EwaldParameters(
+        xi=best["xi"], real_cutoff=best["real_cutoff"], grid=best["grid"], support=best["support"],
+        tol=float(tol), k_max=best["k_max"], shape=float(best["shape"]), eta=best["eta"],
+        est_real=best["est_real"], est_recip=best["est_recip"], est_window=float(best["est_window"]),
+        by_hand=tuple(by_hand), box_lengths=tuple(float(v) for v in L))

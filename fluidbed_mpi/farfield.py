@@ -1,0 +1,229 @@
+"""The periodic far-field mobility M_inf as one distributed PETSc operator.
+
+    M_inf = M_real (sparse MATMPIBAIJ, with the Ewald self term)
+          + M_recip (matrix-free spectral Ewald, FFT)
+
+`FarFieldMobility` owns both pieces for one configuration and exposes them as
+a PETSc ``Mat`` of type python (MatPython protocol: ``mult(self, A, x, y)``),
+usable by any KSP, in the vector layout of a `ParticleLayout` (block size 3).
+It also offers `apply_local` on plain arrays and `to_dense` for checks.
+
+Public helpers `mobility_matrix` and `apply_mobility` (re-exported by the
+package) take global arrays on every rank and return global results.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from petsc4py import PETSc
+
+from .distribution import ParticleLayout
+from .errors import InputError
+from .ewald_parameters import EwaldParameters, choose_parameters
+from .farfield_direct import ewald_mobility_matrix
+from .farfield_real import assemble_real_space
+from .farfield_reciprocal import ReciprocalEwald
+from .geometry import Box, as_box, validate_positions, validate_vectors
+
+#: below this many spheres `method="auto"` uses the dense direct Ewald sum
+#: (measured crossover: bench/bench_farfield.py, "crossover" table)
+AUTO_DIRECT_MAX_N = 150
+
+METHODS = ("ewald", "fast", "auto")
+
+
+class _MobilityShell:
+    """MatPython context: y = (M_real + M_recip) x."""
+
+    def __init__(self, op: "FarFieldMobility"):
+        self.op = op
+
+    def mult(self, A, x, y):
+        op = self.op
+        op.m_real.mult(x, y)
+        u = op.recip.apply(op.x_local, x.getArray(readonly=True).reshape(-1, 3))
+        with y as ya:
+            ya += u.reshape(-1)
+        op.n_applies += 1
+
+    def multTranspose(self, A, x, y):   # symmetric
+        self.mult(A, x, y)
+
+
+class FarFieldMobility:
+    """M_inf for one configuration, distributed over ``layout``.
+
+    Parameters
+    ----------
+    layout : ParticleLayout
+    positions : (N, 3) float64 global centres (a), validated
+    box : Box
+    params : EwaldParameters
+    prefix : PETSc options prefix of the operator
+
+    Attributes
+    ----------
+    mat : PETSc Mat (python) of global size 3N x 3N, block size 3
+    m_real : PETSc Mat (MATMPIBAIJ), real-space part with the self term
+    recip : ReciprocalEwald
+    setup_time : float, seconds spent assembling (real space) and planning FFTs
+    """
+
+    def __init__(self, layout: ParticleLayout, positions: np.ndarray, box: Box,
+                 params: EwaldParameters, prefix: str = "fb_minf_", recip: ReciprocalEwald | None = None):
+        t0 = time.perf_counter()
+        self.layout = layout
+        self.box = box
+        self.params = params
+        self.comm = layout.comm
+        self.x_local = layout.local_from_global(positions)
+        self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_")
+        self._own_recip = recip is None
+        self.recip = recip if recip is not None else ReciprocalEwald(layout.comm, box.L, params)
+        self.n_applies = 0
+        n = 3 * layout.n_global
+        nl = 3 * layout.n_local
+        self.mat = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_MobilityShell(self),
+                                            comm=layout.comm)
+        self.mat.setBlockSize(3)
+        self.mat.setOptionsPrefix(prefix)
+        self.mat.setUp()
+        self.setup_time = time.perf_counter() - t0
+
+    def update_positions(self, positions: np.ndarray):
+        """Re-assemble for new positions with the same layout and parameters."""
+        self.m_real.destroy()
+        self.x_local = self.layout.local_from_global(positions)
+        self.m_real = assemble_real_space(self.layout, positions, self.box, self.params,
+                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_")
+
+    def apply_local(self, f_local: np.ndarray) -> np.ndarray:
+        """Velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""
+        x = self.layout.create_vec()
+        y = self.layout.create_vec()
+        x.getArray()[:] = np.asarray(f_local, dtype=float).reshape(-1)
+        self.mat.mult(x, y)
+        out = y.getArray(readonly=True).reshape(-1, 3).copy()
+        x.destroy()
+        y.destroy()
+        return out
+
+    def apply_global(self, forces: np.ndarray) -> np.ndarray:
+        """Global (N, 3) velocities for global (N, 3) forces, on every rank (collective)."""
+        u = self.apply_local(self.layout.local_from_global(forces))
+        return self.layout.global_from_local(u)
+
+    def to_dense(self) -> np.ndarray:
+        """Dense (3N, 3N) matrix in global sphere order by 3N applies (small N only)."""
+        N = self.layout.n_global
+        M = np.empty((3 * N, 3 * N))
+        for col in range(3 * N):
+            f = np.zeros((N, 3))
+            f[col // 3, col % 3] = 1.0
+            M[:, col] = self.apply_global(f).reshape(-1)
+        return M
+
+    def destroy(self):
+        self.mat.destroy()
+        self.m_real.destroy()
+        if self._own_recip:
+            self.recip.destroy()
+
+
+# -----------------------------------------------------------------------------
+# public functions
+# -----------------------------------------------------------------------------
+
+def _check_method(method: str):
+    if method not in METHODS:
+        raise InputError(f"method = {method!r}: allowed values are {METHODS}")
+
+
+def _resolve_comm(comm):
+    if comm is None:
+        return PETSc.COMM_WORLD
+    if isinstance(comm, PETSc.Comm):
+        return comm
+    return PETSc.Comm(comm)
+
+
+def _check_tol(tol):
+    if not (isinstance(tol, (int, float)) and np.isfinite(tol) and 1e-12 <= tol <= 1e-1):
+        raise InputError(f"tol = {tol}: must be a number in [1e-12, 1e-1] (relative far-field accuracy)")
+
+
+def far_field_parameters(positions: np.ndarray, box, tol: float = 1e-6, **overrides) -> EwaldParameters:
+    """Parameters the fast path would use for this system (see `choose_parameters`)."""
+    b = as_box(box)
+    return choose_parameters(b.L, np.asarray(positions).shape[0], tol, **overrides)
+
+
+def mobility_matrix(positions, box, *, tol: float = 1e-8, method: str = "auto",
+                    comm=None) -> np.ndarray:
+    """Dense periodic far-field mobility M_inf, (3N, 3N) float64, on every rank.
+
+    Parameters
+    ----------
+    positions : (N, 3) float64 centres inside the box (a), non-overlapping
+    box : scalar (cube side) or (Lx, Ly, Lz) (a), each >= 2
+    tol : relative accuracy for ``method="fast"`` (the direct sum is exact to round-off)
+    method : "ewald" (direct dense sum), "fast" (sparse real space + FFT,
+        applied to unit vectors), or "auto" (direct up to a few thousand spheres)
+    """
+    _check_method(method)
+    _check_tol(tol)
+    b = as_box(box)
+    x = validate_positions(positions, b)
+    if method == "auto":
+        method = "ewald" if x.shape[0] <= 2000 else "fast"
+    if method == "ewald":
+        return ewald_mobility_matrix(x, b)
+    comm = _resolve_comm(comm)
+    layout = ParticleLayout.from_positions(comm, x, b.L)
+    op = FarFieldMobility(layout, x, b, choose_parameters(b.L, x.shape[0], tol))
+    try:
+        return op.to_dense()
+    finally:
+        op.destroy()
+
+
+def apply_mobility(positions, box, forces, *, tol: float = 1e-6, method: str = "auto",
+                   comm=None, return_info: bool = False):
+    """Far-field velocities U = M_inf . F, global (N, 3) float64 on every rank.
+
+    Parameters
+    ----------
+    positions : (N, 3) float64 centres (a), inside the box, non-overlapping
+    box : scalar or (Lx, Ly, Lz) (a)
+    forces : (N, 3) float64 forces (6 pi mu a U0)
+    tol : requested relative accuracy, 1e-12..1e-1 (sets every Ewald knob)
+    method : "ewald" (dense direct sum, O(N^2)), "fast" (distributed sparse + FFT),
+        "auto" (direct below AUTO_DIRECT_MAX_N spheres)
+    comm : MPI communicator (mpi4py or petsc4py); default PETSc.COMM_WORLD
+    return_info : also return a dict with the method and parameters used
+
+    The work is distributed over ``comm`` for the fast path; inputs must be
+    identical on every rank and the result is identical on every rank.
+    """
+    _check_method(method)
+    _check_tol(tol)
+    b = as_box(box)
+    x = validate_positions(positions, b)
+    F = validate_vectors(forces, x.shape[0], "forces")
+    if method == "auto":
+        method = "ewald" if x.shape[0] <= AUTO_DIRECT_MAX_N else "fast"
+    info = {"method": method}
+    if method == "ewald":
+        U = (ewald_mobility_matrix(x, b) @ F.reshape(-1)).reshape(-1, 3)
+    else:
+        comm = _resolve_comm(comm)
+        layout = ParticleLayout.from_positions(comm, x, b.L)
+        params = choose_parameters(b.L, x.shape[0], tol)
+        op = FarFieldMobility(layout, x, b, params)
+        try:
+            U = op.apply_global(F)
+        finally:
+            op.destroy()
+        info["parameters"] = params.to_dict()
+    return (U, info) if return_info else U

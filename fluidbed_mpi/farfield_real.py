@@ -1,0 +1,43 @@
+"""Real-space part of the Ewald-summed periodic RPY mobility, as a sparse matrix.
+
+    M_real[a, b] = delta_ab (1 - (6 xi - 40/3 xi^3)/sqrt(pi)) I
+                 + sum_{images n, |x_b + n - x_a| < real_cutoff, not (a == b, n == 0)} Mreal(x_b + n - x_a)
+    Mreal(r) = F(r) I + G(r) rr/r^2        (physics.md §3.2, Beenakker 1986)
+
+The self term of the Ewald split is included here, so that
+``M_inf = M_real + M_recip`` with M_recip the k != 0 reciprocal sum
+(`farfield_reciprocal`).  Each rank assembles the rows of the spheres it owns
+(image-pair cell-list search, compiled assembly) into a MATMPIBAIJ of block
+size 3; nothing is communicated during assembly.
+
+Units: lengths in a; mobility scaled by 6 pi mu a.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .block_sparse import assemble_block_matrix
+from .ewald_parameters import EwaldParameters, real_space_FG, self_term
+from .geometry import Box, image_pairs
+
+
+def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
+                        prefix: str = "fb_mreal_"):
+    """Assemble M_real (including the Ewald self term) for the owned rows.
+
+    Parameters
+    ----------
+    layout : ParticleLayout
+    positions : (N, 3) float64 global centres (a)
+    box : Box
+    params : EwaldParameters (uses ``xi`` and ``real_cutoff``)
+
+    Returns
+    -------
+    PETSc Mat (MATMPIBAIJ, bs 3, global size 3N x 3N, symmetric), assembled.
+    """
+    pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
+    d = np.sqrt(np.einsum("ij,ij->i", r, r))
+    F, G = real_space_FG(d, params.xi)
+    return assemble_block_matrix(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi),
+                                 prefix=prefix)

@@ -1,0 +1,265 @@
+"""Periodic boxes, input validation and the cell-list pair search.
+
+Units: lengths in sphere radii ``a`` (every sphere has radius 1).
+
+The pair search is the one place where neighbours are found, for every
+short-ranged operator (real-space Ewald, lubrication, collision checks).  It
+returns *image pairs*: a triple (i, j, r_ij) for every periodic image of
+sphere j within the cut-off of sphere i, where ``r_ij = x_j + n L - x_i``.
+Several images of the same j may appear (cut-offs larger than half the box,
+e.g. the thesis cell with Ly = 2), and sphere i's own images (j == i, n != 0)
+appear too; only the trivial self pair (j == i, n == 0) is excluded.
+
+Why a cell list with image offsets rather than minimum image: the real-space
+Ewald cut-off is typically several radii, larger than Ly/2 = 1 in the thesis
+cell, so one pair has many contributing images.  Visiting cell offsets
+d = -D..D along each axis, where the target cell is (c + d) mod nc and the
+image shift is floor((c + d) / nc), enumerates every (cell, image) combination
+exactly once, so the search is correct for any box and cut-off.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .errors import InputError
+
+#: spheres closer than 2 * (1 - CONTACT_SLACK) are reported as overlapping.
+#: Touching spheres (gap 0 to round-off) are legal: a sphere touches its own
+#: image in the thesis cell (Ly = 2).
+CONTACT_SLACK = 1e-12
+
+
+@dataclass(frozen=True)
+class Box:
+    """Orthorhombic periodic box ``[0, Lx) x [0, Ly) x [0, Lz)``.
+
+    Attributes
+    ----------
+    lengths : tuple of 3 floats
+        Box side lengths (Lx, Ly, Lz) in sphere radii; each must be >= 2 so a
+        sphere does not overlap its own periodic image.
+    """
+
+    lengths: tuple
+
+    def __post_init__(self):
+        L = np.asarray(self.lengths, dtype=float).reshape(-1)
+        if L.shape != (3,):
+            raise InputError(f"box: expected 3 side lengths (Lx, Ly, Lz), got shape {np.shape(self.lengths)}")
+        if not np.all(np.isfinite(L)):
+            raise InputError(f"box = {tuple(L)}: side lengths must be finite")
+        if np.any(L < 2.0):
+            raise InputError(
+                f"box = {tuple(L)}: every side must be >= 2 (one sphere diameter), "
+                "otherwise a sphere overlaps its own periodic image")
+        object.__setattr__(self, "lengths", tuple(float(x) for x in L))
+
+    @property
+    def L(self) -> np.ndarray:
+        """Side lengths as a (3,) float64 array."""
+        return np.array(self.lengths)
+
+    @property
+    def volume(self) -> float:
+        return float(np.prod(self.lengths))
+
+
+def as_box(box) -> Box:
+    """Accept a `Box`, a scalar (cube) or a 3-sequence and return a `Box`."""
+    if isinstance(box, Box):
+        return box
+    arr = np.asarray(box, dtype=float)
+    if arr.ndim == 0:
+        arr = np.repeat(arr, 3)
+    return Box(tuple(arr.reshape(-1)))
+
+
+def validate_positions(positions, box: Box, *, check_overlap: bool = True,
+                       name: str = "positions") -> np.ndarray:
+    """Check sphere centres and return them as a C-contiguous (N, 3) float64 array.
+
+    Raises `InputError` (identically on every rank: it only reads global data)
+    for a wrong shape, NaN/inf, a centre outside ``[0, L)`` and, if
+    ``check_overlap``, two spheres closer than 2 (overlap, any periodic image).
+    """
+    x = np.asarray(positions)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise InputError(f"{name}: expected shape (N, 3), got {x.shape}")
+    if x.shape[0] == 0:
+        raise InputError(f"{name}: need at least one sphere (N >= 1), got N = 0")
+    if not np.issubdtype(x.dtype, np.number):
+        raise InputError(f"{name}: expected a float array, got dtype {x.dtype}")
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    bad = ~np.all(np.isfinite(x), axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{name}[{i}] = {x[i]}: coordinates must be finite (no NaN/inf)")
+    L = box.L
+    out = np.any((x < 0.0) | (x >= L), axis=1)
+    if out.any():
+        i = int(np.flatnonzero(out)[0])
+        raise InputError(
+            f"{name}[{i}] = {x[i]}: outside the box; allowed 0 <= x < {L[0]}, "
+            f"0 <= y < {L[1]}, 0 <= z < {L[2]} (wrap positions into the box first)")
+    if check_overlap:
+        i, j, r = min_separation(x, box)
+        if r < 2.0 * (1.0 - CONTACT_SLACK):
+            raise InputError(
+                f"{name}: spheres {i} and {j} overlap (centre distance {r:.6g} < 2, "
+                "radius 1); allowed centre distance >= 2 including periodic images")
+    return x
+
+
+def validate_vectors(v, n: int, name: str) -> np.ndarray:
+    """Check a per-sphere vector field (forces, velocities): shape (n, 3), finite."""
+    a = np.asarray(v)
+    if a.shape != (n, 3):
+        raise InputError(f"{name}: expected shape ({n}, 3), got {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        i = int(np.flatnonzero(~np.all(np.isfinite(a), axis=1))[0])
+        raise InputError(f"{name}[{i}] = {a[i]}: must be finite (no NaN/inf)")
+    return a
+
+
+def wrap(positions: np.ndarray, box: Box) -> np.ndarray:
+    """Map centres into ``[0, L)`` (periodic wrap), shape (N, 3)."""
+    L = box.L
+    x = np.mod(positions, L)
+    # np.mod can return L itself for tiny negative inputs through round-off
+    x[x >= L] -= np.broadcast_to(L, x.shape)[x >= L]
+    return x
+
+
+def minimum_image(dr: np.ndarray, box: Box) -> np.ndarray:
+    """Nearest-image separation vectors, shape (..., 3)."""
+    L = box.L
+    return dr - L * np.round(dr / L)
+
+
+# ----------------------------------------------------------------------------
+# cell-list image-pair search (compiled)
+# ----------------------------------------------------------------------------
+
+def _cell_geometry(L: np.ndarray, cutoff: float):
+    """Cells per axis (each >= cutoff wide) and offset range D per axis."""
+    nc = np.maximum(1, np.floor(L / cutoff)).astype(np.int64)
+    # cap the cell count so memory stays O(N) for tiny cut-offs in big boxes
+    while np.prod(nc) > 8 * 10**7:
+        nc = np.maximum(1, nc // 2)
+    size = L / nc
+    D = np.ceil(cutoff / size).astype(np.int64)
+    return nc, D
+
+
+@numba.njit(cache=True)
+def _build_cells(x, L, nc):
+    n = x.shape[0]
+    ncell = nc[0] * nc[1] * nc[2]
+    head = -np.ones(ncell, np.int64)
+    nxt = -np.ones(n, np.int64)
+    cell_of = np.empty((n, 3), np.int64)
+    for i in range(n):
+        c = np.empty(3, np.int64)
+        for k in range(3):
+            ck = int(x[i, k] / L[k] * nc[k])
+            if ck >= nc[k]:
+                ck = nc[k] - 1
+            if ck < 0:
+                ck = 0
+            c[k] = ck
+            cell_of[i, k] = ck
+        lin = (c[0] * nc[1] + c[1]) * nc[2] + c[2]
+        nxt[i] = head[lin]
+        head[lin] = i
+    return head, nxt, cell_of
+
+
+@numba.njit(cache=True)
+def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_i, out_j, out_r):
+    """Visit every image pair of rows[k] within cutoff; count or fill."""
+    rc2 = cutoff * cutoff
+    npair = 0
+    for kk in range(rows.shape[0]):
+        i = rows[kk]
+        xi0 = x[i, 0]
+        xi1 = x[i, 1]
+        xi2 = x[i, 2]
+        for d0 in range(-D[0], D[0] + 1):
+            t0 = cell_of[i, 0] + d0
+            c0 = t0 % nc[0]
+            s0 = (t0 - c0) // nc[0]
+            for d1 in range(-D[1], D[1] + 1):
+                t1 = cell_of[i, 1] + d1
+                c1 = t1 % nc[1]
+                s1 = (t1 - c1) // nc[1]
+                for d2 in range(-D[2], D[2] + 1):
+                    t2 = cell_of[i, 2] + d2
+                    c2 = t2 % nc[2]
+                    s2 = (t2 - c2) // nc[2]
+                    j = head[(c0 * nc[1] + c1) * nc[2] + c2]
+                    while j >= 0:
+                        if not (j == i and s0 == 0 and s1 == 0 and s2 == 0):
+                            r0 = x[j, 0] + s0 * L[0] - xi0
+                            r1 = x[j, 1] + s1 * L[1] - xi1
+                            r2 = x[j, 2] + s2 * L[2] - xi2
+                            rr = r0 * r0 + r1 * r1 + r2 * r2
+                            if rr < rc2:
+                                if not count_only:
+                                    out_i[npair] = i
+                                    out_j[npair] = j
+                                    out_r[npair, 0] = r0
+                                    out_r[npair, 1] = r1
+                                    out_r[npair, 2] = r2
+                                npair += 1
+                        j = nxt[j]
+    return npair
+
+
+def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
+    """All periodic image pairs closer than ``cutoff``.
+
+    Parameters
+    ----------
+    positions : (N, 3) float64, centres inside the box.
+    box : Box
+    cutoff : float, centre distance (a); any value > 0, also larger than the box.
+    rows : (n,) int64 array of sphere indices whose pairs are wanted (default all).
+
+    Returns
+    -------
+    i, j : (P,) int64 -- pair (i in rows, j any sphere), grouped by i in the
+        order of ``rows``.
+    r : (P, 3) float64 -- ``x_j + n L - x_i`` for the image n found.
+    Each unordered pair appears from both ends when both are in ``rows``.
+    """
+    x = np.ascontiguousarray(positions, dtype=np.float64)
+    L = box.L
+    if rows is None:
+        rows = np.arange(x.shape[0], dtype=np.int64)
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    nc, D = _cell_geometry(L, float(cutoff))
+    head, nxt, cell_of = _build_cells(x, L, nc)
+    dummy_i = np.empty(0, np.int64)
+    dummy_r = np.empty((0, 3), np.float64)
+    n = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, True,
+                     dummy_i, dummy_i, dummy_r)
+    pi = np.empty(n, np.int64)
+    pj = np.empty(n, np.int64)
+    pr = np.empty((n, 3), np.float64)
+    _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, False, pi, pj, pr)
+    return pi, pj, pr
+
+
+def min_separation(positions: np.ndarray, box: Box):
+    """Closest pair (i, j, distance) over all periodic images; (−1, −1, inf) if none < 4."""
+    x = np.ascontiguousarray(positions, dtype=np.float64)
+    i, j, r = image_pairs(x, box, 4.0)
+    if i.size == 0:
+        return -1, -1, float("inf")
+    d = np.sqrt(np.einsum("ij,ij->i", r, r))
+    k = int(np.argmin(d))
+    return int(i[k]), int(j[k]), float(d[k])

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Install what fluidbed_mpi needs, idempotently:
+#   1. Debian packages (PETSc/petsc4py, mpi4py, Open MPI, FFTW/mpi4py-fft, HDF5/h5py, numba, ...)
+#   2. a virtual environment at .venv/ made from /usr/bin/python3 --system-site-packages
+#   3. fluidbed_mpi installed (editable) into it
+# Without root (and with packages missing) it prints what to install and stops.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+PKGS="python3-petsc4py python3-mpi4py petsc-dev libfftw3-dev python3-mpi4py-fft python3-h5py-mpi \
+openmpi-bin python3-numba python3-scipy python3-matplotlib python3-pytest python3-venv python3-setuptools \
+python3-psutil"
+
+missing=""
+for p in $PKGS; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"
+done
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" != "0" ]; then
+    echo "fluidbed_mpi: missing Debian packages:$missing" >&2
+    echo "Install them as root, then run this command again:" >&2
+    echo "  apt-get update && apt-get install -y$missing" >&2
+    exit 1
+  fi
+  echo "[setup] installing Debian packages:$missing"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq
+  apt-get install -y -q $missing >/dev/null
+fi
+
+VENV="$ROOT/.venv"
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV (system site packages)"
+  /usr/bin/python3 -m venv --system-site-packages "$VENV"
+fi
+if ! "$VENV/bin/python" -c "import fluidbed_mpi, sys; sys.exit(0 if fluidbed_mpi.__file__.startswith('$ROOT') else 1)" 2>/dev/null; then
+  echo "[setup] installing fluidbed_mpi into $VENV"
+  (cd "$ROOT" && "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e . )
+fi
+"$VENV/bin/python" -c "import petsc4py, mpi4py, mpi4py_fft, numba, h5py, fluidbed_mpi" \
+  || { echo "fluidbed_mpi: environment check failed" >&2; exit 1; }

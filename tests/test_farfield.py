@@ -1,0 +1,187 @@
+"""Periodic far-field mobility M_inf: the direct Ewald oracle and the fast path.
+
+References: Hasimoto (1959) for a single sphere in a cubic lattice; the
+free-space RPY tensor (physics.md §3.1) as the large-box limit; the Ewald sum's
+independence of the splitting parameter xi (physics.md §8).
+"""
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import fluidbed_mpi as fb
+from fluidbed_mpi.farfield_direct import ewald_mobility_matrix, free_space_rpy_matrix
+from fluidbed_mpi.geometry import Box
+
+from conftest import rel_err
+
+# Hasimoto's constant to 13 digits (physics.md quotes 2.837297; the extra
+# digits matter at the 1e-10 level of this test)
+HASIMOTO = 2.8372974794806
+
+BOXES = {
+    "cube": (12.0, 12.0, 12.0),
+    "thesis_cell": (34.0, 2.0, 100.0),
+    "slab": (8.0, 30.0, 12.0),
+}
+
+
+def config(name, n=40, seed=3):
+    L = BOXES[name]
+    return fb.random_hard_spheres(n, L, seed=seed), Box(L)
+
+
+@pytest.mark.parametrize("name", list(BOXES))
+def test_ewald_independent_of_xi(name):
+    x, box = config(name, n=25)
+    ref = ewald_mobility_matrix(x, box)
+    V = box.volume
+    for f in (0.5, 2.0):
+        other = ewald_mobility_matrix(x, box, xi=f * np.sqrt(np.pi) / V ** (1 / 3))
+        # both sums are truncated below 1e-15 relative; 1e-10 leaves room for
+        # round-off in ~10^5 summed terms of size <= O(10)
+        assert np.max(np.abs(other - ref)) < 1e-10
+
+
+@pytest.mark.parametrize("L", [4.0, 10.0, 30.0])
+def test_hasimoto_single_sphere(L):
+    M = fb.mobility_matrix(np.array([[0.3, 1.7, 2.9]]), L, method="ewald")
+    expect = 1.0 - HASIMOTO / L + (4 * np.pi / 3) / L**3
+    np.testing.assert_allclose(np.diag(M), expect, rtol=0, atol=1e-10)
+    assert np.max(np.abs(M - np.diag(np.diag(M)))) < 1e-12   # isotropic
+
+
+@pytest.mark.parametrize("tol", [1e-4, 1e-8])
+def test_hasimoto_fast_path(tol):
+    L = 10.0
+    U = fb.apply_mobility(np.array([[5.0, 5.0, 5.0]]), L, np.array([[0.0, 0.0, -1.0]]),
+                          tol=tol, method="fast")
+    expect = 1.0 - HASIMOTO / L + (4 * np.pi / 3) / L**3
+    assert abs(-U[0, 2] - expect) <= tol * expect
+
+
+def test_large_box_gives_free_space_rpy():
+    # two spheres 3 apart in a box of side L: the periodic tensor is the
+    # free-space RPY tensor plus the uniform finite-size shift -2.837/L I
+    # (the same as for the self term) up to O(r^2/L^3)
+    x = np.array([[50.0, 50.0, 50.0], [52.0, 51.0, 52.0]])
+    r = np.linalg.norm(x[1] - x[0])
+    for L in (100.0, 200.0):
+        Mp = fb.mobility_matrix(x, L, method="ewald")
+        Mf = free_space_rpy_matrix(x)
+        shift = Mp[0, 0] - 1.0
+        dev = np.max(np.abs(Mp - Mf - shift * np.kron(np.ones((2, 2)), np.eye(3))))
+        assert dev < 10 * r**2 / L**3
+        assert abs(shift + HASIMOTO / L) < 5 / L**3
+
+
+@pytest.mark.parametrize("name", list(BOXES))
+def test_symmetric_positive_definite(name):
+    x, box = config(name, n=30, seed=11)
+    M = fb.mobility_matrix(x, box.lengths, method="ewald")
+    assert np.max(np.abs(M - M.T)) < 1e-13
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    assert ev.min() > 1e-3   # RPY is positive definite for non-overlapping spheres
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", list(BOXES))
+@pytest.mark.parametrize("tol", [1e-2, 1e-4, 1e-6, 1e-8])
+def test_fast_matches_direct(name, tol):
+    x, box = config(name, n=40, seed=5)
+    rng = np.random.default_rng(7)
+    M = ewald_mobility_matrix(x, box)
+    for F in (rng.standard_normal(x.shape), np.tile([0.0, 0.0, -1.0], (x.shape[0], 1))):
+        ref = (M @ F.reshape(-1)).reshape(-1, 3)
+        U = fb.apply_mobility(x, box.lengths, F, tol=tol, method="fast", comm=PETSc.COMM_WORLD)
+        # the requested tolerance is a relative 2-norm bound on the velocities
+        assert rel_err(U, ref) <= tol
+
+
+@pytest.mark.mpi
+def test_same_result_on_one_and_all_ranks():
+    x, box = config("thesis_cell", n=60, seed=9)
+    F = np.random.default_rng(1).standard_normal(x.shape)
+    U_all = fb.apply_mobility(x, box.lengths, F, tol=1e-6, method="fast", comm=PETSc.COMM_WORLD)
+    U_one = fb.apply_mobility(x, box.lengths, F, tol=1e-6, method="fast", comm=PETSc.COMM_SELF)
+    # same parameters, only the summation order differs between decompositions
+    assert rel_err(U_all, U_one) < 1e-12
+    # and every rank holds the same global result
+    gathered = MPI.COMM_WORLD.allgather(U_all)
+    assert all(np.array_equal(g, gathered[0]) for g in gathered)
+
+
+@pytest.mark.mpi
+def test_fast_dense_matrix_matches_direct():
+    x, box = config("slab", n=12, seed=2)
+    Mf = fb.mobility_matrix(x, box.lengths, method="fast", tol=1e-8, comm=PETSc.COMM_WORLD)
+    Me = fb.mobility_matrix(x, box.lengths, method="ewald")
+    assert np.linalg.norm(Mf - Me) / np.linalg.norm(Me) < 1e-8
+
+
+def test_parameters_from_one_tolerance_and_by_hand():
+    L = (34.0, 2.0, 100.0)
+    x = fb.random_hard_spheres(50, L, seed=1)
+    p4 = fb.far_field_parameters(x, L, tol=1e-4)
+    p8 = fb.far_field_parameters(x, L, tol=1e-8)
+    # tighter tolerance: longer cut-off or larger xi, finer grid, wider window
+    assert p8.real_cutoff * p8.xi > p4.real_cutoff * p4.xi
+    assert p8.support > p4.support
+    assert all(g8 >= g4 for g8, g4 in zip(p8.grid, p4.grid))
+    assert p4.grid[1] < p4.grid[2]       # grid per axis follows the box shape
+    d = p4.to_dict()
+    for key in ("xi", "real_cutoff", "grid", "support", "eta", "est_real", "est_recip", "est_window"):
+        assert key in d
+    # every knob can be forced; the result still meets the tolerance when the
+    # forced values are sensible, and is reported as set by hand
+    ph = fb.choose_parameters(L, 50, 1e-6, xi=0.5)
+    assert ph.xi == 0.5 and "xi" in ph.by_hand
+    F = np.random.default_rng(0).standard_normal(x.shape)
+    ref = ewald_mobility_matrix(x, Box(L)) @ F.reshape(-1)
+    from fluidbed_mpi.distribution import ParticleLayout
+    from fluidbed_mpi.farfield import FarFieldMobility
+    lay = ParticleLayout.from_positions(PETSc.COMM_SELF, x, L)
+    op = FarFieldMobility(lay, x, Box(L), ph)
+    try:
+        assert rel_err(op.apply_global(F), ref) <= 1e-6
+    finally:
+        op.destroy()
+    coarse = fb.choose_parameters(L, 50, 1e-6, xi=0.5, grid=(32, 4, 96), support=6,
+                                  real_cutoff=3.0)
+    assert coarse.grid == (32, 4, 96) and coarse.support == 6 and coarse.real_cutoff == 3.0
+    assert set(coarse.by_hand) == {"xi", "grid", "support", "real_cutoff"}
+    assert coarse.est_real > 1e-6          # the report shows the hand-set cut-off is too short
+    # an inconsistent hand-set combination is refused with the reason
+    with pytest.raises(fb.InputError, match="eta"):
+        fb.choose_parameters(L, 50, 1e-6, xi=0.5, grid=(8, 4, 16), support=4)
+
+
+# -- bad input: clear errors naming the field, on every rank, no hang ---------------
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("method", ["ewald", "fast"])
+def test_bad_input(method):
+    L = (10.0, 10.0, 10.0)
+    good = np.array([[1.0, 1.0, 1.0], [5.0, 5.0, 5.0]])
+    F = np.ones((2, 3))
+    cases = [
+        (np.array([[1.0, 1.0, 1.0], [2.5, 1.0, 1.0]]), L, F, "overlap"),
+        (np.array([[1.0, 1.0, 1.0], [9.5, 1.0, 1.0]]), (10.0, 10.0, 10.0), F, "overlap"),  # via image
+        (np.array([[1.0, 1.0, 1.0], [11.0, 5.0, 5.0]]), L, F, "outside the box"),
+        (np.array([[1.0, 1.0, 1.0], [-0.1, 5.0, 5.0]]), L, F, "outside the box"),
+        (np.array([[1.0, np.nan, 1.0], [5.0, 5.0, 5.0]]), L, F, "finite"),
+        (good, (10.0, 1.5, 10.0), F, "box"),
+        (good, (10.0, np.inf, 10.0), F, "box"),
+        (good[:, :2], L, F, "shape"),
+        (good, L, np.ones((3, 3)), "forces"),
+        (good, L, np.array([[1.0, 0, 0], [np.nan, 0, 0]]), "forces"),
+    ]
+    for x, box, f, msg in cases:
+        with pytest.raises(fb.InputError, match=msg):
+            fb.apply_mobility(x, box, f, method=method, comm=PETSc.COMM_WORLD)
+    with pytest.raises(fb.InputError, match="tol"):
+        fb.apply_mobility(good, L, F, tol=-1.0, method=method)
+    with pytest.raises(fb.InputError, match="method"):
+        fb.apply_mobility(good, L, F, method="spectral")
+    # still collective-safe after all those errors
+    MPI.COMM_WORLD.Barrier()

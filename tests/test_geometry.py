@@ -1,0 +1,73 @@
+"""Image-pair search, wrapping, validation and the particle layout."""
+import itertools
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+import fluidbed_mpi as fb
+from fluidbed_mpi.distribution import ParticleLayout
+from fluidbed_mpi.geometry import Box, image_pairs, minimum_image, wrap
+
+
+def brute_force_pairs(x, L, rc):
+    """Every (i, j, n) with |x_j + n L - x_i| < rc, by explicit lattice loops."""
+    out = set()
+    m = np.ceil(rc / L).astype(int) + 1
+    for n in itertools.product(*[range(-k, k + 1) for k in m]):
+        s = np.array(n) * L
+        for i in range(len(x)):
+            for j in range(len(x)):
+                if i == j and not any(n):
+                    continue
+                if np.linalg.norm(x[j] + s - x[i]) < rc:
+                    out.add((i, j, *n))
+    return out
+
+
+@pytest.mark.parametrize("L,rc", [((10.0, 10.0, 10.0), 3.0), ((34.0, 2.0, 20.0), 5.5),
+                                  ((3.0, 4.0, 5.0), 7.0), ((6.0, 6.0, 6.0), 2.9)])
+def test_image_pairs_match_brute_force(L, rc):
+    box = Box(L)
+    rng = np.random.default_rng(0)
+    x = rng.random((12, 3)) * box.L
+    i, j, r = image_pairs(x, box, rc)
+    shifts = np.round((x[i] + r - x[j]) / box.L).astype(int)
+    got = {(a, b, *s) for a, b, s in zip(i.tolist(), j.tolist(), shifts.tolist())}
+    assert got == brute_force_pairs(x, box.L, rc)
+    assert len(got) == len(i)          # no image counted twice
+
+
+def test_wrap_and_minimum_image():
+    box = Box((5.0, 2.0, 7.0))
+    x = np.array([[-0.5, 2.0, 14.5], [5.0, -1e-17, 3.0]])
+    w = wrap(x, box)
+    assert np.all(w >= 0) and np.all(w < box.L)
+    np.testing.assert_allclose(w[0], [4.5, 0.0, 0.5])
+    d = minimum_image(np.array([[4.0, 1.5, -4.0]]), box)
+    np.testing.assert_allclose(d, [[-1.0, -0.5, 3.0]])
+
+
+def test_random_hard_spheres_do_not_overlap():
+    for phi, L in ((0.1, (20.0, 20.0, 20.0)), (0.45, (12.0, 12.0, 12.0)), (0.2, (34.0, 2.0, 100.0))):
+        n = int(round(phi * np.prod(L) / (4 * np.pi / 3)))
+        x = fb.random_hard_spheres(n, L, seed=4)
+        i, j, d = fb.geometry.min_separation(x, Box(L))
+        assert d >= 2.0 * (1 - 1e-12)
+    x1 = fb.random_hard_spheres(50, 12.0, seed=7)
+    x2 = fb.random_hard_spheres(50, 12.0, seed=7)
+    assert np.array_equal(x1, x2)
+
+
+@pytest.mark.mpi
+def test_layout_round_trip():
+    comm = PETSc.COMM_WORLD
+    x = fb.random_hard_spheres(37, (20.0, 10.0, 10.0), seed=1)
+    lay = ParticleLayout.from_positions(comm, x, (20.0, 10.0, 10.0))
+    assert lay.offsets[-1] == 37 and sorted(lay.perm.tolist()) == list(range(37))
+    back = lay.global_from_local(lay.local_from_global(x))
+    assert np.array_equal(back, x)
+    # ownership is spatial: every owned sphere lies in this rank's x-slab
+    size, rank = comm.getSize(), comm.getRank()
+    xs = x[lay.owned, 0]
+    assert np.all((xs >= rank * 20.0 / size) & (xs < (rank + 1) * 20.0 / size + 1e-12))
