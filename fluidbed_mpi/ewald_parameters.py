@@ -44,9 +44,9 @@ WINDOW_PREFACTOR = 4.0  # calibrated prefactor of the window error estimates
 
 # Cost model constants (seconds, one core), measured on the CI-class machine
 # with bench/bench_farfield.py; only their ratios matter for the choice of xi.
-COST_BLOCK = 2.5e-8     # one 3x3 block of the real-space SpMV
-COST_FFT = 6e-10       # per grid point per log2(points) per scalar transform
-COST_SPREAD = 3.5e-9    # per particle per window point (3 components), spread or gather
+COST_BLOCK = 3e-8       # one 3x3 block of the real-space SpMV (memory bound at large N)
+COST_FFT = 1e-9        # per grid point per log2(points) per scalar transform (mpi4py-fft)
+COST_SPREAD = 3.8e-9    # per particle per window point (3 components), spread or gather
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ class _MobilityShell:
     def mult(self, A, x, y):
         op = self.op
         op.m_real.mult(x, y)
-        u = op.recip.apply(op.x_local, x.getArray(readonly=True).reshape(-1, 3))
+        u = op.recip.apply(x.getArray(readonly=True).reshape(-1, 3))
         with y as ya:
             ya += u.reshape(-1)
         op.n_applies += 1
@@ -81,6 +81,7 @@ class FarFieldMobility:
         self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_")
         self._own_recip = recip is None
         self.recip = recip if recip is not None else ReciprocalEwald(layout.comm, box.L, params)
+        self.recip.set_positions(self.x_local)
         self.n_applies = 0
         n = 3 * layout.n_global
         nl = 3 * layout.n_local
@@ -95,6 +96,7 @@ class FarFieldMobility:
         """Re-assemble for new positions with the same layout and parameters."""
         self.m_real.destroy()
         self.x_local = self.layout.local_from_global(positions)
+        self.recip.set_positions(self.x_local)
         self.m_real = assemble_real_space(self.layout, positions, self.box, self.params,
                                           prefix=(self.mat.getOptionsPrefix() or "") + "real_")
 

@@ -132,6 +132,60 @@ def _gather(x, st, grid, h, M, PP, alpha, norm, ext_start, u):
         u[p, 2] = norm * u2
 
 
+@numba.njit(cache=True)
+def _zero3(R0, R1, R2):
+    R0[...] = 0.0
+    R1[...] = 0.0
+    R2[...] = 0.0
+
+
+@numba.njit(cache=True)
+def _add_planes(src, src_idx, dst_idx, R0, R1, R2):
+    """R_c[dst_idx[q]] += src[src_idx[q], :, :, c] (planes may repeat when windows wrap)."""
+    n1 = R0.shape[1]
+    n2 = R0.shape[2]
+    for q in range(src_idx.shape[0]):
+        a = src_idx[q]
+        b = dst_idx[q]
+        for j in range(n1):
+            for k in range(n2):
+                R0[b, j, k] += src[a, j, k, 0]
+                R1[b, j, k] += src[a, j, k, 1]
+                R2[b, j, k] += src[a, j, k, 2]
+
+
+@numba.njit(cache=True)
+def _copy_planes(R0, R1, R2, src_idx, dst, dst_idx):
+    """dst[dst_idx[q], :, :, c] = R_c[src_idx[q]]."""
+    n1 = R0.shape[1]
+    n2 = R0.shape[2]
+    for q in range(src_idx.shape[0]):
+        a = src_idx[q]
+        b = dst_idx[q]
+        for j in range(n1):
+            for k in range(n2):
+                dst[b, j, k, 0] = R0[a, j, k]
+                dst[b, j, k, 1] = R1[a, j, k]
+                dst[b, j, k, 2] = R2[a, j, k]
+
+
+@numba.njit(cache=True, fastmath=True)
+def _project_scale(H0, H1, H2, k0, k1, k2, scale):
+    """H <- scale (I - khat khat) H, in place, on the local spectral slab."""
+    n0, n1, n2 = H0.shape
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                a = k0[i, j, k]
+                b = k1[i, j, k]
+                c = k2[i, j, k]
+                d = a * H0[i, j, k] + b * H1[i, j, k] + c * H2[i, j, k]
+                s = scale[i, j, k]
+                H0[i, j, k] = s * (H0[i, j, k] - a * d)
+                H1[i, j, k] = s * (H1[i, j, k] - b * d)
+                H2[i, j, k] = s * (H2[i, j, k] - c * d)
+
+
 class ReciprocalEwald:
     """Matrix-free reciprocal Ewald operator on a slab-distributed FFT grid.
 
@@ -141,10 +195,10 @@ class ReciprocalEwald:
     box_lengths : (3,) side lengths (a)
     params : EwaldParameters (uses xi, grid, support, eta)
 
-    Call `apply(x_local, f_local)` collectively: positions (n_local, 3) and
-    forces (n_local, 3) of the spheres this rank owns, returns their
-    reciprocal-space velocities (n_local, 3).  Free the FFT plans with
-    `destroy()`.
+    Call `set_positions(x_local)` once per configuration and then
+    `apply(f_local)` collectively: positions and forces (n_local, 3) of the
+    spheres this rank owns; returns their reciprocal-space velocities
+    (n_local, 3).  Free the FFT plans with `destroy()`.
     """
 
     def __init__(self, comm, box_lengths, params: EwaldParameters):
@@ -209,72 +263,101 @@ class ReciprocalEwald:
         recv_planes = np.empty(int(recv_counts.sum()), dtype=np.int64)
         self.mpi.Alltoallv([send_planes, counts, sdispl, MPI.INT64_T],
                            [recv_planes, recv_counts, rdispl, MPI.INT64_T])
+        rank = self.mpi.Get_rank()
+        mine = owner == rank
+        # planes that stay on this rank are handled in place, not sent
+        sent_to_self = owner[order] == rank
+        recv_src = np.repeat(np.arange(size), recv_counts)
+        remote = bool(self.mpi.allreduce(int((~mine).sum()), op=MPI.SUM) > 0)
         return dict(order=order, counts=counts, sdispl=sdispl, recv_counts=recv_counts,
-                    rdispl=rdispl, recv_planes=recv_planes)
+                    rdispl=rdispl, recv_planes=recv_planes, remote=remote,
+                    self_ext=np.flatnonzero(mine), self_loc=g[mine] - self.plane_start,
+                    sent_to_self=sent_to_self, recv_from_other=recv_src != rank)
 
     def _fold(self, ext, plan):
-        """Sum the extended buffer (n_ext, M1, M2, 3) onto the owned planes (self._real)."""
-        per = 3 * int(self.M[1] * self.M[2])
-        sendbuf = np.ascontiguousarray(ext[plan["order"]])
-        recvbuf = np.empty((plan["recv_planes"].size, self.M[1], self.M[2], 3))
-        self.mpi.Alltoallv([sendbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE],
-                           [recvbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE])
-        loc = plan["recv_planes"] - self.plane_start
-        acc = np.zeros((self.plane_end - self.plane_start, self.M[1], self.M[2], 3))
-        # a loop over grid planes (tens), not particles: the same plane can
-        # arrive several times when windows wrap around a thin slab
-        for q in range(loc.size):
-            acc[loc[q]] += recvbuf[q]
-        for c in range(3):
-            self._real_v[c][...] = acc[..., c]
+        """Sum the extended buffer (n_ext, M1, M2, 3) onto the owned planes (self._real).
+
+        Planes this rank owns are added in place (compiled loop); only planes
+        owned by other ranks travel, with one Alltoallv.
+        """
+        R0, R1, R2 = self._real_v
+        _zero3(R0, R1, R2)
+        _add_planes(ext, plan["self_ext"], plan["self_loc"], R0, R1, R2)
+        if plan["remote"]:
+            per = 3 * int(self.M[1] * self.M[2])
+            sendbuf = np.ascontiguousarray(ext[plan["order"]])
+            recvbuf = np.empty((plan["recv_planes"].size, self.M[1], self.M[2], 3))
+            self.mpi.Alltoallv([sendbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE],
+                               [recvbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE])
+            keep = plan["recv_from_other"]
+            _add_planes(recvbuf, np.flatnonzero(keep), plan["recv_planes"][keep] - self.plane_start,
+                        R0, R1, R2)
 
     def _unfold(self, plan, n_ext):
         """Copy owned planes of the result back into an extended buffer (n_ext, M1, M2, 3)."""
-        per = 3 * int(self.M[1] * self.M[2])
-        loc = plan["recv_planes"] - self.plane_start
-        own = np.stack(self._real_v, axis=-1)
-        sendbuf = np.ascontiguousarray(own[loc])
-        recvbuf = np.empty((n_ext, self.M[1], self.M[2], 3))
-        self.mpi.Alltoallv([sendbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE],
-                           [recvbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE])
-        ext = np.empty_like(recvbuf)
-        ext[plan["order"]] = recvbuf
+        R0, R1, R2 = self._real_v
+        ext = np.empty((n_ext, self.M[1], self.M[2], 3))
+        _copy_planes(R0, R1, R2, plan["self_loc"], ext, plan["self_ext"])
+        if plan["remote"]:
+            per = 3 * int(self.M[1] * self.M[2])
+            keep = plan["recv_from_other"]
+            loc = plan["recv_planes"] - self.plane_start
+            sendbuf = np.zeros((loc.size, self.M[1], self.M[2], 3))
+            _copy_planes(R0, R1, R2, loc[keep], sendbuf, np.flatnonzero(keep))
+            recvbuf = np.empty((n_ext, self.M[1], self.M[2], 3))
+            self.mpi.Alltoallv([sendbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE],
+                               [recvbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE])
+            other = plan["order"][~plan["sent_to_self"]]
+            ext[other] = recvbuf[~plan["sent_to_self"]]
         return ext
 
     # -- the operator ---------------------------------------------------------------
-    def apply(self, x_local: np.ndarray, f_local: np.ndarray) -> np.ndarray:
-        """Reciprocal-space velocities (n_local, 3) of the owned spheres (collective)."""
+    def set_positions(self, x_local: np.ndarray):
+        """Prepare for the owned spheres' positions (n_local, 3) (collective).
+
+        Sorts the spheres by grid location (so spreading walks memory in order:
+        at N = 1e5 this is 5-10x faster than random order), computes every
+        window start and plans the ghost-plane exchange once per configuration.
+        """
         x = np.ascontiguousarray(x_local, dtype=np.float64)
-        f = np.ascontiguousarray(f_local, dtype=np.float64)
-        P = int(self.PP[0])
         st = window_starts(x, self.h, self.PP)
         if x.shape[0]:
-            s0 = st[:, 0]
-            ext_start = int(s0.min())
-            n_ext = int(s0.max()) + P - ext_start
+            key = (st[:, 0] * (self.M[1] + 64) + st[:, 1]) * (self.M[2] + 64) + st[:, 2]
+            self._order = np.argsort(key, kind="stable")
+            self._x = np.ascontiguousarray(x[self._order])
+            self._st = np.ascontiguousarray(st[self._order])
+            self._ext_start = int(st[:, 0].min())
+            self._n_ext = int(st[:, 0].max()) + int(self.PP[0]) - self._ext_start
         else:
-            ext_start, n_ext = 0, 0
-        plan = self._plan_exchange(ext_start, n_ext)
-        ext = np.zeros((n_ext, self.M[1], self.M[2], 3))
+            self._order = np.zeros(0, np.int64)
+            self._x, self._st = x, st
+            self._ext_start, self._n_ext = 0, 0
+        self._plan = self._plan_exchange(self._ext_start, self._n_ext)
+
+    def apply(self, f_local: np.ndarray) -> np.ndarray:
+        """Reciprocal-space velocities (n_local, 3) of the owned spheres (collective).
+
+        `set_positions` must have been called for the current configuration.
+        """
+        f = np.ascontiguousarray(np.asarray(f_local, dtype=np.float64)[self._order])
+        x, st = self._x, self._st
+        ext = np.zeros((self._n_ext, self.M[1], self.M[2], 3))
         if x.shape[0]:
-            _spread(x, st, f, self.h, self.M, self.PP, self.alpha, self.gnorm, ext_start, ext)
-        self._fold(ext, plan)
+            _spread(x, st, f, self.h, self.M, self.PP, self.alpha, self.gnorm, self._ext_start, ext)
+        self._fold(ext, self._plan)
         for c in range(3):
             self.fft.forward(self._real[c], self._spec[c], normalize=False)
-        # (I - kk) projection and scaling, in place on the spectral arrays
         H0, H1, H2 = self._spec_v
-        k0, k1, k2 = self.khat
-        kdotH = k0 * H0 + k1 * H1 + k2 * H2
-        for Hc, kc in ((H0, k0), (H1, k1), (H2, k2)):
-            Hc -= kc * kdotH
-            Hc *= self.scale
+        _project_scale(H0, H1, H2, self.khat[0], self.khat[1], self.khat[2], self.scale)
         for c in range(3):
             self.fft.backward(self._spec[c], self._real[c], normalize=True)
-        ext = self._unfold(plan, n_ext)
-        u = np.zeros((x.shape[0], 3))
+        ext = self._unfold(self._plan, self._n_ext)
+        u_sorted = np.zeros((x.shape[0], 3))
         if x.shape[0]:
-            _gather(x, st, ext, self.h, self.M, self.PP, self.alpha, self.gnorm * float(np.prod(self.h)),
-                    ext_start, u)
+            _gather(x, st, ext, self.h, self.M, self.PP, self.alpha,
+                    self.gnorm * float(np.prod(self.h)), self._ext_start, u_sorted)
+        u = np.empty_like(u_sorted)
+        u[self._order] = u_sorted
         return u
 
     def destroy(self):

@@ -32,9 +32,10 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating $VENV (system site packages)"
   /usr/bin/python3 -m venv --system-site-packages "$VENV"
 fi
-if ! "$VENV/bin/python" -c "import fluidbed_mpi, sys; sys.exit(0 if fluidbed_mpi.__file__.startswith('$ROOT') else 1)" 2>/dev/null; then
+# (checked from / so the source tree on the current directory does not count)
+if ! (cd / && "$VENV/bin/python" -c "import fluidbed_mpi, sys; sys.exit(0 if fluidbed_mpi.__file__.startswith('$ROOT/') else 1)") 2>/dev/null; then
   echo "[setup] installing fluidbed_mpi into $VENV"
   (cd "$ROOT" && "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e . )
 fi
-"$VENV/bin/python" -c "import petsc4py, mpi4py, mpi4py_fft, numba, h5py, fluidbed_mpi" \
+(cd / && "$VENV/bin/python" -c "import petsc4py, mpi4py, mpi4py_fft, numba, h5py, fluidbed_mpi") \
   || { echo "fluidbed_mpi: environment check failed" >&2; exit 1; }
