@@ -1,0 +1,741 @@
+"""Exact two-sphere translational resistance functions (equal spheres) and the
+lubrication correction used by Stokesian dynamics.
+
+Model and units
+---------------
+Two rigid spheres of equal radius a in unbounded Stokes flow, centre distance
+r, s = r/a (dimensionless), e = unit vector from sphere 1 to sphere 2.
+Translation only (the "F version" of the thesis: no torques, rotations or
+stresslets).  Forces are in units of 6 pi mu a U, so an isolated sphere has
+X11A = Y11A = 1.  The 3x3 resistance blocks are (thesis 3.64-3.65)
+
+    A_ab = X_ab e e + Y_ab (I - e e),   X22 = X11, X21 = X12 (equal spheres)
+
+and F_1 = A_11 (U_1 - u_inf) + A_12 (U_2 - u_inf).
+
+Far field (Jeffrey & Onishi 1984, lambda = 1; thesis Table 3.1):
+
+    X11A =   sum_{k even} f_k^X / (2s)^k,   X12A = - sum_{k odd} f_k^X / (2s)^k
+    Y11A =   sum_{k even} f_k^Y / (2s)^k,   Y12A = - sum_{k odd} f_k^Y / (2s)^k
+
+with f_k from the JO recurrences, computed once by
+``scripts/generate_jo_coefficients.py`` (exact rationals for k <= 300, a
+float64 run of the same recurrences, validated against them, up to k = 4000)
+and shipped in ``data/jo_coefficients.json`` (`JO_COEFFICIENTS`).
+
+Near contact (thesis 3.70-3.73), with t = 2/s, u = 1 - t^2 = (s-2)(s+2)/s^2,
+L = ln((s+2)/(s-2)), g1 = 1/4, g2 = 9/40, g3 = 3/112 (X) and g2 = 1/6, g3 = 0
+(Y), the singular terms are summed in closed form:
+
+    X11A = g1/u - g2 ln u - g3 u ln u + 1 - g1 + R^X_e(t)
+    X12A = -( g1 t/u + g2 L + g3 u L + 2 g3 t + R^X_o(t) )
+    Y11A = -g2 ln u + 1 + R^Y_e(t)
+    Y12A = -( g2 L + R^Y_o(t) )
+    R_e = sum_{m even >= 2} b_m t^m,  R_o = sum_{m odd >= 1} b_m t^m,
+    b_m = f_m/4^m - g1 - 2 g2/m + 4 g3/(m m1),  m1 = -2 if m == 2 else m - 2.
+
+The remainders R are finite at contact but their series converge slowly
+there (b_m ~ m^-3, with oscillating sign: the functions have complex
+singularities accumulating at s = 2), so all 4001 terms are used, and to make
+run-time evaluation cheap the four R(t) are tabulated once (at first use, from
+the shipped coefficients) as piecewise Chebyshev interpolants in
+x = ln(s - 2) (38 intervals, degree 16, x in [-36, ln 6]); ln(s - 2) is the
+variable in which they are smooth (analytic in a strip) right down to contact.
+
+Evaluation: s < S_FAR = 8 uses the near-contact form with the tabulated R;
+s >= 8 the far-field series, truncated after the (2/s)^27 term (the terms
+decay like 0.25 (2/s)^k, so the first omitted one is < 3e-18 at s = 8).
+
+Accuracy (measured; see tests/test_resistance_functions.py)
+-----------------------------------------------------------
+* Against the exact bispherical-coordinate solutions for the axisymmetric
+  problem (Stimson & Jeffery 1926 for X11A + X12A, Maude 1961 for
+  X11A - X12A): relative error of X11A, X12A <= 2e-12 for 2.0001 <= s <= 20,
+  absolute error of X11A + X12A <= 2e-11 for all s > 2.
+* Y^A has no such closed form; the same coefficient set converges at the
+  same rate (measured: the near-contact remainders change by < 2e-11 between
+  2000 and 4000 terms), and the functions agree with the published Townsend
+  (2018) / Wilson (2013) tables to their printed 9 digits for s >= 2.2.
+* Chebyshev table vs the 4001-term series: <= 2e-15 absolute; near-contact
+  form vs far-field series at the switch-over s = 8 and over 3 <= s <= 20:
+  <= 2e-15 relative.  So the relative error is <= 1e-10 for all s > 2.
+* The lubrication limit (xi = s - 2 -> 0) follows from the same series,
+  X11A = 1/(4 xi) + (9/40) ln(1/xi) + A^X_11 + (3/112) xi ln(1/xi) + O(xi),
+  etc.; `near_contact_constants` returns the O(1) constants
+  (A^X_11 = 0.99549..., A^X_12 = -0.35034..., A^Y_11 = 0.99832...,
+  A^Y_12 = -0.27368...; Jeffrey & Onishi print 0.9954, 0.9983, -0.2737).
+
+What happens at s = 2
+---------------------
+X11A, X12A, Y11A, Y12A diverge at contact (like 1/xi and ln(1/xi)), so
+`resistance_functions` and `lubrication_functions` require s > 2.  The pair
+sums X11A + X12A and Y11A + Y12A stay finite (the singular parts cancel:
+two touching spheres moving together), and `pair_sum_functions` and
+`lubrication_pair_sum_functions` accept s >= 2, including s = 2 exactly,
+evaluating the combined closed form (no log(0), no NaN):
+
+    X11A + X12A = g1/(1+t) - 2 g2 ln(1+t) - 2 g3 u ln(1+t) - 2 g3 t + 1 - g1 + R^X_e - R^X_o
+    Y11A + Y12A = -2 g2 ln(1+t) + 1 + R^Y_e - R^Y_o
+
+At s = 2: X11A + X12A = 0.64514142551..., Y11A + Y12A = 0.72463931...
+(`resistance_sums_at_contact`).  This is what the model uses for a sphere
+touching its own periodic image (cell side 2, e.g. Ly = 2 in the thesis
+cell): the image moves with the sphere, so only R11 + R12 of that pair enters
+the resistance, and it is finite.
+
+Far-field two-body part and lubrication
+---------------------------------------
+`rpy_two_body_resistance` inverts the free-space RPY two-sphere mobility
+[[I, M(r)], [M(r), I]] in closed form per direction (thesis 3.88-3.96):
+along e, x = 3/(2s) - 1/s^3; across e, y = 3/(4s) + 1/(2s^3);
+[[1, x], [x, 1]]^-1 = [[1, -x], [-x, 1]] / (1 - x^2).  `lubrication_functions`
+is the exact two-sphere resistance minus that part, R_2B - (M_2B_inf)^-1
+(thesis 3.75), per direction; it decays like s^-4 (X11: 15/(4 s^4),
+Y11: 3/(4 s^4) to leading order).  For s >= 8 it is evaluated from the
+far-field series with the RPY part subtracted coefficient by coefficient,
+so it keeps its relative accuracy at large s instead of being a difference
+of two numbers close to 1.
+
+All functions take s as a scalar or an ndarray of any shape and return
+float64 arrays of that shape (0-d input gives numpy scalars); they are
+vectorised (Python loops only run over series terms and table intervals).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from fractions import Fraction
+from typing import Any, Tuple
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "JO_COEFFICIENTS",
+    "JOCoefficients",
+    "resistance_functions",
+    "pair_sum_functions",
+    "resistance_sums_at_contact",
+    "near_contact_constants",
+    "rpy_two_body_resistance",
+    "lubrication_functions",
+    "lubrication_pair_sum_functions",
+    "two_sphere_mobility",
+    "S_FAR",
+]
+
+# ---- singular-term coefficients (Jeffrey & Onishi 1984, lambda = 1; physics.md 3.3)
+G1X = 0.25           # 1/4      coefficient of 1/xi in X11A
+G2X = 9.0 / 40.0     # 9/40     coefficient of ln(1/xi)
+G3X = 3.0 / 112.0    # 3/112    coefficient of xi ln(1/xi)
+G2Y = 1.0 / 6.0      # 1/6      coefficient of ln(1/xi) in Y11A (g1 = g3 = 0 for Y^A)
+
+#: switch-over: near-contact form for s < S_FAR, far-field series for s >= S_FAR
+S_FAR = 8.0
+#: highest power of (2/s) kept in the far-field series (first omitted term
+#: is ~0.25 (2/S_FAR)^28 < 3e-18 relative)
+_M_FAR = 27
+
+# Chebyshev table of the near-contact remainders in x = ln(s - 2)
+_X_MIN = -36.0                      # below: remainders clamped (s - 2 < 2.3e-16)
+_X_MAX = math.log(S_FAR - 2.0)
+_N_INT = 76
+_DEG = 10
+
+_DATA_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data",
+                          "jo_coefficients.json")
+
+
+# --------------------------------------------------------------------------
+# coefficients
+# --------------------------------------------------------------------------
+class JOCoefficients:
+    """Lazy, read-only view of ``data/jo_coefficients.json``.
+
+    Nothing is read until an attribute is first used.
+
+    Attributes
+    ----------
+    fX_over_4k, fY_over_4k : ndarray, shape (k_max + 1,)
+        f_k^X / 4^k and f_k^Y / 4^k (the coefficients of (2/s)^k), float64.
+    fX_exact, fY_exact : list of Fraction, length k_exact_max + 1
+        the exact rationals f_k (thesis Table 3.1 for k <= 11).
+    k_max, k_exact_max : int
+    meta : dict
+        the remaining JSON fields (description, generator, validation).
+    """
+
+    def __init__(self, path: str = _DATA_PATH):
+        self._path = path
+        self._cache: dict | None = None
+
+    def _load(self) -> dict:
+        if self._cache is None:
+            with open(self._path) as fh:
+                raw = json.load(fh)
+            fx = np.array(raw.pop("fX_over_4k"), dtype=np.float64)
+            fy = np.array(raw.pop("fY_over_4k"), dtype=np.float64)
+            fx.setflags(write=False)
+            fy.setflags(write=False)
+            ex = raw.pop("fX_exact")
+            ey = raw.pop("fY_exact")
+            self._cache = {"fX_over_4k": fx, "fY_over_4k": fy,
+                           "_fX_exact": ex, "_fY_exact": ey, "meta": raw}
+        return self._cache
+
+    @property
+    def fX_over_4k(self) -> np.ndarray:
+        return self._load()["fX_over_4k"]
+
+    @property
+    def fY_over_4k(self) -> np.ndarray:
+        return self._load()["fY_over_4k"]
+
+    @property
+    def fX_exact(self) -> list:
+        return [Fraction(v) for v in self._load()["_fX_exact"]]
+
+    @property
+    def fY_exact(self) -> list:
+        return [Fraction(v) for v in self._load()["_fY_exact"]]
+
+    @property
+    def k_max(self) -> int:
+        return int(self._load()["meta"]["k_max"])
+
+    @property
+    def k_exact_max(self) -> int:
+        return int(self._load()["meta"]["k_exact_max"])
+
+    @property
+    def meta(self) -> dict:
+        return dict(self._load()["meta"])
+
+    def __repr__(self) -> str:
+        state = "loaded" if self._cache is not None else "not loaded"
+        return f"JOCoefficients({self._path!r}, {state})"
+
+
+#: the shipped Jeffrey-Onishi coefficients (lambda = 1), loaded on first use
+JO_COEFFICIENTS = JOCoefficients()
+
+
+def _remainder_coefficients() -> Tuple[np.ndarray, np.ndarray]:
+    """b_m for X and Y (m = 0..k_max; b_0 = 0): the far-field coefficients
+    minus the Taylor coefficients (in t = 2/s) of the closed-form singular terms."""
+    hX = JO_COEFFICIENTS.fX_over_4k
+    hY = JO_COEFFICIENTS.fY_over_4k
+    m = np.arange(hX.size, dtype=np.float64)
+    m[0] = 1.0
+    m1 = np.where(m == 2.0, -2.0, m - 2.0)
+    # g1/u -> g1 each even m; -g2 ln u, g2 L -> 2 g2/m; -g3 u ln u, g3 (u L + 2t) -> -4 g3/(m m1)
+    bX = hX - G1X - 2.0 * G2X / m + 4.0 * G3X / (m * m1)
+    bY = hY - 2.0 * G2Y / m
+    bX[0] = 0.0
+    bY[0] = 0.0
+    return bX, bY
+
+
+def _rpy_inverse_taylor(M: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Taylor coefficients in t = 2/s (orders 0..M) of the RPY two-body inverse,
+    arranged like the JO coefficients: even orders of 1/(1 - x^2), odd orders
+    of x/(1 - x^2) (so X12inf = -sum_odd r_k t^k); same for y.  Here
+    x = (3/4) t - (1/8) t^3 and y = (3/8) t + (1/16) t^3."""
+    out = []
+    for c1, c3 in ((0.75, -0.125), (0.375, 0.0625)):
+        x = np.zeros(M + 1)
+        x[1], x[3] = c1, c3
+        x2 = np.convolve(x, x)[:M + 1]
+        q = -x2
+        q[0] += 1.0                     # q = 1 - x^2
+        inv = np.zeros(M + 1)           # 1/q by power-series division
+        inv[0] = 1.0
+        for k in range(1, M + 1):
+            inv[k] = -np.dot(q[1:k + 1], inv[k - 1::-1])
+        odd = np.convolve(x, inv)[:M + 1]
+        r = np.where(np.arange(M + 1) % 2 == 0, inv, odd)
+        out.append(r)
+    return out[0], out[1]
+
+
+class _Tables:
+    """Everything derived once from the coefficients (built on first use)."""
+
+    def __init__(self) -> None:
+        hX = np.asarray(JO_COEFFICIENTS.fX_over_4k)
+        hY = np.asarray(JO_COEFFICIENTS.fY_over_4k)
+        bX, bY = _remainder_coefficients()
+        K = hX.size - 1
+        self.K = K
+
+        # far-field series: even / odd coefficient lists for Horner in w = t^2
+        M = _M_FAR                      # odd: orders 1..M, even: 0..M-1
+        J = (M + 1) // 2
+        self.far = np.array([hX[0:2 * J:2], hX[1:2 * J:2], hY[0:2 * J:2], hY[1:2 * J:2]])
+        rX, rY = _rpy_inverse_taylor(2 * J)
+        lX = hX[:2 * J] - rX[:2 * J]
+        lY = hY[:2 * J] - rY[:2 * J]
+        self.lub = np.array([lX[0::2], lX[1::2], lY[0::2], lY[1::2]])
+
+        # remainder coefficient columns: R^X_e, R^X_o, R^Y_e, R^Y_o
+        even = (np.arange(K + 1) % 2 == 0)
+        # plus the pair-sum combinations R_e - R_o (X, Y), tabulated directly
+        # so that pair sums cost half a resistance evaluation
+        Bcols = np.zeros((K + 1, 6))
+        Bcols[even, 0] = bX[even]
+        Bcols[~even, 1] = bX[~even]
+        Bcols[even, 2] = bY[even]
+        Bcols[~even, 3] = bY[~even]
+        Bcols[:, 4] = Bcols[:, 0] - Bcols[:, 1]
+        Bcols[:, 5] = Bcols[:, 2] - Bcols[:, 3]
+        self.Bcols = Bcols
+        # values at contact (t = 1): sums of the b_m, compensated summation
+        self.R_contact = np.array([math.fsum(Bcols[:, i]) for i in range(6)])
+
+        # piecewise Chebyshev interpolants in x = ln(xi), converted to
+        # Chebyshev coefficients in the local variable y in [-1, 1]
+        h = (_X_MAX - _X_MIN) / _N_INT
+        self.h = h
+        j = np.arange(_DEG + 1)
+        ynodes = np.cos(np.pi * (j + 0.5) / (_DEG + 1))
+        xnodes = _X_MIN + h * (np.arange(_N_INT)[:, None] + 0.5 * (ynodes[None, :] + 1.0))
+        vals = self.series_remainders(np.exp(xnodes.ravel())).reshape(6, _N_INT, _DEG + 1)
+        # discrete Chebyshev transform at first-kind nodes
+        T = np.cos(np.pi * np.outer(np.arange(_DEG + 1), j + 0.5) / (_DEG + 1))
+        cheb = 2.0 / (_DEG + 1) * np.einsum("fid,kd->fik", vals, T)
+        cheb[..., 0] *= 0.5
+        # layout (interval, function, degree) for the evaluation
+        self.cheb = np.ascontiguousarray(cheb.transpose(1, 0, 2))
+
+    def series_remainders(self, xi: np.ndarray) -> np.ndarray:
+        """R^X_e, R^X_o, R^Y_e, R^Y_o, R^X_e - R^X_o, R^Y_e - R^Y_o by direct
+        summation of all K+1 terms.
+
+        xi: ndarray (n,), s - 2 > 0.  Returns (6, n).  Slow (O(n K)): used to
+        build the table and by the tests, not at run time.
+        """
+        lt = -np.log1p(0.5 * np.asarray(xi, dtype=np.float64))   # ln t, accurate near t = 1
+        out = np.empty((6, lt.size))
+        chunk = 256
+        m = np.arange(self.K + 1, dtype=np.float64)
+        for a in range(0, lt.size, chunk):
+            tp = np.exp(np.outer(lt[a:a + chunk], m))
+            out[:, a:a + chunk] = (tp @ self.Bcols).T
+        return out
+
+    def table_remainders(self, x: np.ndarray, rows: slice = slice(0, 4)) -> np.ndarray:
+        """Rows `rows` of [R^X_e, R^X_o, R^Y_e, R^Y_o, R^X_e - R^X_o, R^Y_e - R^Y_o]
+        from the Chebyshev table.
+
+        x: ndarray (n,), ln(s - 2) (may be -inf: clamped).  Returns (nrows, n).
+        """
+        n = x.size
+        xc = np.clip(x, _X_MIN, _X_MAX)
+        v = (xc - _X_MIN) / self.h
+        idx = np.minimum(v.astype(np.int16), _N_INT - 1)
+        y = 2.0 * (v - idx) - 1.0
+        cheb = self.cheb[:, rows]
+        nr = cheb.shape[1]
+        counts = np.bincount(idx, minlength=_N_INT)
+        present = np.flatnonzero(counts)
+        if present.size == 1:
+            out = np.empty((nr, n))
+            _cheb_eval(cheb[present[0]], y, out)
+            return out
+        # group the elements by interval (stable argsort of int16 is a radix
+        # sort), evaluate each group on a contiguous slice, and un-permute
+        # with one gather (measured faster than scattering per group)
+        order = np.argsort(idx, kind="stable")
+        ys = y[order]
+        ends = np.cumsum(counts)
+        outs = np.empty((nr, n))
+        for i in present:
+            lo, hi = ends[i] - counts[i], ends[i]
+            _cheb_eval(cheb[i], ys[lo:hi], outs[:, lo:hi])
+        inv = np.empty_like(order)
+        inv[order] = np.arange(n)
+        return np.take(outs, inv, axis=1)
+
+
+def _cheb_eval(coef: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
+    """out[f] = sum_k coef[f, k] T_k(y) for several functions f at once.
+
+    coef: (nf, d+1); y: (n,) in [-1, 1]; out: (nf, n), written in place.  The
+    basis rows T_k(y) come from the three-term recurrence (stable on [-1, 1])
+    and are contracted with one small matrix product per chunk; chunks keep
+    the (d+1, chunk) basis block in cache.
+    """
+    d1 = coef.shape[1]
+    n = y.size
+    chunk = 16384
+    T = np.empty((d1, min(chunk, n)))
+    for a in range(0, n, chunk):
+        yc = y[a:a + chunk]
+        m = yc.size
+        Tm = T[:, :m]
+        Tm[0] = 1.0
+        Tm[1] = yc
+        y2 = 2.0 * yc
+        for k in range(2, d1):
+            np.multiply(y2, Tm[k - 1], out=Tm[k])
+            Tm[k] -= Tm[k - 2]
+        out[:, a:a + m] = coef @ Tm
+
+
+def _power_eval(coef: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """sum_k coef[f, k] w^k for several functions f at once (w small: far field).
+
+    coef: (nf, d+1); w: (n,).  Returns (nf, n).  Same chunked basis-times-matrix
+    scheme as `_cheb_eval`.
+    """
+    nf, d1 = coef.shape
+    n = w.size
+    out = np.empty((nf, n))
+    chunk = 16384
+    W = np.empty((d1, min(chunk, n)))
+    for a in range(0, n, chunk):
+        wc = w[a:a + chunk]
+        m = wc.size
+        Wm = W[:, :m]
+        Wm[0] = 1.0
+        Wm[1] = wc
+        for k in range(2, d1):
+            np.multiply(Wm[k - 1], wc, out=Wm[k])
+        out[:, a:a + m] = coef @ Wm
+    return out
+
+
+_TABLES: _Tables | None = None
+
+
+def _tables() -> _Tables:
+    global _TABLES
+    if _TABLES is None:
+        _TABLES = _Tables()
+    return _TABLES
+
+
+# --------------------------------------------------------------------------
+# input handling
+# --------------------------------------------------------------------------
+def _as_s(s: Any, allow_contact: bool) -> Tuple[np.ndarray, tuple, bool]:
+    """Validate s; return (flat float64 copy, shape, scalar_input)."""
+    arr = np.asarray(s, dtype=np.float64)
+    flat = arr.ravel()
+    if flat.size:
+        bad = np.isnan(flat) | ((flat < 2.0) if allow_contact else (flat <= 2.0))
+        if bad.any():
+            first = flat[np.flatnonzero(bad)[0]]
+            rng = "s >= 2" if allow_contact else "s > 2"
+            raise InputError(
+                f"s (centre distance / sphere radius) must satisfy {rng} (s = inf allowed); "
+                f"got {bad.sum()} bad value(s), e.g. s = {first!r}")
+    return flat, arr.shape, arr.ndim == 0
+
+
+def _shape(vals: tuple, shape: tuple, scalar: bool) -> tuple:
+    if scalar:
+        return tuple(np.float64(v[0]) for v in vals)
+    return tuple(v.reshape(shape) for v in vals)
+
+
+def _far_parts(s: np.ndarray, C: np.ndarray) -> tuple:
+    """Far-field series sums E_X, O_X, E_Y, O_Y for s >= S_FAR.
+
+    C: (4, J) coefficients of w^j = (2/s)^(2j) for [X even, X odd, Y even,
+    Y odd]; the odd sums carry their leading factor t = 2/s, so that
+    F11 = E and F12 = -O.
+    """
+    t = 2.0 / s
+    v = _power_eval(C, t * t)
+    return v[0], t * v[1], v[2], t * v[3]
+
+
+class _Near:
+    """Near-contact ingredients on a subset of separations 2 <= s < S_FAR."""
+
+    def __init__(self, s: np.ndarray):
+        xi = s - 2.0                                   # exact (Sterbenz) for s in [2, 4]
+        self.s = s
+        self.xi = xi
+        self.t = 2.0 / s
+        with np.errstate(divide="ignore"):
+            self.x = np.log(xi)                        # -inf at contact: table clamps
+
+    def singular_resistance(self):
+        """X11A, X12A, Y11A, Y12A (requires s > 2)."""
+        s, xi, t = self.s, self.xi, self.t
+        u = xi * (s + 2.0) / (s * s)                   # 1 - 4/s^2 without cancellation
+        lnu = np.log(u)
+        L = np.log((s + 2.0) / xi)
+        RXe, RXo, RYe, RYo = _tables().table_remainders(self.x, slice(0, 4))
+        X11 = G1X / u - G2X * lnu - G3X * u * lnu + (1.0 - G1X) + RXe
+        X12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + RXo)
+        Y11 = -G2Y * lnu + 1.0 + RYe
+        Y12 = -(G2Y * L + RYo)
+        return X11, X12, Y11, Y12
+
+    def pair_sums(self):
+        """X11A + X12A, Y11A + Y12A: singular parts combined analytically
+        (g1/u - g1 t/u = g1/(1+t); ln u + L = 2 ln(1+t)), finite at s = 2."""
+        s, xi, t = self.s, self.xi, self.t
+        u = xi * (s + 2.0) / (s * s)
+        l1t = np.log1p(t)
+        RXd, RYd = _tables().table_remainders(self.x, slice(4, 6))     # R_e - R_o
+        Xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
+              + (1.0 - G1X) + RXd)
+        Ys = -2.0 * G2Y * l1t + 1.0 + RYd
+        return Xs, Ys
+
+
+def _rpy_xy(s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    inv = 1.0 / s
+    inv3 = inv * inv * inv
+    return 1.5 * inv - inv3, 0.75 * inv + 0.5 * inv3
+
+
+def _dispatch(flat: np.ndarray, near_fn, far_fn, nout: int) -> list:
+    """Evaluate near_fn on the elements with s < S_FAR and far_fn on the rest.
+
+    near_fn, far_fn: callables taking a 1-D array of s and returning a tuple
+    of `nout` arrays of that length.  When all elements fall on one side no
+    gather/scatter copies are made.
+    """
+    if flat.size == 0:
+        return [np.empty(0) for _ in range(nout)]
+    near = flat < S_FAR
+    if near.all():
+        return list(near_fn(flat))
+    if not near.any():
+        return list(far_fn(flat))
+    i_near = np.flatnonzero(near)
+    i_far = np.flatnonzero(~near)
+    out = [np.empty_like(flat) for _ in range(nout)]
+    for o, v in zip(out, near_fn(flat[i_near])):
+        o[i_near] = v
+    for o, v in zip(out, far_fn(flat[i_far])):
+        o[i_far] = v
+    return out
+
+
+def _far_resistance(s: np.ndarray) -> tuple:
+    EX, OX, EY, OY = _far_parts(s, _tables().far)
+    return EX, -OX, EY, -OY
+
+
+def _far_lubrication(s: np.ndarray) -> tuple:
+    EX, OX, EY, OY = _far_parts(s, _tables().lub)
+    return EX, -OX, EY, -OY
+
+
+def _near_lubrication(s: np.ndarray) -> tuple:
+    X11, X12, Y11, Y12 = _Near(s).singular_resistance()
+    x, y = _rpy_xy(s)
+    dx = 1.0 / (1.0 - x * x)
+    dy = 1.0 / (1.0 - y * y)
+    return X11 - dx, X12 + x * dx, Y11 - dy, Y12 + y * dy
+
+
+def _far_pair_sums(s: np.ndarray) -> tuple:
+    EX, OX, EY, OY = _far_parts(s, _tables().far)
+    return EX - OX, EY - OY
+
+
+def _near_lub_pair_sums(s: np.ndarray) -> tuple:
+    Xs, Ys = _Near(s).pair_sums()
+    x, y = _rpy_xy(s)
+    return Xs - 1.0 / (1.0 + x), Ys - 1.0 / (1.0 + y)
+
+
+def _far_lub_pair_sums(s: np.ndarray) -> tuple:
+    EX, OX, EY, OY = _far_parts(s, _tables().lub)
+    return EX - OX, EY - OY
+
+
+# --------------------------------------------------------------------------
+# public functions
+# --------------------------------------------------------------------------
+def resistance_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact two-sphere translational resistance functions, equal spheres.
+
+    Parameters
+    ----------
+    s : float or ndarray, any shape
+        centre distance / sphere radius, s > 2 (s = inf gives the isolated
+        spheres, (1, 0, 1, 0)).
+
+    Returns
+    -------
+    X11A, X12A, Y11A, Y12A : ndarray, shape of `s`, float64
+        in units of 6 pi mu a (an isolated sphere has X11A = Y11A = 1).
+        Relative error <= 1e-10 for all s > 2 (see the module docstring).
+
+    Raises
+    ------
+    InputError (a ValueError)
+        if any s <= 2 or NaN.
+    """
+    flat, shape, scalar = _as_s(s, allow_contact=False)
+    out = _dispatch(flat, lambda v: _Near(v).singular_resistance(), _far_resistance, 4)
+    return _shape(tuple(out), shape, scalar)
+
+
+def pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """X11A + X12A and Y11A + Y12A, finite and accurate down to s = 2 inclusive.
+
+    These are the resistances of a pair moving together (e.g. a sphere and its
+    own periodic image).  Near contact the singular parts are combined in
+    closed form, so no large terms cancel and s = 2 gives the contact limit
+    (`resistance_sums_at_contact`) without log(0) or NaN.
+
+    Parameters
+    ----------
+    s : float or ndarray, any shape; s >= 2 (inf allowed).
+
+    Returns
+    -------
+    XA_sum, YA_sum : ndarray, shape of `s`, float64 (units of 6 pi mu a);
+        absolute error <= 2e-11 (measured for X^A against the exact
+        Stimson-Jeffery solution).
+    """
+    flat, shape, scalar = _as_s(s, allow_contact=True)
+    out = _dispatch(flat, lambda v: _Near(v).pair_sums(), _far_pair_sums, 2)
+    return _shape(tuple(out), shape, scalar)
+
+
+def resistance_sums_at_contact() -> Tuple[float, float]:
+    """The finite limits of X11A + X12A and Y11A + Y12A as s -> 2.
+
+    From the series: 1 - g1/2 - 2 g2 ln 2 - 2 g3 + R^X_e(1) - R^X_o(1), and
+    1 - 2 g2 ln 2 + R^Y_e(1) - R^Y_o(1) with all 4001 coefficients
+    (X: 0.6451414255..., the Stimson-Jeffery value; Y: 0.7246393...).
+    """
+    R = _tables().R_contact
+    xs = 1.0 - 0.5 * G1X - 2.0 * G2X * math.log(2.0) - 2.0 * G3X + R[4]
+    ys = 1.0 - 2.0 * G2Y * math.log(2.0) + R[5]
+    return float(xs), float(ys)
+
+
+def near_contact_constants() -> dict:
+    """O(1) constants of the lubrication limit, xi = s - 2 -> 0.
+
+        X11A =  1/(4 xi) + (9/40) ln(1/xi) + A["X11A"] + (3/112) xi ln(1/xi) + O(xi)
+        X12A = -1/(4 xi) - (9/40) ln(1/xi) + A["X12A"] - (3/112) xi ln(1/xi) + O(xi)
+        Y11A =  (1/6) ln(1/xi) + A["Y11A"] + O(xi ln xi)
+        Y12A = -(1/6) ln(1/xi) + A["Y12A"] + O(xi ln xi)
+
+    Derived from the near-contact form as t -> 1 (g1/u -> g1/xi + 3 g1/4,
+    2 g1/(s u) -> g1/xi + g1/4, L -> ln(1/xi) + 2 ln 2, 4 g3/s -> 2 g3):
+    A_X11 = 1 - g1/4 + R^X_e(1), A_X12 = -(g1/4 + 2 g2 ln 2 + 2 g3 + R^X_o(1)),
+    A_Y11 = 1 + R^Y_e(1),        A_Y12 = -(2 g2 ln 2 + R^Y_o(1)).
+
+    Returns a dict with keys "X11A", "X12A", "Y11A", "Y12A".
+    """
+    R = _tables().R_contact
+    ln2 = math.log(2.0)
+    return {
+        "X11A": float(1.0 - 0.25 * G1X + R[0]),
+        "X12A": float(-(0.25 * G1X + 2.0 * G2X * ln2 + 2.0 * G3X + R[1])),
+        "Y11A": float(1.0 + R[2]),
+        "Y12A": float(-(2.0 * G2Y * ln2 + R[3])),
+    }
+
+
+def rpy_two_body_resistance(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of the free-space RPY two-sphere mobility, per direction.
+
+    [[I, M(r)], [M(r), I]]^-1 with M = x e e + y (I - e e) (a = 1, units of
+    6 pi mu a): x = 3/(2s) - 1/s^3, y = 3/(4s) + 1/(2s^3), and
+    [[1, x], [x, 1]]^-1 = [[1, -x], [-x, 1]] / (1 - x^2)  (thesis 3.88-3.96).
+
+    Parameters
+    ----------
+    s : float or ndarray, any shape; s >= 2 (the non-overlapping RPY form).
+
+    Returns
+    -------
+    X11inf, X12inf, Y11inf, Y12inf : ndarray, shape of `s`, float64.
+    """
+    flat, shape, scalar = _as_s(s, allow_contact=True)
+    x, y = _rpy_xy(flat)
+    dx = 1.0 / (1.0 - x * x)
+    dy = 1.0 / (1.0 - y * y)
+    return _shape((dx, -x * dx, dy, -y * dy), shape, scalar)
+
+
+def lubrication_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lubrication correction R_2B - (M_2B_inf)^-1 per direction (thesis 3.75).
+
+    X11 = X11A - X11inf, X12 = X12A - X12inf, Y11, Y12 likewise, with the RPY
+    two-body inverse of `rpy_two_body_resistance`.  Decays like s^-4
+    (X11 ~ 15/(4 s^4), Y11 ~ 3/(4 s^4)); for s >= S_FAR it is summed from the
+    far-field series with the RPY Taylor coefficients subtracted term by term
+    (relative accuracy kept at large s).
+
+    Parameters
+    ----------
+    s : float or ndarray, any shape; s > 2.
+
+    Returns
+    -------
+    X11, X12, Y11, Y12 : ndarray, shape of `s`, float64 (units of 6 pi mu a).
+    """
+    flat, shape, scalar = _as_s(s, allow_contact=False)
+    out = _dispatch(flat, _near_lubrication, _far_lubrication, 4)
+    return _shape(tuple(out), shape, scalar)
+
+
+def lubrication_pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """(X11 + X12, Y11 + Y12) of the lubrication correction, finite for s >= 2.
+
+    = pair sums minus the RPY part, whose pair sum is 1/(1 + x) (along e)
+    and 1/(1 + y) (across e).  At s = 2 this is the finite correction for a
+    sphere touching its own periodic image.
+
+    Parameters
+    ----------
+    s : float or ndarray, any shape; s >= 2 (inf allowed).
+
+    Returns
+    -------
+    XA_lub_sum, YA_lub_sum : ndarray, shape of `s`, float64.
+    """
+    flat, shape, scalar = _as_s(s, allow_contact=True)
+    out = _dispatch(flat, _near_lub_pair_sums, _far_lub_pair_sums, 2)
+    return _shape(tuple(out), shape, scalar)
+
+
+def two_sphere_mobility(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact two-sphere mobility functions (translation), equal spheres.
+
+    The mobility blocks are a_ab = x_ab e e + y_ab (I - e e), and per direction
+    [[x11a, x12a], [x12a, x11a]] = [[X11A, X12A], [X12A, X11A]]^-1, evaluated as
+    x11a = (1/(X11A + X12A) + 1/(X11A - X12A))/2,
+    x12a = (1/(X11A + X12A) - 1/(X11A - X12A))/2
+    (so nothing cancels near contact, where X11A - X12A ~ 1/(2 xi)).
+    Units: 1/(6 pi mu a).  Reference for tests of the many-body solver.
+
+    Parameters
+    ----------
+    s : float or ndarray, any shape; s >= 2 (at s = 2 the relative approach
+        mobility x11a - x12a is exactly 0).
+
+    Returns
+    -------
+    x11a, x12a, y11a, y12a : ndarray, shape of `s`, float64.
+    """
+    flat, shape, scalar = _as_s(s, allow_contact=True)
+    Xs, Ys = pair_sum_functions(flat)
+    inv_dx = np.zeros_like(flat)
+    inv_dy = np.zeros_like(flat)
+    ok = flat > 2.0                                 # at contact 1/(X11A - X12A) = 0
+    if ok.any():
+        X11, X12, Y11, Y12 = resistance_functions(flat[ok])
+        inv_dx[ok] = 1.0 / (X11 - X12)
+        inv_dy[ok] = 1.0 / (Y11 - Y12)
+    inv_sx = 1.0 / Xs
+    inv_sy = 1.0 / Ys
+    return _shape((0.5 * (inv_sx + inv_dx), 0.5 * (inv_sx - inv_dx),
+                   0.5 * (inv_sy + inv_dy), 0.5 * (inv_sy - inv_dy)), shape, scalar)

@@ -1,0 +1,403 @@
+"""The terminal-velocity solve: R (V - u_inf) = F with R = M_inf^-1 + R_lub.
+
+Unknowns, in the lab frame (fixed spheres at rest, V_f = 0), with U the
+uniform inflow velocity u_inf on every sphere:
+
+    mobile spheres m:  V_m (given F_m, gravity by default)
+    fixed spheres f:   F_f (the force that holds them)
+
+R (V - U) = F gives R V = F + R U.  Fast path: the mobility form
+(physics.md §5), multiplied through by M_inf so that M_inf^-1 is never needed:
+
+    A z = P_m z + M_inf (R_lub P_m z - P_f z) = M_inf (F_m + R_lub U) + U =: b
+
+where z holds V_m in the mobile slots and F_f in the fixed slots of one
+vector (PETSc layout of `ParticleLayout`), P_m / P_f are the masks.  It is
+solved with right-preconditioned GMRES (prefix ``fb_``); the near-field
+preconditioner is the sparse matrix that A becomes with M_inf ~ I,
+
+    K = (I + R_lub) P_m - P_f,
+
+factored incompletely (block Jacobi / ILU by default: `-fb_pc_type` etc.
+change it).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
+terms, so iteration counts stay flat as gaps close.  The alternative nested
+formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Sierou & Brady
+2001) is `formulation="nested"`; bench/bench_solve.py compares them.
+
+Dense direct path (small N, test oracle): dense Ewald M_inf, dense R_lub,
+R = M^-1 + R_lub, Cholesky of R_mm.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg as sla
+from petsc4py import PETSc
+
+from .distribution import ParticleLayout
+from .errors import InputError, SolverError
+from .ewald_parameters import choose_parameters
+from .farfield import FarFieldMobility, _check_tol, _resolve_comm
+from .farfield_direct import ewald_mobility_matrix
+from .geometry import Box, as_box, validate_positions, validate_vectors
+from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
+
+#: `method="auto"` uses the dense direct path up to this many spheres
+AUTO_DIRECT_MAX_N = 40
+METHODS = ("fast", "direct", "auto")
+FORMULATIONS = ("mobility", "nested")
+HYDRODYNAMICS = ("full", "farfield", "stokes_drag")
+
+
+def _reason_name(reason: int) -> str:
+    for k, v in PETSc.KSP.ConvergedReason.__dict__.items():
+        if isinstance(v, int) and v == reason and not k.startswith("_"):
+            return k
+    return str(reason)
+
+
+class _MobilityFormOperator:
+    """MatPython: z -> P_m z + M (R_lub P_m z - P_f z)."""
+
+    def __init__(self, solver):
+        self.s = solver
+
+    def mult(self, A, z, y):
+        s = self.s
+        s.w.pointwiseMult(z, s.mask_m)           # P_m z
+        s.g.pointwiseMult(z, s.mask_f)           # P_f z
+        if s.rlub is not None:
+            s.rlub.mult(s.w, s.t)
+            s.t.axpy(-1.0, s.g)
+        else:
+            s.t.copy(s.g)
+            s.t.scale(-1.0)
+        s.minf.mult(s.t, y)
+        y.axpy(1.0, s.w)
+
+
+class _ResistanceOperator:
+    """MatPython for the nested formulation: W -> (M^-1 + R_lub) W (mobile problem)."""
+
+    def __init__(self, solver):
+        self.s = solver
+
+    def mult(self, A, w, y):
+        s = self.s
+        s.inner.solve(w, y)                      # y = M^-1 w
+        r = s.inner.getConvergedReason()
+        if r < 0:
+            raise SolverError(f"inner M_inf solve failed: {_reason_name(r)}", _reason_name(r),
+                              s.inner.getIterationNumber())
+        s.inner_its += s.inner.getIterationNumber()
+        if s.rlub is not None:
+            s.rlub.multAdd(w, y, y)
+
+
+class TerminalVelocitySolver:
+    """Solve for the terminal velocities of one configuration (collective).
+
+    Parameters
+    ----------
+    comm : communicator
+    positions : (N, 3) float64, validated centres (a)
+    box : Box
+    fixed : (N,) bool mask of fixed spheres
+    lubrication : add R_lub (hydrodynamics "full")
+    hydrodynamics : "full", "farfield" (R = M_inf^-1) or "stokes_drag" (R = I)
+    lub_cutoff : centre-distance cut-off of R_lub (a)
+    tol : far-field tolerance; the Krylov relative tolerance is ``solver_tol`` or tol/100
+    formulation : "mobility" (default) or "nested"
+    prefix : PETSc options prefix ("fb_": -fb_ksp_type, -fb_pc_type, ...)
+    """
+
+    def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
+                 hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
+                 max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None):
+        if formulation not in FORMULATIONS:
+            raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
+        if hydrodynamics not in HYDRODYNAMICS:
+            raise InputError(f"hydrodynamics = {hydrodynamics!r}: allowed {HYDRODYNAMICS}")
+        t0 = time.perf_counter()
+        self.comm = comm
+        self.box = box
+        N = positions.shape[0]
+        self.fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
+        self.hydrodynamics = hydrodynamics
+        self.lubrication = bool(lubrication) and hydrodynamics == "full"
+        self.formulation = formulation
+        if formulation == "nested" and self.fixed.any():
+            raise InputError("formulation = 'nested' supports mobile spheres only (fixed = None); "
+                             "use formulation = 'mobility' with fixed spheres")
+        self.lub_cutoff = float(lub_cutoff)
+        self.tol = float(tol)
+        # the velocity error is ~ (condition of the preconditioned operator) x
+        # the residual; a residual target of tol/100 keeps it below tol (measured)
+        self.solver_tol = float(solver_tol) if solver_tol else 0.01 * float(tol)
+        self.layout = ParticleLayout.from_positions(comm, positions, box.L)
+        lay = self.layout
+        self.params = None
+        self.minf = None
+        self.rlub = None
+        self.ksp = None
+        self.inner = None
+        self.far = None
+        self.vecs = []
+        self.inner_its = 0
+        if hydrodynamics == "stokes_drag":
+            self.setup_time = time.perf_counter() - t0
+            return
+        # far-field errors are amplified by the lubrication stiffness in V:
+        # ask the far field for tol/10 (measured: tests/test_resistance_solve.py)
+        self.far_tol = max(1e-12, 0.1 * self.tol)
+        self.params = choose_parameters(box.L, N, self.far_tol, **(ewald_overrides or {}))
+        self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_")
+        self.minf = self.far.mat
+        if self.lubrication:
+            self.rlub = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
+                                             prefix=prefix + "rlub_")
+        # masks and work vectors
+        fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
+        self.mask_f = lay.create_vec()
+        self.mask_f.getArray()[:] = fm
+        self.mask_m = lay.create_vec()
+        self.mask_m.getArray()[:] = 1.0 - fm
+        self.w, self.g, self.t = lay.create_vec(), lay.create_vec(), lay.create_vec()
+        self.vecs = [self.mask_f, self.mask_m, self.w, self.g, self.t]
+        n, nl = 3 * N, 3 * lay.n_local
+        if formulation == "mobility":
+            self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_MobilityFormOperator(self),
+                                               comm=comm)
+            self.op.setUp()
+            self.pcmat = self._near_field_preconditioner_matrix()
+            ksp = PETSc.KSP().create(comm=comm)
+            ksp.setOptionsPrefix(prefix)
+            ksp.setType(PETSc.KSP.Type.GMRES)
+            ksp.setGMRESRestart(200)
+            ksp.setPCSide(PETSc.PC.Side.RIGHT)
+            ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
+        else:
+            self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_ResistanceOperator(self),
+                                               comm=comm)
+            self.op.setUp()
+            self.pcmat = self._near_field_preconditioner_matrix()
+            inner = PETSc.KSP().create(comm=comm)
+            inner.setOptionsPrefix(prefix + "inner_")
+            inner.setType(PETSc.KSP.Type.CG)
+            inner.getPC().setType(PETSc.PC.Type.NONE)   # M_inf ~ I + smooth: CG converges fast
+            inner.setOperators(self.minf)
+            inner.setTolerances(rtol=self.solver_tol * 0.1, max_it=max_iterations)
+            inner.setFromOptions()
+            self.inner = inner
+            ksp = PETSc.KSP().create(comm=comm)
+            ksp.setOptionsPrefix(prefix)
+            ksp.setType(PETSc.KSP.Type.CG)
+            ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
+        ksp.setOperators(self.op, self.pcmat)
+        ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
+        ksp.setFromOptions()
+        self.ksp = ksp
+        self.setup_time = time.perf_counter() - t0
+
+    def _near_field_preconditioner_matrix(self):
+        """K = (I + R_lub) P_m - P_f (mobility form) or I + R_lub (nested), sparse."""
+        lay = self.layout
+        if self.rlub is not None:
+            K = self.rlub.copy()
+        else:
+            from .block_sparse import assemble_block_matrix
+            e = np.zeros(0)
+            K = assemble_block_matrix(lay, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                      np.zeros((0, 3)), e, e, e, e)
+        K.shift(1.0)
+        if self.formulation == "mobility":
+            K.diagonalScale(None, self.mask_m)
+            d = self.mask_f.copy()
+            d.scale(-1.0)
+            K.setDiagonal(d, addv=PETSc.InsertMode.ADD_VALUES)
+            d.destroy()
+        return K
+
+    def solve(self, forces_mobile: np.ndarray, u_inf: np.ndarray):
+        """V of the mobile spheres (N_m, 3) and info dict (collective).
+
+        forces_mobile : (N_m, 3) forces on the mobile spheres, in mobile order
+        u_inf : (3,) uniform inflow velocity (U0)
+        """
+        t0 = time.perf_counter()
+        N = self.layout.n_global
+        mob = ~self.fixed
+        F = np.zeros((N, 3))
+        F[mob] = forces_mobile
+        Wf = np.zeros((N, 3))
+        Wf[self.fixed] = -np.asarray(u_inf, float)
+        info = dict(hydrodynamics=self.hydrodynamics, lubrication=self.lubrication,
+                    lub_cutoff=self.lub_cutoff if self.lubrication else None,
+                    tol=self.tol, solver_tol=self.solver_tol, formulation=self.formulation,
+                    parameters=None if self.params is None else self.params.to_dict())
+        if self.hydrodynamics == "stokes_drag":
+            # R = I: every sphere on its own (free draining)
+            W = F.copy()
+            Ff = Wf[self.fixed]
+            info.update(iterations=0, residual=0.0, reason="EXACT", fixed_forces=Ff,
+                        solve_time=time.perf_counter() - t0)
+            return W[mob] + np.asarray(u_inf, float), info
+        lay = self.layout
+        b = lay.create_vec()
+        z = lay.create_vec()
+        try:
+            if self.formulation == "mobility":
+                # lab frame: unknowns V_m and F_f, with V_f = 0 exactly.  In the
+                # frame of the inflow the fixed spheres move at -u_inf and the
+                # right-hand side carries R_lub W_f ~ u_inf/gap, which swamps
+                # the solution near contact; here only R_lub U (uniform U), a
+                # sum of finite pair sums R11 + R12, appears.
+                fv = lay.create_vec()
+                uv = lay.create_vec()
+                fv.getArray()[:] = lay.local_from_global(F).reshape(-1)
+                uv.getArray()[:] = np.tile(np.asarray(u_inf, float), lay.n_local)
+                if self.rlub is not None:
+                    self.rlub.mult(uv, self.t)
+                    fv.axpy(1.0, self.t)
+                self.minf.mult(fv, b)
+                b.axpy(1.0, uv)
+                fv.destroy()
+                uv.destroy()
+            else:
+                b.getArray()[:] = lay.local_from_global(F).reshape(-1)
+            self.inner_its = 0
+            self.ksp.solve(b, z)
+            reason = self.ksp.getConvergedReason()
+            its = self.ksp.getIterationNumber()
+            res = self.ksp.getResidualNorm()
+            if reason < 0:
+                raise SolverError(
+                    f"terminal-velocity solve did not converge: reason {_reason_name(reason)} after "
+                    f"{its} iterations (residual {res:.3e}, rtol {self.solver_tol:.1e}); try "
+                    "-fb_ksp_max_it, -fb_pc_type lu, or a larger tol", _reason_name(reason), its, res)
+            zg = lay.global_from_vec(z)
+        finally:
+            b.destroy()
+            z.destroy()
+        if self.formulation == "mobility":
+            V = zg
+        else:
+            V = zg + np.asarray(u_inf, float)
+        info.update(iterations=its, residual=float(res), reason=_reason_name(reason),
+                    inner_iterations=self.inner_its, fixed_forces=zg[self.fixed],
+                    ksp_type=self.ksp.getType(), pc_type=self.ksp.getPC().getType(),
+                    solve_time=time.perf_counter() - t0, setup_time=self.setup_time)
+        return V[mob], info
+
+    def destroy(self):
+        for obj in [self.ksp, self.inner, getattr(self, "op", None), getattr(self, "pcmat", None),
+                    self.rlub] + self.vecs:
+            if obj is not None:
+                obj.destroy()
+        if self.far is not None:
+            self.far.destroy()
+        self.vecs = []
+
+
+def dense_terminal_velocity(positions, box: Box, forces_mobile, fixed, u_inf, *, lubrication=True,
+                            hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF):
+    """Dense direct solve (the oracle): R = M^-1 + R_lub, Cholesky of R_mm.
+
+    Returns (V_m (N_m, 3), F_f (N_f, 3)).
+    """
+    N = positions.shape[0]
+    fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
+    u = np.asarray(u_inf, float)
+    if hydrodynamics == "stokes_drag":
+        R = np.eye(3 * N)
+    else:
+        M = ewald_mobility_matrix(positions, box)
+        R = np.linalg.inv(M)
+        R = 0.5 * (R + R.T)
+        if lubrication and hydrodynamics == "full":
+            R += dense_lubrication(positions, box, lub_cutoff, fixed)
+    m = np.repeat(~fixed, 3)
+    f = np.repeat(fixed, 3)
+    RU = R @ np.tile(u, N)                   # lab frame: R V = F + R U, V_f = 0
+    rhs = np.asarray(forces_mobile, float).reshape(-1) + RU[m]
+    Vm = sla.cho_solve(sla.cho_factor(R[np.ix_(m, m)]), rhs)
+    Ff = R[np.ix_(f, m)] @ Vm - RU[f]
+    return Vm.reshape(-1, 3), Ff.reshape(-1, 3)
+
+
+def terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0.0, 0.0, 0.0),
+                      lubrication=True, lub_cutoff=None, tol=1e-6, method="auto", comm=None,
+                      return_info=False, hydrodynamics="full", formulation="mobility",
+                      solver_tol=None, max_iterations=1000):
+    """Terminal (Stokesian) velocities V of the mobile spheres, (N_mobile, 3) float64.
+
+    Parameters
+    ----------
+    positions : (N, 3) float64 centres (a), inside the box, non-overlapping
+    box : scalar or (Lx, Ly, Lz) (a)
+    forces : (N_mobile, 3) or (N, 3) forces on the mobile spheres (6 pi mu a U0);
+        default gravity (0, 0, -1) on every mobile sphere
+    fixed : (N,) bool mask of fixed spheres (velocity 0), default none
+    u_inf : (3,) uniform inflow velocity (U0), e.g. (0, 0, 0.3)
+    lubrication : include R_lub (Jeffrey-Onishi pair lubrication)
+    lub_cutoff : lubrication cut-off, centre distance (a), > 2; default 4
+    tol : requested relative accuracy (far field and Krylov tolerance)
+    method : "fast" (distributed Krylov), "direct" (dense Cholesky), "auto"
+    comm : MPI communicator (mpi4py or petsc4py), default PETSc.COMM_WORLD
+    return_info : also return a dict: iterations, residual, reason, parameters,
+        ``fixed_forces`` (N_fixed, 3): the forces that hold the fixed spheres
+
+    Global arrays in on every rank, the global result on every rank.
+    """
+    if method not in METHODS:
+        raise InputError(f"method = {method!r}: allowed values are {METHODS}")
+    _check_tol(tol)
+    b = as_box(box)
+    x = validate_positions(positions, b)
+    N = x.shape[0]
+    if fixed is None:
+        fixed_mask = np.zeros(N, bool)
+    else:
+        fixed_mask = np.asarray(fixed)
+        if fixed_mask.shape != (N,) or fixed_mask.dtype != bool:
+            raise InputError(f"fixed: expected a boolean mask of shape ({N},), got "
+                             f"{fixed_mask.shape} {fixed_mask.dtype}")
+    n_mob = int((~fixed_mask).sum())
+    if n_mob == 0:
+        raise InputError("fixed: every sphere is fixed; need at least one mobile sphere")
+    if forces is None:
+        Fm = np.tile([0.0, 0.0, -1.0], (n_mob, 1))
+    else:
+        fa = np.asarray(forces)
+        if fa.shape == (N, 3) and n_mob != N:
+            fa = fa[~fixed_mask]
+        Fm = validate_vectors(fa, n_mob, "forces")
+    u = np.asarray(u_inf, dtype=float).reshape(-1)
+    if u.shape == (1,):
+        u = np.array([0.0, 0.0, u[0]])
+    if u.shape != (3,) or not np.all(np.isfinite(u)):
+        raise InputError(f"u_inf = {u_inf}: must be a finite 3-vector (U0)")
+    if lub_cutoff is None:
+        lub_cutoff = DEFAULT_LUB_CUTOFF
+    if not (np.isfinite(lub_cutoff) and lub_cutoff > 2.0):
+        raise InputError(f"lub_cutoff = {lub_cutoff}: must be > 2 (centre distance, a)")
+    if method == "auto":
+        method = "direct" if N <= AUTO_DIRECT_MAX_N else "fast"
+    if method == "direct":
+        V, Ff = dense_terminal_velocity(x, b, Fm, fixed_mask, u, lubrication=lubrication,
+                                        hydrodynamics=hydrodynamics, lub_cutoff=lub_cutoff)
+        info = dict(method="direct", iterations=0, residual=0.0, reason="DIRECT", fixed_forces=Ff,
+                    lub_cutoff=lub_cutoff, tol=tol)
+        return (V, info) if return_info else V
+    comm = _resolve_comm(comm)
+    s = TerminalVelocitySolver(comm, x, b, fixed_mask, lubrication=lubrication,
+                               hydrodynamics=hydrodynamics, lub_cutoff=lub_cutoff, tol=tol,
+                               solver_tol=solver_tol, max_iterations=max_iterations,
+                               formulation=formulation)
+    try:
+        V, info = s.solve(Fm, u)
+    finally:
+        s.destroy()
+    info["method"] = "fast"
+    return (V, info) if return_info else V

@@ -1,0 +1,194 @@
+"""Terminal-velocity solve: fast (Krylov) path against the dense direct oracle,
+exact two-sphere mobility, the thesis cell geometry, and extreme configurations."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import fluidbed_mpi as fb
+from fluidbed_mpi.resistance_functions import two_sphere_mobility
+from fluidbed_mpi.resistance_solve import terminal_velocity
+
+from conftest import rel_err
+
+
+def config_with_close_pair(n, L, seed, gap):
+    """Random spheres with sphere 1 moved to a surface gap `gap` from sphere 0."""
+    x = fb.random_hard_spheres(n, L, seed=seed, min_gap=0.5)
+    L = np.asarray(L, float)
+    e = np.array([0.6, 0.0, 0.8])
+    x[1] = np.mod(x[0] + (2.0 + gap) * e, L)
+    d = x[2:] - x[1]
+    d -= L * np.round(d / L)
+    keep = np.concatenate([[True, True], np.sqrt((d * d).sum(1)) >= 2.0])
+    return x[keep]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("phi", [0.1, 0.3, 0.5])
+@pytest.mark.parametrize("with_fixed", [False, True])
+def test_fast_equals_direct(phi, with_fixed):
+    n = 40
+    L = (n * 4 * np.pi / 3 / phi) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=int(phi * 100))
+    fixed = None
+    if with_fixed:
+        fixed = np.zeros(n, bool)
+        fixed[::7] = True
+    tol = 1e-6
+    for u in ((0.0, 0.0, 0.0), (0.0, 0.0, 0.4)):
+        Vd, infd = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="direct", return_info=True)
+        Vf, inf = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="fast", tol=tol,
+                                    return_info=True, comm=PETSc.COMM_WORLD)
+        assert rel_err(Vf, Vd) <= tol
+        assert inf["iterations"] > 0 and inf["reason"].startswith("CONVERGED")
+        if with_fixed:
+            assert rel_err(inf["fixed_forces"], infd["fixed_forces"]) <= tol
+
+
+@pytest.mark.parametrize("gap", [1e-4, 1e-3, 1e-2, 0.1, 1.0, 4.0])
+@pytest.mark.parametrize("direction", ["along", "across", "oblique"])
+def test_two_spheres_reproduce_exact_mobility(gap, direction):
+    # SD is exact for a pair by construction (R = M2B^-1 + R2B - M2B^-1);
+    # the periodic images of a box of side 2e4 shift velocities by 2.84/L ~ 1.4e-4
+    L = 20000.0
+    s = 2.0 + gap
+    e = {"along": [0, 0, 1.0], "across": [1.0, 0, 0], "oblique": [0.6, 0, 0.8]}[direction]
+    e = np.array(e)
+    x = np.array([[L / 2] * 3, np.array([L / 2] * 3) + s * e])
+    F = np.array([[0.0, 0.0, -1.0], [0.3, 0.0, 0.5]])
+    V = terminal_velocity(x, L, forces=F, method="direct", lub_cutoff=max(4.0, s + 1))
+    x11, x12, y11, y12 = two_sphere_mobility(np.array([s]))
+    ee = np.outer(e, e)
+    A11 = x11[0] * ee + y11[0] * (np.eye(3) - ee)
+    A12 = x12[0] * ee + y12[0] * (np.eye(3) - ee)
+    exact = np.array([A11 @ F[0] + A12 @ F[1], A12 @ F[0] + A11 @ F[1]])
+    assert np.max(np.abs(V - exact)) < 1e-3
+
+
+@pytest.mark.mpi
+def test_two_spheres_fast_path_near_contact():
+    L = 400.0
+    x = np.array([[200.0, 200.0, 200.0], [200.0, 200.0, 202.0001]])
+    Vd = terminal_velocity(x, L, method="direct")
+    Vf, info = terminal_velocity(x, L, method="fast", tol=1e-8, return_info=True)
+    assert rel_err(Vf, Vd) < 1e-8
+
+
+@pytest.mark.mpi
+def test_thesis_cell_equals_doubled_cell():
+    # Ly = 2: each sphere touches its own images; doubling the cell along y
+    # with a copy of every sphere at y + 2 is the same periodic system
+    n = 30
+    fixed = np.zeros(n, bool)
+    fixed[:4] = True
+    x = np.concatenate([[[4.0, 1.0, 1.0], [12.5, 1.0, 1.0], [21.0, 1.0, 1.0], [29.5, 1.0, 1.0]],
+                        fb.random_hard_spheres(n - 4, (34.0, 2.0, 30.0), seed=3, quasi2d=True)
+                        + [0.0, 0.0, 4.0]])
+    assert fb.geometry.min_separation(x, fb.Box((34.0, 2.0, 40.0)))[2] >= 2.0
+    x2 = np.concatenate([x, x + [0.0, 2.0, 0.0]])
+    f2 = np.concatenate([fixed, fixed])
+    tol = 1e-6
+    V1 = terminal_velocity(x, (34.0, 2.0, 40.0), fixed=fixed, u_inf=(0, 0, 0.3), tol=tol, method="fast")
+    V2 = terminal_velocity(x2, (34.0, 4.0, 40.0), fixed=f2, u_inf=(0, 0, 0.3), tol=tol, method="fast")
+    m = int((~fixed).sum())
+    assert rel_err(V2[:m], V1) < 10 * tol
+    assert rel_err(V2[m:], V1) < 10 * tol
+    # and the thesis-cell answer is right: against the dense oracle
+    Vd = terminal_velocity(x, (34.0, 2.0, 40.0), fixed=fixed, u_inf=(0, 0, 0.3), method="direct")
+    assert rel_err(V1, Vd) <= tol
+
+
+@pytest.mark.mpi
+def test_same_result_on_one_and_all_ranks():
+    x = config_with_close_pair(50, (14.0, 14.0, 14.0), 4, 1e-3)
+    fixed = np.zeros(50, bool)
+    fixed[10:15] = True
+    a = terminal_velocity(x, 14.0, fixed=fixed, u_inf=(0, 0, 0.2), tol=1e-7, method="fast",
+                          comm=PETSc.COMM_WORLD)
+    b = terminal_velocity(x, 14.0, fixed=fixed, u_inf=(0, 0, 0.2), tol=1e-7, method="fast",
+                          comm=PETSc.COMM_SELF)
+    assert rel_err(a, b) < 1e-7
+    g = MPI.COMM_WORLD.allgather(a)
+    assert all(np.array_equal(v, g[0]) for v in g)
+
+
+# -- stability at the extremes ------------------------------------------------------
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("gap", [1e-2, 1e-4, 1e-6, 1e-8])
+def test_tiny_gaps_converge(gap):
+    x = config_with_close_pair(30, (12.0, 12.0, 12.0), 1, gap)
+    V, info = terminal_velocity(x, 12.0, tol=1e-6, method="fast", return_info=True)
+    assert np.all(np.isfinite(V))
+    assert info["reason"].startswith("CONVERGED") and 0 < info["iterations"] < 100
+    Vd = terminal_velocity(x, 12.0, method="direct")
+    # near-contact R ~ 1/gap is ill conditioned: allow the condition-number factor
+    assert rel_err(V, Vd) < 1e-5
+    # the pair moves almost rigidly along its line of centres
+    e = (x[1] - x[0]) / np.linalg.norm(x[1] - x[0])
+    assert abs((V[1] - V[0]) @ e) < 50 * gap + 1e-6
+
+
+def test_dense_packing():
+    n = 50
+    L = (n * 4 * np.pi / 3 / 0.55) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=8)
+    V, info = terminal_velocity(x, L, tol=1e-6, method="fast", return_info=True)
+    Vd = terminal_velocity(x, L, method="direct")
+    assert info["reason"].startswith("CONVERGED")
+    assert rel_err(V, Vd) < 1e-5
+    # hindered settling: far slower than an isolated sphere
+    assert 0 < -V[:, 2].mean() < 0.3
+
+
+def test_single_sphere():
+    for L in (10.0, 30.0):
+        V = terminal_velocity(np.array([[1.0, 2.0, 3.0]]), L, method="fast", tol=1e-8)
+        np.testing.assert_allclose(V, [[0, 0, -(1 - 2.8372974794806 / L + 4 * np.pi / 3 / L**3)]],
+                                   atol=1e-8)
+
+
+@pytest.mark.mpi
+def test_touching_fixed_spheres_and_strong_inflow():
+    # a row of fixed spheres touching each other (spacing 2) and a mobile
+    # sphere resting on them at contact; u_inf = 0 and u_inf > 1
+    L = (20.0, 20.0, 20.0)
+    fixed_pos = np.array([[2.0 * i + 1, 10.0, 2.0] for i in range(10)])
+    mob = np.array([[6.0, 10.0, 2.0 + np.sqrt(3.0)]])   # exactly touches both (5,10,2) and (7,10,2)
+    x = np.concatenate([fixed_pos, mob, [[10.0, 10.0, 12.0]]])
+    fixed = np.zeros(len(x), bool)
+    fixed[:10] = True
+    for u in ((0.0, 0.0, 0.0), (0.0, 0.0, 1.5)):
+        V, info = terminal_velocity(x, L, fixed=fixed, u_inf=u, tol=1e-6, method="fast",
+                                    return_info=True)
+        assert np.all(np.isfinite(V)) and np.all(np.isfinite(info["fixed_forces"]))
+        Vd, infd = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="direct", return_info=True)
+        assert rel_err(V, Vd) < 1e-5
+        # the sphere at contact cannot move into the fixed spheres
+        assert abs(V[0, 2]) < 1e-6
+    # u_inf > 1 blows the free sphere upward
+    assert V[1, 2] > 0
+
+
+def test_failed_solve_reports_reason():
+    x = config_with_close_pair(30, (12.0, 12.0, 12.0), 1, 1e-3)
+    with pytest.raises(fb.SolverError, match="DIVERGED_MAX_IT") as e:
+        terminal_velocity(x, 12.0, tol=1e-10, method="fast", max_iterations=2)
+    assert e.value.iterations == 2 and e.value.reason == "DIVERGED_MAX_IT"
+
+
+def test_bad_input():
+    x = np.array([[1.0, 1.0, 1.0], [5.0, 5.0, 5.0]])
+    with pytest.raises(fb.InputError, match="fixed"):
+        terminal_velocity(x, 10.0, fixed=np.array([True, False, True]))
+    with pytest.raises(fb.InputError, match="every sphere is fixed"):
+        terminal_velocity(x, 10.0, fixed=np.array([True, True]))
+    with pytest.raises(fb.InputError, match="lub_cutoff"):
+        terminal_velocity(x, 10.0, lub_cutoff=1.5)
+    with pytest.raises(fb.InputError, match="u_inf"):
+        terminal_velocity(x, 10.0, u_inf=(0, 0, np.nan))
+    with pytest.raises(fb.InputError, match="forces"):
+        terminal_velocity(x, 10.0, forces=np.ones((3, 3)))
+    with pytest.raises(fb.InputError, match="method"):
+        terminal_velocity(x, 10.0, method="cholesky")
