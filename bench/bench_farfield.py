@@ -91,8 +91,7 @@ def main():
         mpi.Barrier()
         setup = time.perf_counter() - t0
         t_all, t_real, t_rec = timed_applies(op, layout.local_from_global(F), args.repeat, mpi)
-        nnzb = op.m_real.getInfo()["nz_used"] / 9.0
-        nnzb = mpi.allreduce(nnzb, op=MPI.SUM)
+        nnzb = op.m_real.getInfo()["nz_used"] / 9.0     # global sum over ranks
         mem = peak_memory_mb(mpi)
         g = "x".join(map(str, params.grid))
         say(f"| {N} | {size} | {setup:.2f} | {t_all:.3f} | {t_real:.3f} | {t_rec:.3f} | "

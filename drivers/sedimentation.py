@@ -43,10 +43,10 @@ def theory(phi: float) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=1000, help="spheres per configuration (default 1000)")
+    ap.add_argument("--n", type=int, default=2000, help="spheres per configuration (default 2000)")
     ap.add_argument("--phi", type=float, nargs="+", default=[0.01, 0.05, 0.1, 0.2, 0.3, 0.4],
                     help="volume fractions")
-    ap.add_argument("--samples", type=int, default=3, help="random configurations per phi")
+    ap.add_argument("--samples", type=int, default=4, help="random configurations per phi")
     ap.add_argument("--tol", type=float, default=1e-4, help="far-field tolerance")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="out/sedimentation.json")

@@ -11,6 +11,10 @@ Public API (stable):
 * `far_field_parameters(positions, box, tol)` -> EwaldParameters (every knob, reported)
 * `random_hard_spheres(n, box, seed)` -> (n, 3) non-overlapping centres
 * `load_scene(path_or_name)` -> Scene (validated TOML scene description)
+* `resistance_functions(s)` -> (X11A, X12A, Y11A, Y12A), s = r/a (Jeffrey & Onishi 1984)
+* `terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0, 0, 0),
+  lubrication=True, lub_cutoff=None, tol=1e-6, method="auto", comm=None,
+  return_info=False)` -> (N_mobile, 3)
 """
 from .errors import InputError, SolverError
 from .geometry import Box
@@ -18,10 +22,13 @@ from .ewald_parameters import EwaldParameters, choose_parameters
 from .farfield import apply_mobility, far_field_parameters, mobility_matrix
 from .packing import random_hard_spheres, volume_fraction
 from .config import ConfigError, Scene, list_scenes, load_scene
+from .resistance_functions import resistance_functions, two_sphere_mobility
+from .resistance_solve import terminal_velocity
 
 __all__ = [
     "InputError", "SolverError", "ConfigError", "Box", "EwaldParameters", "choose_parameters",
     "apply_mobility", "mobility_matrix", "far_field_parameters", "random_hard_spheres",
-    "volume_fraction", "Scene", "load_scene", "list_scenes",
+    "volume_fraction", "Scene", "load_scene", "list_scenes", "resistance_functions",
+    "two_sphere_mobility", "terminal_velocity",
 ]
 __version__ = "0.1.0"
