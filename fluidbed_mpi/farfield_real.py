@@ -14,11 +14,40 @@ Units: lengths in a; mobility scaled by 6 pi mu a.
 """
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from .block_sparse import assemble_block_matrix
 from .ewald_parameters import EwaldParameters, real_space_FG, self_term
 from .geometry import Box, image_pairs
+
+
+@numba.njit(cache=True)
+def real_space_FG_pairs(d, xi):
+    """Compiled F(r), G(r) of physics.md §3.2 for an array of separations d (P,).
+
+    Same formulas as `ewald_parameters.real_space_FG` (tested equal), in one
+    pass without NumPy temporaries: at N = 1e5 there are ~1e7 pairs.
+    """
+    n = d.shape[0]
+    F = np.empty(n)
+    G = np.empty(n)
+    sp = 1.0 / math.sqrt(math.pi)
+    x3 = xi**3
+    x5 = xi**5
+    x7 = xi**7
+    for p in range(n):
+        r = d[p]
+        r2 = r * r
+        e = math.exp(-xi * xi * r2) * sp
+        c = math.erfc(xi * r)
+        F[p] = c * (0.75 / r + 0.5 / (r2 * r)) + e * (
+            4 * x7 * r2 * r2 + 3 * x3 * r2 - 20 * x5 * r2 - 4.5 * xi + 14 * x3 + xi / r2)
+        G[p] = c * (0.75 / r - 1.5 / (r2 * r)) + e * (
+            -4 * x7 * r2 * r2 - 3 * x3 * r2 + 16 * x5 * r2 + 1.5 * xi - 2 * x3 - 3 * xi / r2)
+    return F, G
 
 
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
@@ -38,6 +67,6 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     """
     pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
     d = np.sqrt(np.einsum("ij,ij->i", r, r))
-    F, G = real_space_FG(d, params.xi)
+    F, G = real_space_FG_pairs(d, float(params.xi))
     return assemble_block_matrix(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi),
                                  prefix=prefix)

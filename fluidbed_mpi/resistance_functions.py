@@ -9,7 +9,7 @@ Translation only (the "F version" of the thesis: no torques, rotations or
 stresslets).  Forces are in units of 6 pi mu a U, so an isolated sphere has
 X11A = Y11A = 1.  The 3x3 resistance blocks are (thesis 3.64-3.65)
 
-    A_ab = X_ab e e + Y_ab (I - e e),   X22 = X11, X21 = X12 (equal spheres)
+    A_ab = X_ab e e + Y_ab (I - e e),   X22 = X11, X21 = X12 (equal spheres),
 
 and F_1 = A_11 (U_1 - u_inf) + A_12 (U_2 - u_inf).
 
@@ -19,69 +19,89 @@ Far field (Jeffrey & Onishi 1984, lambda = 1; thesis Table 3.1):
     Y11A =   sum_{k even} f_k^Y / (2s)^k,   Y12A = - sum_{k odd} f_k^Y / (2s)^k
 
 with f_k from the JO recurrences, computed once by
-``scripts/generate_jo_coefficients.py`` (exact rationals for k <= 300, a
-float64 run of the same recurrences, validated against them, up to k = 4000)
-and shipped in ``data/jo_coefficients.json`` (`JO_COEFFICIENTS`).
+``scripts/generate_jo_coefficients.py`` (exact rationals for k <= 300; a
+float64 run of the same recurrences, agreeing with them to 5e-15 on k <= 300,
+up to k = 4000) and shipped in ``data/jo_coefficients.json``
+(`JO_COEFFICIENTS`, loaded on first use).
 
 Near contact (thesis 3.70-3.73), with t = 2/s, u = 1 - t^2 = (s-2)(s+2)/s^2,
 L = ln((s+2)/(s-2)), g1 = 1/4, g2 = 9/40, g3 = 3/112 (X) and g2 = 1/6, g3 = 0
 (Y), the singular terms are summed in closed form:
 
     X11A = g1/u - g2 ln u - g3 u ln u + 1 - g1 + R^X_e(t)
-    X12A = -( g1 t/u + g2 L + g3 u L + 2 g3 t + R^X_o(t) )
+    X12A = -( g1 t/u + g2 L + g3 u L + 2 g3 t + R^X_o(t) )        (2g1/(su) = g1 t/u, 4g3/s = 2g3 t)
     Y11A = -g2 ln u + 1 + R^Y_e(t)
     Y12A = -( g2 L + R^Y_o(t) )
-    R_e = sum_{m even >= 2} b_m t^m,  R_o = sum_{m odd >= 1} b_m t^m,
-    b_m = f_m/4^m - g1 - 2 g2/m + 4 g3/(m m1),  m1 = -2 if m == 2 else m - 2.
+    R_e = sum_{m even >= 2} b_m t^m,   R_o = sum_{m odd >= 1} b_m t^m,
+    b_m = f_m/4^m - g1 - 2 g2/m + 4 g3/(m m1),   m1 = -2 if m == 2 else m - 2.
 
-The remainders R are finite at contact but their series converge slowly
-there (b_m ~ m^-3, with oscillating sign: the functions have complex
-singularities accumulating at s = 2), so all 4001 terms are used, and to make
-run-time evaluation cheap the four R(t) are tabulated once (at first use, from
-the shipped coefficients) as piecewise Chebyshev interpolants in
-x = ln(s - 2) (38 intervals, degree 16, x in [-36, ln 6]); ln(s - 2) is the
-variable in which they are smooth (analytic in a strip) right down to contact.
+How the remainders R are evaluated
+----------------------------------
+The R are finite at contact, but their series converge slowly there: b_m
+decays like m^-3, with an oscillating part (complex singularities of the
+functions accumulating at s = 2) that dies out only by m ~ 2000.  So:
 
-Evaluation: s < S_FAR = 8 uses the near-contact form with the tabulated R;
-s >= 8 the far-field series, truncated after the (2/s)^27 term (the terms
-decay like 0.25 (2/s)^k, so the first omitted one is < 3e-18 at s = 8).
+* all 4001 coefficients are used, and the tail beyond m = 4000 is added in
+  closed form from the measured asymptotic form b_m = c/m^3 (c from the last
+  800 coefficients; Euler-Maclaurin with E_3).  The tail is 5e-9 (X) and
+  1e-10 (Y) at contact; after the correction the remainders at s = 2 are
+  converged to ~1e-10 (X, individually), ~1e-11 (Y) and ~1e-11 (the pair-sum
+  combinations R_e - R_o) -- measured by truncating at 3000 instead.
+* for speed, the four R and the two combinations R_e - R_o are tabulated
+  once (at first use, ~0.1 s, from the shipped coefficients) as piecewise
+  Chebyshev interpolants in x = ln(s - 2) on [-36, ln 6] (76 intervals,
+  degree 10): ln(s - 2) is the variable in which they are smooth down to
+  contact.  Table vs direct summation: <= 3e-15 absolute (measured).
+  Below s - 2 = e^-36 = 2.3e-16 (one ulp of 2) the table is clamped.
 
-Accuracy (measured; see tests/test_resistance_functions.py)
------------------------------------------------------------
-* Against the exact bispherical-coordinate solutions for the axisymmetric
-  problem (Stimson & Jeffery 1926 for X11A + X12A, Maude 1961 for
-  X11A - X12A): relative error of X11A, X12A <= 2e-12 for 2.0001 <= s <= 20,
-  absolute error of X11A + X12A <= 2e-11 for all s > 2.
-* Y^A has no such closed form; the same coefficient set converges at the
-  same rate (measured: the near-contact remainders change by < 2e-11 between
-  2000 and 4000 terms), and the functions agree with the published Townsend
-  (2018) / Wilson (2013) tables to their printed 9 digits for s >= 2.2.
-* Chebyshev table vs the 4001-term series: <= 2e-15 absolute; near-contact
-  form vs far-field series at the switch-over s = 8 and over 3 <= s <= 20:
-  <= 2e-15 relative.  So the relative error is <= 1e-10 for all s > 2.
-* The lubrication limit (xi = s - 2 -> 0) follows from the same series,
-  X11A = 1/(4 xi) + (9/40) ln(1/xi) + A^X_11 + (3/112) xi ln(1/xi) + O(xi),
-  etc.; `near_contact_constants` returns the O(1) constants
-  (A^X_11 = 0.99549..., A^X_12 = -0.35034..., A^Y_11 = 0.99832...,
-  A^Y_12 = -0.27368...; Jeffrey & Onishi print 0.9954, 0.9983, -0.2737).
+Switch-over: s < S_FAR = 8 uses the near-contact form; s >= 8 the far-field
+series up to (2/s)^27, whose first omitted term is < 3e-18 there (measured:
+the 28-term and the 4001-term series agree to 4e-16 for s >= 8, and at the
+switch the two forms agree to 1e-15).  The near-contact form with directly
+summed remainders and the full far-field series agree to 8e-16 over
+3 <= s <= 20, where both converge.
+
+Accuracy (measured; tests/test_resistance_functions.py)
+--------------------------------------------------------
+* X^A against the exact bispherical-coordinate solutions (Stimson & Jeffery
+  1926 for X11A + X12A, Maude 1961 for X11A - X12A): X11A, X12A to <= 1e-13
+  relative for 1e-7 <= s - 2 <= 10, X11A + X12A to <= 5e-13 absolute for all
+  s >= 2.
+* Y^A has no closed form; its remainders converge at least as fast as the X
+  ones (see above), giving <= 1e-11 relative.  Independent check: the
+  Townsend (2018) tables (mid-field values from Wilson's 2013 Lamb's-method
+  code, 9 printed digits) agree to 1.9e-8 for 2.025 <= s <= 4.5.
+* So every function here has relative error <= 1e-10 for all s > 2 (pair
+  sums: absolute <= 1e-11, values ~0.6-1).
+* Lubrication limit, xi = s - 2 -> 0 (from the same series, see
+  `near_contact_constants`):
+      X11A =  1/(4 xi) + (9/40) ln(1/xi) + 0.99536081 + (3/112) xi ln(1/xi) + O(xi)
+      X12A = -1/(4 xi) - (9/40) ln(1/xi) - 0.35021939 - (3/112) xi ln(1/xi) + O(xi)
+      Y11A =  (1/6) ln(1/xi) + 0.99832386 + O(xi ln xi)
+      Y12A = -(1/6) ln(1/xi) - 0.27366276 + O(xi ln xi)
+  (Jeffrey & Onishi print 0.9954, 0.9983, -0.2737; physics.md's contact sum
+  0.6452 is 0.9954 - 0.3502 of rounded constants: the sum is 0.64514143.)
 
 What happens at s = 2
 ---------------------
 X11A, X12A, Y11A, Y12A diverge at contact (like 1/xi and ln(1/xi)), so
 `resistance_functions` and `lubrication_functions` require s > 2.  The pair
-sums X11A + X12A and Y11A + Y12A stay finite (the singular parts cancel:
-two touching spheres moving together), and `pair_sum_functions` and
-`lubrication_pair_sum_functions` accept s >= 2, including s = 2 exactly,
-evaluating the combined closed form (no log(0), no NaN):
+sums X11A + X12A and Y11A + Y12A stay finite (two touching spheres moving
+together), and `pair_sum_functions`, `lubrication_pair_sum_functions` and
+`two_sphere_mobility` accept s >= 2, including s = 2 exactly, evaluating the
+singular parts in combined closed form (g1/u - g1 t/u = g1/(1+t),
+ln u + L = 2 ln(1+t); no log(0), no NaN):
 
     X11A + X12A = g1/(1+t) - 2 g2 ln(1+t) - 2 g3 u ln(1+t) - 2 g3 t + 1 - g1 + R^X_e - R^X_o
     Y11A + Y12A = -2 g2 ln(1+t) + 1 + R^Y_e - R^Y_o
 
-At s = 2: X11A + X12A = 0.64514142551..., Y11A + Y12A = 0.72463931...
-(`resistance_sums_at_contact`).  This is what the model uses for a sphere
-touching its own periodic image (cell side 2, e.g. Ly = 2 in the thesis
-cell): the image moves with the sphere, so only R11 + R12 of that pair enters
-the resistance, and it is finite.
+At s = 2: X11A + X12A = 0.6451414255 (the Stimson-Jeffery value),
+Y11A + Y12A = 0.7246610990 (`resistance_sums_at_contact`).  This is what
+the model uses for a sphere touching its own periodic image (cell side 2,
+e.g. Ly = 2 in the thesis cell): the image moves with the sphere, so only
+R11 + R12 of that pair enters the resistance, and it is finite; its
+lubrication part (minus the RPY pair sum 1/(1+x) = 8/13 along e, 16/23
+across) is 0.0297568 along and 0.0290089 across e.
 
 Far-field two-body part and lubrication
 ---------------------------------------
@@ -90,15 +110,22 @@ Far-field two-body part and lubrication
 along e, x = 3/(2s) - 1/s^3; across e, y = 3/(4s) + 1/(2s^3);
 [[1, x], [x, 1]]^-1 = [[1, -x], [-x, 1]] / (1 - x^2).  `lubrication_functions`
 is the exact two-sphere resistance minus that part, R_2B - (M_2B_inf)^-1
-(thesis 3.75), per direction; it decays like s^-4 (X11: 15/(4 s^4),
-Y11: 3/(4 s^4) to leading order).  For s >= 8 it is evaluated from the
-far-field series with the RPY part subtracted coefficient by coefficient,
-so it keeps its relative accuracy at large s instead of being a difference
-of two numbers close to 1.
+(thesis 3.75), per direction; it decays like s^-4 (X11 ~ 15/(4 s^4),
+Y11 ~ 3/(4 s^4), X12 ~ -45/(4 s^5), Y12 ~ -9/(8 s^5)).  For s >= 8 it is
+summed from the far-field series with the RPY Taylor coefficients subtracted
+term by term, so it keeps its relative accuracy at large s instead of being a
+difference of two numbers close to 1 (below 8 that difference costs at most
+4e-12 relative, measured).
 
+Interface and speed
+-------------------
 All functions take s as a scalar or an ndarray of any shape and return
-float64 arrays of that shape (0-d input gives numpy scalars); they are
-vectorised (Python loops only run over series terms and table intervals).
+float64 arrays of that shape (0-d input gives numpy float64 scalars); bad s
+raises `InputError` (a ValueError) naming s and the allowed range.  They
+are vectorised: Python loops run only over series terms, table intervals
+and fixed-size chunks, never over separations.  Measured (one core of a
+loaded 2-core Xeon): 1e6 separations in ~0.10 s (resistance_functions,
+2 < s < 10), ~0.05 s (s >= 8), ~0.07 s (pair sums).
 """
 from __future__ import annotations
 
@@ -270,7 +297,9 @@ class _Tables:
         K = hX.size - 1
         self.K = K
 
-        # far-field series: even / odd coefficient lists for Horner in w = t^2
+        # far-field series: coefficients of w^j, w = t^2, for [X even, X odd,
+        # Y even, Y odd] (orders 0..26 even, 1..27 odd), and the same with the
+        # RPY-inverse Taylor coefficients subtracted (lubrication, s >= S_FAR)
         M = _M_FAR                      # odd: orders 1..M, even: 0..M-1
         J = (M + 1) // 2
         self.far = np.array([hX[0:2 * J:2], hX[1:2 * J:2], hY[0:2 * J:2], hY[1:2 * J:2]])
@@ -291,11 +320,27 @@ class _Tables:
         Bcols[:, 4] = Bcols[:, 0] - Bcols[:, 1]
         Bcols[:, 5] = Bcols[:, 2] - Bcols[:, 3]
         self.Bcols = Bcols
-        # values at contact (t = 1): sums of the b_m, compensated summation
-        self.R_contact = np.array([math.fsum(Bcols[:, i]) for i in range(6)])
+        # Tail beyond k = K: for k > ~2000 the b_m are smooth, b_m ~ c/m^3 (the
+        # oscillating contributions of the complex singularities have died
+        # out; measured m^3 b_m = 0.325..0.329 (X), 0.0072..0.0075 (Y) over
+        # the last 800 terms).  c per parity class from the last 401
+        # terms of that class; the tail is then summed in closed form
+        # (`_tail`).  It is ~5e-9 (X) and ~1e-10 (Y) at contact; what is left
+        # after the correction is ~1% of that.
+        self.tail_c = np.empty(4)
+        self.tail_a = np.empty(4)
+        for col, b, par in ((0, bX, 0), (1, bX, 1), (2, bY, 0), (3, bY, 1)):
+            m_last = K if K % 2 == par else K - 1
+            mm = np.arange(m_last - 800, m_last + 1, 2)
+            self.tail_c[col] = np.mean(b[mm] * mm.astype(float) ** 3)
+            self.tail_a[col] = m_last + 2           # first omitted m of the class
+        # values at contact (t = 1): sums of the b_m (compensated) plus tail
+        raw = np.array([math.fsum(Bcols[:, i]) for i in range(6)])
+        self.R_contact = raw + self._tail(np.zeros(1))[:, 0]
 
-        # piecewise Chebyshev interpolants in x = ln(xi), converted to
-        # Chebyshev coefficients in the local variable y in [-1, 1]
+        # piecewise Chebyshev interpolants in x = ln(xi): on each interval the
+        # coefficients in the local variable y in [-1, 1], from the values at
+        # the first-kind Chebyshev nodes (with the tail included)
         h = (_X_MAX - _X_MIN) / _N_INT
         self.h = h
         j = np.arange(_DEG + 1)
@@ -309,11 +354,33 @@ class _Tables:
         # layout (interval, function, degree) for the evaluation
         self.cheb = np.ascontiguousarray(cheb.transpose(1, 0, 2))
 
-    def series_remainders(self, xi: np.ndarray) -> np.ndarray:
-        """R^X_e, R^X_o, R^Y_e, R^Y_o, R^X_e - R^X_o, R^Y_e - R^Y_o by direct
-        summation of all K+1 terms.
+    def _tail(self, tau: np.ndarray) -> np.ndarray:
+        """sum over m > K (one parity class) of (c/m^3) t^m, t = exp(-tau).
 
-        xi: ndarray (n,), s - 2 > 0.  Returns (6, n).  Slow (O(n K)): used to
+        Euler-Maclaurin with step 2 from the first omitted m = a:
+        sum_j f(a + 2j) = (1/2) int_a^inf f + f(a)/2 - (1/6) f'(a) + O(f'''(a)),
+        with f(x) = exp(-tau x)/x^3 and int_a^inf f = E_3(tau a)/a^2; the
+        omitted terms are ~1e-10 of the tail.  tau: (n,) >= 0.  Returns
+        (6, n), rows as in `series_remainders`.
+        """
+        from scipy.special import expn
+
+        tau = np.asarray(tau, dtype=np.float64)
+        out = np.empty((6, tau.size))
+        for col in range(4):
+            c, a = self.tail_c[col], self.tail_a[col]
+            f = np.exp(-tau * a) / a ** 3
+            fp = -f * (tau + 3.0 / a)
+            out[col] = c * (0.5 * expn(3, tau * a) / a ** 2 + 0.5 * f - fp / 6.0)
+        out[4] = out[0] - out[1]
+        out[5] = out[2] - out[3]
+        return out
+
+    def series_remainders(self, xi: np.ndarray, tail: bool = True) -> np.ndarray:
+        """R^X_e, R^X_o, R^Y_e, R^Y_o, R^X_e - R^X_o, R^Y_e - R^Y_o by direct
+        summation of all K+1 terms (plus, if `tail`, the c/m^3 tail beyond K).
+
+        xi: ndarray (n,), s - 2 >= 0.  Returns (6, n).  Slow (O(n K)): used to
         build the table and by the tests, not at run time.
         """
         lt = -np.log1p(0.5 * np.asarray(xi, dtype=np.float64))   # ln t, accurate near t = 1
@@ -323,6 +390,8 @@ class _Tables:
         for a in range(0, lt.size, chunk):
             tp = np.exp(np.outer(lt[a:a + chunk], m))
             out[:, a:a + chunk] = (tp @ self.Bcols).T
+        if tail:
+            out += self._tail(-lt)
         return out
 
     def table_remainders(self, x: np.ndarray, rows: slice = slice(0, 4)) -> np.ndarray:
@@ -597,8 +666,8 @@ def pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     XA_sum, YA_sum : ndarray, shape of `s`, float64 (units of 6 pi mu a);
-        absolute error <= 2e-11 (measured for X^A against the exact
-        Stimson-Jeffery solution).
+        absolute error <= 5e-13 for X^A (measured against the exact
+        Stimson-Jeffery solution) and ~1e-11 for Y^A (series convergence).
     """
     flat, shape, scalar = _as_s(s, allow_contact=True)
     out = _dispatch(flat, lambda v: _Near(v).pair_sums(), _far_pair_sums, 2)
@@ -609,8 +678,9 @@ def resistance_sums_at_contact() -> Tuple[float, float]:
     """The finite limits of X11A + X12A and Y11A + Y12A as s -> 2.
 
     From the series: 1 - g1/2 - 2 g2 ln 2 - 2 g3 + R^X_e(1) - R^X_o(1), and
-    1 - 2 g2 ln 2 + R^Y_e(1) - R^Y_o(1) with all 4001 coefficients
-    (X: 0.6451414255..., the Stimson-Jeffery value; Y: 0.7246393...).
+    1 - 2 g2 ln 2 + R^Y_e(1) - R^Y_o(1), with all 4001 coefficients and the
+    c/m^3 tail: X 0.64514142551 (the Stimson-Jeffery value, to 5e-13),
+    Y 0.72466109902 (converged to ~1e-11).
     """
     R = _tables().R_contact
     xs = 1.0 - 0.5 * G1X - 2.0 * G2X * math.log(2.0) - 2.0 * G3X + R[4]

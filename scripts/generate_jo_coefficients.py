@@ -6,8 +6,9 @@ script is run once by hand, never at run time:
 
     cd /work/main && /usr/bin/python3 scripts/generate_jo_coefficients.py
 
-(about 4 minutes for the exact part and 1-2 minutes for the float part on one
-core; numba is needed for the float part.)
+(measured on a loaded 2-core Xeon: 5 min for the exact part, 0.5 min for the
+binomial table, 4.5 min for the float part; numba is needed for the float
+part.)
 
 What is computed
 ----------------
@@ -54,9 +55,13 @@ Two parts
 * k = K_EXACT+1..K_FLOAT (4000): the same collapsed recursion in float64
   (numba), with the scaled unknowns S_n(N)/2^N and scaled binomials so nothing
   overflows.  On k <= 300 it agrees with the exact values to the relative
-  difference stored in the JSON (about 1e-14).  These extra terms are needed
-  only near contact: the near-contact remainder series converges like
-  K^-4.5 at s = 2 (measured against the exact bispherical solution for X^A).
+  difference stored in the JSON (4.9e-15 for X, 1.6e-15 for Y); variants of
+  the floating-point arrangement agree with each other to 2e-12 in the
+  near-contact remainder sums at k = 1000.  These extra terms are needed only
+  near contact: the remainder series there converge like m^-3 (with an
+  oscillating part that dies out by m ~ 2000), and with 4001 terms plus a
+  c/m^3 tail the module reproduces the exact bispherical solution for X^A
+  to 1e-13 relative (150 terms: 3e-7; 1000 terms: 2e-10).
 
 What is stored: ``fX_over_4k[k] = f_k^X / 4^k`` and ``fY_over_4k[k]`` (the
 coefficients of (2/s)^k; f_k itself overflows float64 for k > ~510), for
@@ -66,7 +71,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import math
 import os
 import sys
 import time

@@ -185,3 +185,14 @@ def test_bad_input(method):
         fb.apply_mobility(good, L, F, method="spectral")
     # still collective-safe after all those errors
     MPI.COMM_WORLD.Barrier()
+
+
+def test_compiled_real_space_kernel_matches_numpy():
+    from fluidbed_mpi.ewald_parameters import real_space_FG
+    from fluidbed_mpi.farfield_real import real_space_FG_pairs
+    d = np.linspace(2.0, 15.0, 301)
+    for xi in (0.2, 0.5, 1.3):
+        F1, G1 = real_space_FG(d, xi)
+        F2, G2 = real_space_FG_pairs(d, xi)
+        np.testing.assert_allclose(F2, F1, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(G2, G1, rtol=1e-12, atol=1e-300)

@@ -3,7 +3,7 @@
 Independent references used here:
 
 * thesis Table 3.1 (Ichiki 1996, from Jeffrey & Onishi 1984): exact f_k, k <= 11;
-* physics.md 3.3 example values (s = 2.1, 3), printed to 8 digits;
+* physics.md 3.3 example values (s = 2.1, 3), printed with 7 decimals;
 * the exact bispherical-coordinate solutions of the axisymmetric problem,
   coded below independently of the module: Stimson & Jeffery (1926) for two
   equal spheres moving together along their line of centres (= X11A + X12A)
@@ -18,6 +18,7 @@ Independent references used here:
 """
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import sys
@@ -27,8 +28,11 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from fluidbed_mpi import resistance_functions as rf
 from fluidbed_mpi.errors import InputError
+
+# the package re-exports the function `resistance_functions`, which shadows the
+# submodule attribute: fetch the module itself
+rf = importlib.import_module("fluidbed_mpi.resistance_functions")
 
 # --------------------------------------------------------------------------
 # references
@@ -127,6 +131,15 @@ def test_coefficients_reproduce_table_3_1_exactly():
         assert hy[k] == float(fy[k] / Fraction(4) ** k)
 
 
+def test_coefficients_load_lazily():
+    c = rf.JOCoefficients()
+    assert "not loaded" in repr(c)
+    assert c.k_max == rf.JO_COEFFICIENTS.k_max
+    assert "not loaded" not in repr(c)
+    with pytest.raises(ValueError):
+        c.fX_over_4k[0] = 2.0           # read-only view
+
+
 def test_shipped_coefficients_match_generator():
     """The JSON was produced by scripts/generate_jo_coefficients.py: recompute k <= 40."""
     here = os.path.dirname(os.path.abspath(__file__))
@@ -169,13 +182,16 @@ def test_physics_md_example_values(s, ref):
 
 @pytest.mark.parametrize("s", [2.0001, 2.001, 2.01, 2.05, 2.1, 2.3, 2.5, 3.0, 4.0, 6.0, 7.99, 8.0, 12.0])
 def test_X_against_exact_bispherical_solution(s):
-    """Stimson-Jeffery / Maude exact series (independent method): relative 1e-10."""
+    """Stimson-Jeffery / Maude exact series (independent method).
+
+    Required: 1e-10 relative (the module's promise); asserted 1e-12 relative
+    and 1e-12 absolute for the pair sum (measured <= 9e-14 and <= 5e-13)."""
     xs, xd = bispherical_X(s - 2.0)
     X11, X12, _, _ = rf.resistance_functions(s)
-    assert abs(X11 / (0.5 * (xs + xd)) - 1) < 1e-10
-    assert abs(X12 / (0.5 * (xs - xd)) - 1) < 1e-10
+    assert abs(X11 / (0.5 * (xs + xd)) - 1) < 1e-12
+    assert abs(X12 / (0.5 * (xs - xd)) - 1) < 1e-12
     Xsum, _ = rf.pair_sum_functions(s)
-    assert abs(Xsum - xs) < 1e-10
+    assert abs(Xsum - xs) < 1e-12
 
 
 def test_X_pair_sum_at_contact_against_stimson_jeffery():
@@ -232,20 +248,48 @@ def test_lubrication_asymptotics():
     assert abs(ys - (A["Y11A"] + A["Y12A"])) < 1e-14
 
 
+def _tail_corrected_contact(b: np.ndarray, parity: int, K: int) -> float:
+    """sum_{m <= K, m = parity mod 2} b_m plus the c/m^3 tail (c from the last
+    401 terms of the class), Euler-Maclaurin at t = 1: c (1/(4a^2) + 1/(2a^3) + 1/(2a^4))."""
+    m_last = K if K % 2 == parity else K - 1
+    raw = math.fsum(b[(2 if parity == 0 else 1):m_last + 1:2])
+    mm = np.arange(m_last - 800, m_last + 1, 2)
+    c = np.mean(b[mm] * mm.astype(float) ** 3)
+    a = m_last + 2.0
+    return raw + c * (1 / (4 * a * a) + 0.5 / a ** 3 + 0.5 / a ** 4)
+
+
 def test_near_contact_series_converged():
-    """The near-contact remainders at t = 1 (worst case) change by < 1e-10
-    between K/2 and K coefficients, for X (where the exact check above holds)
-    and Y (where it is the accuracy evidence)."""
+    """Accuracy of the near-contact remainders at t = 1 (s = 2, the worst case).
+
+    (a) The tail model: over the last 800 coefficients m^3 b_m is constant to
+    a few percent (X: 1%, Y: 5%), so sum_{m>K} b_m ~ c/(4K^2) is 5e-9 (X),
+    1e-10 (Y) and is corrected for.
+    (b) Truncating at K' = 3000 instead of K = 4000 (each tail-corrected)
+    changes the X remainders by < 2e-10 and the Y ones by < 2e-11 (measured
+    6e-11 and 4e-12); the error at K = 4000 is smaller still.  For X this is
+    confirmed against the exact solution in the tests above (X11A, X12A to
+    1e-13 relative, X11A + X12A to 1e-12 absolute).
+    """
     bX, bY = rf._remainder_coefficients()
     K = bX.size - 1
-    for b in (bX, bY):
-        for start in (1, 2):
-            full = math.fsum(b[start::2])
-            half = math.fsum(b[start:K // 2 + 1:2])
-            assert abs(full - half) < 1e-9
-            # the tail beyond K is smaller still: terms decay like m^-3 with
-            # oscillating sign, so the K/2 -> K change bounds it generously
-            assert abs(b[K - 1]) + abs(b[K]) < 1e-9
+    assert K >= 4000
+    for b, spread in ((bX, 0.02), (bY, 0.06)):
+        for par in (0, 1):
+            m_last = K if K % 2 == par else K - 1
+            mm = np.arange(m_last - 800, m_last + 1, 2)
+            v = b[mm] * mm.astype(float) ** 3
+            assert (v.max() - v.min()) / abs(v.mean()) < spread
+    tab = rf._tables()
+    for b, cols, tol in ((bX, (0, 1), 2e-10), (bY, (2, 3), 2e-11)):
+        for par, col in zip((0, 1), cols):
+            full = tab.R_contact[col]
+            assert abs(_tail_corrected_contact(b, par, K) - full) < 1e-15 + 1e-13 * abs(full)
+            assert abs(_tail_corrected_contact(b, par, 3000) - full) < tol
+    # pair-sum combinations converge faster (alternating): < 2e-11 for both
+    for b, col in ((bX, 4), (bY, 5)):
+        d3000 = _tail_corrected_contact(b, 0, 3000) - _tail_corrected_contact(b, 1, 3000)
+        assert abs(d3000 - tab.R_contact[col]) < 2e-11
 
 
 def test_table_matches_series():
@@ -274,7 +318,6 @@ def test_continuity_at_switch_over():
     t = 2.0 / s
     k = np.arange(hx.size)
     tk = t[:, None] ** k[None, :]
-    sign = np.where(k % 2 == 0, 1.0, -1.0)
     far_full = np.array([((hx * (k % 2 == 0)) * tk).sum(1), -((hx * (k % 2 == 1)) * tk).sum(1),
                          ((hy * (k % 2 == 0)) * tk).sum(1), -((hy * (k % 2 == 1)) * tk).sum(1)])
     RXe, RXo, RYe, RYo = tab.series_remainders(s - 2.0)[:4]
@@ -287,7 +330,6 @@ def test_continuity_at_switch_over():
                             -g2y * np.log(u) + 1 + RYe,
                             -(g2y * L + RYo)])
     assert np.abs(near_direct / far_full - 1).max() < 1e-13
-    del sign
     # (b) run-time pieces at and just below the switch
     sw = np.array([7.5, 7.9, rf.S_FAR - 1e-9, rf.S_FAR])
     near = np.array(rf._Near(sw).singular_resistance())
@@ -385,7 +427,7 @@ def test_two_sphere_mobility():
     for s in (2.0005, 2.2, 3.0, 7.0, 15.0):
         e = rng.normal(size=3)
         e /= np.linalg.norm(e)
-        R = pair_matrix(*(lambda X11, X12, Y11, Y12: (X11, X12, Y11, Y12))(*rf.resistance_functions(s)), e)
+        R = pair_matrix(*rf.resistance_functions(s), e)
         Mb = pair_matrix(*rf.two_sphere_mobility(s), e)
         np.testing.assert_allclose(R @ Mb, np.eye(6), atol=1e-11)
 
