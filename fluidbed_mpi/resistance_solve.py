@@ -18,8 +18,8 @@ preconditioner is the sparse matrix that A becomes with M_inf ~ I,
 
     K = (I + R_lub) P_m - P_f,
 
-factored incompletely (block Jacobi / ILU by default: `-fb_pc_type` etc.
-change it).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
+factored incompletely (additive Schwarz, overlap 2, ILU(2) per subdomain by
+default: `-fb_pc_type`, `-fb_pc_asm_overlap`, `-fb_sub_pc_factor_levels` change it).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
 terms, so iteration counts stay flat as gaps close.  The alternative nested
 formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Sierou & Brady
 2001) is `formulation="nested"`; bench/bench_solve.py compares them.
@@ -176,7 +176,10 @@ class TerminalVelocitySolver:
             ksp.setType(PETSc.KSP.Type.GMRES)
             ksp.setGMRESRestart(200)
             ksp.setPCSide(PETSc.PC.Side.RIGHT)
-            ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
+            # additive Schwarz with overlap 2: the slab partition cuts through
+            # near-contact clusters; block Jacobi then needs 101 iterations on
+            # 2 ranks for the thesis cell, ASM(2) 49 (1 rank: 46)
+            ksp.getPC().setType(PETSc.PC.Type.ASM)
         else:
             self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_ResistanceOperator(self),
                                                comm=comm)
@@ -195,6 +198,14 @@ class TerminalVelocitySolver:
             ksp.setType(PETSc.KSP.Type.CG)
             ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setOperators(self.op, self.pcmat)
+        # ILU(2) on each block: on the thesis cell 46 GMRES iterations instead of
+        # 63 with ILU(0), the same as an exact LU of K (measured, tol 1e-4);
+        # a default only: -fb_sub_pc_factor_levels on the command line wins
+        opts = PETSc.Options()
+        if not opts.hasName(prefix + "sub_pc_factor_levels"):
+            opts.setValue(prefix + "sub_pc_factor_levels", 2)
+        if not opts.hasName(prefix + "pc_asm_overlap"):
+            opts.setValue(prefix + "pc_asm_overlap", 2)
         ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
         ksp.setFromOptions()
         self.ksp = ksp
