@@ -26,9 +26,11 @@ from .farfield_real import assemble_real_space
 from .farfield_reciprocal import ReciprocalEwald
 from .geometry import Box, as_box, validate_positions, validate_vectors
 
-#: below this many spheres `method="auto"` uses the dense direct Ewald sum
-#: (measured crossover: bench/bench_farfield.py, "crossover" table)
-AUTO_DIRECT_MAX_N = 150
+#: up to this many spheres `method="auto"` uses the dense direct Ewald sum.
+#: Measured (1 rank, phi 0.2, tol 1e-6, one apply including the parameter
+#: choice): ewald / fast seconds N=20: 0.052/0.112, N=40: 0.121/0.118,
+#: N=80: 0.447/0.135
+AUTO_DIRECT_MAX_N = 40
 
 METHODS = ("ewald", "fast", "auto")
 

@@ -43,8 +43,11 @@ from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
 
-#: `method="auto"` uses the dense direct path up to this many spheres
-AUTO_DIRECT_MAX_N = 40
+#: `method="auto"` uses the dense direct path up to this many spheres.
+#: Measured (1 rank, phi 0.2, tol 1e-6): direct / fast seconds per solve
+#: N=2: 0.023/0.004, N=10: 0.044/0.008, N=40: 0.178/0.024, N=80: 0.58/0.045 --
+#: the fast path wins at every N, so "auto" always takes it.
+AUTO_DIRECT_MAX_N = 0
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
 HYDRODYNAMICS = ("full", "farfield", "stokes_drag")

@@ -1,0 +1,331 @@
+"""Elastic hard-core collisions: spheres (radius 1) never overlap (physics.md §2).
+
+Method: event-driven on the ballistic path of each (sub)step
+--------------------------------------------------------------
+The integrator proposes, for every mobile sphere a, a move ``d_a`` over a sub-step of length
+``h`` (at most ``time.max_displacement``, so the exponential path is very nearly straight).
+Over the sub-step each sphere is moved *ballistically* along that chord, with velocity
+``w_a = d_a / h``; fixed spheres are at rest.  Contacts along these straight paths are found
+exactly (the root of ``|r + dw t|^2 = 4``, a quadratic) and processed in time order, as in
+event-driven hard-sphere molecular dynamics:
+
+* mobile-mobile: the normal components of the two velocities are exchanged (equal masses),
+  which conserves momentum and kinetic energy exactly;
+* mobile-fixed: the normal component of the mobile sphere's velocity is reversed.
+
+``n`` is the unit line of centres at contact.  The same normal exchange/reflection is applied
+at the same event to the *physical* velocity U of the integrator (``carried``), provided U
+itself approaches along ``n`` (a pair whose U already separates is left alone); so collisions
+conserve the momentum and energy of U too.  After an event only the pairs that involve one of
+the two spheres are re-timed (a sphere carries its own clock, so nothing else is touched).
+
+Why ballistic chords and not the exact exponential path: the chord and the path differ by
+``O(h^2 |U - V| / St)``, far below the sub-step move, and contact times on straight lines are
+exact roots of a quadratic; after a collision the rest of the sub-step continues along the
+reflected chord (the velocity change enters the relaxation from the next sub-step on).
+
+Periodic images: pairs come from `geometry.image_pairs` with a cut-off ``2 + 2 v_max h``
+(two spheres each moving at most ``v_max h`` can close a gap of at most twice that); a
+collision can raise a speed above ``v_max`` (an exchange gives at most ``sqrt(2) v_max``), and
+then the pass stops at that event, re-searches pairs and goes on.  A sphere's own images move
+with it and never collide (``j == i`` skipped).  Quasi-2D: velocities have no y component and
+only pairs at the same y are considered (an image at ``y +- Ly`` is at least ``Ly >= 2`` away
+and stays so), so the normal, and every exchange, is in the x-z plane.
+
+All of this runs in one compiled (Numba) kernel; Python only loops over the rare re-searches.
+Units: lengths in a, velocities in U0, time in a/U0.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .geometry import Box, image_pairs, wrap
+
+__all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "collision_pairs",
+           "min_gap", "CONTACT"]
+
+#: contact centre distance of two unit spheres (a)
+CONTACT = 2.0
+#: in quasi-2D, pairs whose y separation exceeds this (a) are periodic y-images, never in contact
+_QUASI2D_DY = 1e-6
+
+
+class CollisionError(RuntimeError):
+    """The event loop did not finish (more events in one sub-step than ``max_events``)."""
+
+
+@dataclass
+class CollisionResult:
+    """Outcome of one ballistic pass.
+
+    Attributes
+    ----------
+    positions : (N_mobile, 3) float64 -- end positions, not wrapped (start + displacement)
+    velocities : (N_mobile, 3) float64 -- chord velocities after the collisions
+    carried : (N_mobile, 3) float64 or None -- the carried (physical) velocities after them
+    mobile : int -- mobile-mobile collisions
+    fixed : int -- mobile-fixed collisions
+    searches : int -- pair searches (1 unless a collision raised a speed above the bound)
+    """
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    carried: np.ndarray | None
+    mobile: int
+    fixed: int
+    searches: int
+
+    @property
+    def total(self) -> int:
+        return self.mobile + self.fixed
+
+
+def collision_pairs(x_all: np.ndarray, n_mobile: int, box: Box, cutoff: float,
+                    quasi2d: bool = False):
+    """Candidate pairs ``(i, j, shift)`` for the event loop, from wrapped positions ``x_all``.
+
+    ``x_all``: (N, 3) float64 mobile spheres first (``0..n_mobile-1``), then fixed ones.  Each
+    mobile-mobile pair (image) appears once with ``i < j``; mobile-fixed pairs with ``i`` mobile;
+    fixed-fixed pairs and a sphere's own images are left out.  ``shift`` (P, 3) is the image
+    offset ``n L`` so that ``r_ij = x_j + shift - x_i``.
+    """
+    pi, pj, r = image_pairs(x_all, box, cutoff, rows=np.arange(n_mobile, dtype=np.int64))
+    keep = (pi < pj)                                  # j mobile with j > i, or j fixed
+    if quasi2d:
+        keep &= np.abs(r[:, 1]) < _QUASI2D_DY
+    pi, pj, r = pi[keep], pj[keep], r[keep]
+    shift = r - (x_all[pj] - x_all[pi])
+    # the shift is an integer number of box lengths: round it so that it carries no round-off
+    L = box.L
+    shift = np.round(shift / L) * L
+    return pi, pj, shift
+
+
+@numba.njit(cache=True)
+def _pair_time(k, tnow, p, tl, w, pi, pj, shift):
+    """Absolute time of the next contact of pair k from ``tnow`` on (inf if none)."""
+    i = pi[k]
+    j = pj[k]
+    r0 = (p[j, 0] + w[j, 0] * (tnow - tl[j]) + shift[k, 0]) - (p[i, 0] + w[i, 0] * (tnow - tl[i]))
+    r1 = (p[j, 1] + w[j, 1] * (tnow - tl[j]) + shift[k, 1]) - (p[i, 1] + w[i, 1] * (tnow - tl[i]))
+    r2 = (p[j, 2] + w[j, 2] * (tnow - tl[j]) + shift[k, 2]) - (p[i, 2] + w[i, 2] * (tnow - tl[i]))
+    d0 = w[j, 0] - w[i, 0]
+    d1 = w[j, 1] - w[i, 1]
+    d2 = w[j, 2] - w[i, 2]
+    b = r0 * d0 + r1 * d1 + r2 * d2
+    if b >= 0.0:                    # separating (or no relative motion): no contact ahead
+        return np.inf
+    c = r0 * r0 + r1 * r1 + r2 * r2 - 4.0
+    if c <= 0.0:                    # touching (to round-off) and approaching: collide now
+        return tnow
+    a = d0 * d0 + d1 * d1 + d2 * d2
+    disc = b * b - a * c
+    if disc <= 0.0:
+        return np.inf
+    # smaller root of a t^2 + 2 b t + c = 0 in the cancellation-free form
+    return tnow + c / (-b + math.sqrt(disc))
+
+
+@numba.njit(cache=True)
+def _event_loop(p, w, cv, use_c, n_mobile, pi, pj, shift, adj_ptr, adj, h, vmax2, max_events,
+                out):
+    """Advance ``p`` by ``w`` over ``h`` with elastic collisions (in place).
+
+    Returns 0 when done (p at time h), 1 when a collision raised a speed above the pair-list
+    bound (p at the event time, stored in out[2]), 2 when max_events were exceeded.
+    out[0], out[1]: mobile-mobile and mobile-fixed collision counts (accumulated).
+    """
+    n_all = p.shape[0]
+    npair = pi.shape[0]
+    tl = np.zeros(n_all)
+    tp = np.empty(npair)
+    for k in range(npair):
+        tp[k] = _pair_time(k, 0.0, p, tl, w, pi, pj, shift)
+    status = 0
+    tstop = h
+    nev = 0
+    while npair > 0:
+        k = 0
+        tmin = tp[0]
+        for q in range(1, npair):
+            if tp[q] < tmin:
+                tmin = tp[q]
+                k = q
+        if not (tmin <= h):
+            break
+        t = tmin
+        i = pi[k]
+        j = pj[k]
+        for c in range(3):
+            p[i, c] += w[i, c] * (t - tl[i])
+            p[j, c] += w[j, c] * (t - tl[j])
+        tl[i] = t
+        tl[j] = t
+        r0 = p[j, 0] + shift[k, 0] - p[i, 0]
+        r1 = p[j, 1] + shift[k, 1] - p[i, 1]
+        r2 = p[j, 2] + shift[k, 2] - p[i, 2]
+        rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        n0 = r0 / rn
+        n1 = r1 / rn
+        n2 = r2 / rn
+        if j < n_mobile:
+            # equal masses: exchange the normal components
+            dn = (w[j, 0] - w[i, 0]) * n0 + (w[j, 1] - w[i, 1]) * n1 + (w[j, 2] - w[i, 2]) * n2
+            w[i, 0] += dn * n0
+            w[i, 1] += dn * n1
+            w[i, 2] += dn * n2
+            w[j, 0] -= dn * n0
+            w[j, 1] -= dn * n1
+            w[j, 2] -= dn * n2
+            if use_c:
+                dc = ((cv[j, 0] - cv[i, 0]) * n0 + (cv[j, 1] - cv[i, 1]) * n1
+                      + (cv[j, 2] - cv[i, 2]) * n2)
+                if dc < 0.0:
+                    cv[i, 0] += dc * n0
+                    cv[i, 1] += dc * n1
+                    cv[i, 2] += dc * n2
+                    cv[j, 0] -= dc * n0
+                    cv[j, 1] -= dc * n1
+                    cv[j, 2] -= dc * n2
+            out[0] += 1
+        else:
+            # fixed partner: reflect the normal velocity of the mobile sphere
+            vn = w[i, 0] * n0 + w[i, 1] * n1 + w[i, 2] * n2
+            w[i, 0] -= 2.0 * vn * n0
+            w[i, 1] -= 2.0 * vn * n1
+            w[i, 2] -= 2.0 * vn * n2
+            if use_c:
+                cn = cv[i, 0] * n0 + cv[i, 1] * n1 + cv[i, 2] * n2
+                if cn > 0.0:
+                    cv[i, 0] -= 2.0 * cn * n0
+                    cv[i, 1] -= 2.0 * cn * n1
+                    cv[i, 2] -= 2.0 * cn * n2
+            out[1] += 1
+        # re-time every pair that involves i or j
+        for s in range(2):
+            a = i if s == 0 else j
+            if a >= n_mobile:
+                continue
+            for q in range(adj_ptr[a], adj_ptr[a + 1]):
+                kk = adj[q]
+                tp[kk] = _pair_time(kk, t, p, tl, w, pi, pj, shift)
+        nev += 1
+        si = w[i, 0] * w[i, 0] + w[i, 1] * w[i, 1] + w[i, 2] * w[i, 2]
+        sj = w[j, 0] * w[j, 0] + w[j, 1] * w[j, 1] + w[j, 2] * w[j, 2]
+        if si > vmax2 or sj > vmax2:
+            status = 1
+            tstop = t
+            break
+        if nev >= max_events:
+            status = 2
+            tstop = t
+            break
+    for a in range(n_all):
+        for c in range(3):
+            p[a, c] += w[a, c] * (tstop - tl[a])
+    out[2] = tstop
+    return status
+
+
+def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
+    """CSR list of the pairs of each mobile sphere (as i or as mobile j)."""
+    ends = np.concatenate([pi, pj])
+    ids = np.concatenate([np.arange(pi.size), np.arange(pj.size)])
+    m = ends < n_mobile
+    ends, ids = ends[m], ids[m]
+    order = np.argsort(ends, kind="stable")
+    adj = ids[order].astype(np.int64)
+    counts = np.bincount(ends, minlength=n_mobile)
+    adj_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return adj_ptr, adj
+
+
+def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, box: Box,
+                       x_fixed: np.ndarray | None = None, *, quasi2d: bool = False,
+                       carried: np.ndarray | None = None,
+                       max_events: int | None = None) -> CollisionResult:
+    """Move the mobile spheres ballistically for ``dt`` with elastic hard-core collisions.
+
+    Parameters
+    ----------
+    x_mobile : (N_m, 3) float64 -- start centres (a), any periodic representative, not
+        overlapping (touching is fine).
+    velocities : (N_m, 3) float64 -- constant velocities of the straight paths (U0): the
+        sub-step's displacement divided by ``dt``.
+    dt : duration (a/U0), >= 0
+    box : Box
+    x_fixed : (N_f, 3) float64 or None -- fixed spheres (at rest), inside the box
+    quasi2d : motion in the x-z plane (y components of the velocities are ignored)
+    carried : (N_m, 3) or None -- velocities that receive the same normal exchange/reflection
+        at each collision (the physical U of the integrator)
+    max_events : limit on events in this pass (default ``1000 + 200 N_m``)
+
+    Returns a `CollisionResult`; ``positions`` are start + displacement, not wrapped.
+    """
+    x0 = np.ascontiguousarray(x_mobile, dtype=np.float64)
+    nm = x0.shape[0]
+    w = np.array(velocities, dtype=np.float64, copy=True).reshape(nm, 3)
+    cv = (np.zeros((nm, 3)) if carried is None else
+          np.array(carried, dtype=np.float64, copy=True).reshape(nm, 3))
+    if quasi2d:
+        w[:, 1] = 0.0
+    xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
+    nf = xf.shape[0]
+    if max_events is None:
+        max_events = 1000 + 200 * nm
+    counts = np.zeros(3)
+    x = x0.copy()
+    t_left = float(dt)
+    searches = 0
+    while nm and t_left > 0.0:
+        xw = wrap(x, box)
+        x_all = np.ascontiguousarray(np.vstack([xw, xf]))
+        vmax = float(np.sqrt(np.einsum("ij,ij->i", w, w).max()))
+        cutoff = CONTACT + 2.0 * vmax * t_left * (1.0 + 1e-9) + 1e-9
+        pi, pj, shift = collision_pairs(x_all, nm, box, cutoff, quasi2d)
+        adj_ptr, adj = _adjacency(pi, pj, nm)
+        searches += 1
+        w_all = np.ascontiguousarray(np.vstack([w, np.zeros((nf, 3))]))
+        c_all = np.ascontiguousarray(np.vstack([cv, np.zeros((nf, 3))]))
+        p = x_all.copy()
+        status = _event_loop(p, w_all, c_all, carried is not None, nm, pi, pj,
+                             np.ascontiguousarray(shift), adj_ptr, adj, t_left,
+                             (vmax * (1.0 + 1e-12)) ** 2, int(max_events), counts)
+        x = x + (p[:nm] - xw)
+        w = w_all[:nm].copy()
+        cv = c_all[:nm].copy()
+        if status == 2:
+            raise CollisionError(
+                f"collision pass: more than {max_events} events in one sub-step of {dt!r} "
+                "a/U0 (a jammed cluster?); lower time.max_displacement or time.dt")
+        if status == 0:
+            break
+        t_left -= float(counts[2])
+    return CollisionResult(positions=x, velocities=w, carried=None if carried is None else cv,
+                           mobile=int(counts[0]), fixed=int(counts[1]), searches=searches)
+
+
+def min_gap(positions: np.ndarray, box: Box, fixed: np.ndarray | None = None,
+            quasi2d: bool = False, cutoff: float = 4.0) -> float:
+    """Smallest surface gap ``|r| - 2`` (a) over all pairs that can collide, or inf if no
+    pair is closer than ``cutoff`` (centre distance).
+
+    Left out: a sphere and its own images, fixed-fixed pairs, and in quasi-2D the periodic
+    y-images (they cannot meet).  ``positions``: (N, 3) float64 in the box.
+    """
+    x = np.ascontiguousarray(positions, dtype=np.float64)
+    pi, pj, r = image_pairs(x, box, cutoff)
+    keep = pi < pj
+    if fixed is not None:
+        fx = np.asarray(fixed, bool)
+        keep &= ~(fx[pi] & fx[pj])
+    if quasi2d:
+        keep &= np.abs(r[:, 1]) < _QUASI2D_DY
+    r = r[keep]
+    if r.shape[0] == 0:
+        return float("inf")
+    return float(np.sqrt(np.einsum("ij,ij->i", r, r).min()) - CONTACT)

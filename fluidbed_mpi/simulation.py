@@ -1,0 +1,359 @@
+"""The dynamics of the ideal fluidized bed: `Simulation`, `State`, `StepStats`.
+
+One step of length ``dt = scene.time.dt`` (physics.md §2):
+
+1. ``n`` equal sub-steps ``h = dt/n`` (`integrator.substeps`: no sphere moves more than
+   ``time.max_displacement`` per sub-step; rk4 also keeps ``h/St`` stable).
+2. Each sub-step: the scheme (`integrator.step`: exp1, exp2, rk4) advances (x, U) with the
+   terminal velocity ``V(x)`` from a resistance solve (`TerminalVelocitySolver`, collective over
+   ``comm``).  Intermediate stage positions are made collision-free by the same ballistic pass
+   before they are solved for.  Then the collision pass (`collisions.resolve_collisions`) moves
+   the spheres along the sub-step's chords with elastic collisions, applying each collision to U
+   too; quasi-2D motion resets y to its initial value and zeroes U_y, V_y (the hydrodynamics
+   stays 3D); positions are wrapped into the box; ``V(x_{n+1})`` is solved ("first same as
+   last": it is the ``V0`` of the next sub-step and is stored in the state); St = 0 sets U = V.
+
+Every rank holds the whole state and computes the same numbers from it (the solve returns the
+global V on every rank), so trajectories do not depend on ranks beyond solver tolerance, and
+all ranks take the same branches.  The state ``(step, t, positions, U, V)`` is everything a step
+reads: ``Simulation(scene, state=s).run(k)`` continues a run bit-identically.
+
+Observables (physics.md §6): ``E = (1/N_m) sum_a |U_a|^2`` and ``H = (1/N_m) sum_a z_a``
+measured from the fixed layer (``(z_a - fixed_layer.z) mod Lz``; plain z without a layer).
+Units: lengths in a, velocities in U0, time in a/U0, forces in 6 pi mu a U0.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from petsc4py import PETSc
+
+from . import integrator
+from .collisions import min_gap, resolve_collisions
+from .config import Scene
+from .errors import InputError
+from .geometry import Box, validate_positions, wrap
+from .lubrication import DEFAULT_LUB_CUTOFF
+from .resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
+
+__all__ = ["State", "StepStats", "Simulation"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class State:
+    """Everything needed to continue a run bit-identically.
+
+    Attributes
+    ----------
+    step : int -- completed steps
+    t : float -- time (a/U0)
+    positions : (N, 3) float64 -- centres in the box (a), mobile spheres first, then fixed
+    U : (N_mobile, 3) float64 -- particle velocities (U0)
+    V : (N_mobile, 3) float64 or None -- terminal velocities at ``positions`` (U0); None means
+        "not known yet" (the Simulation solves for it)
+    fixed : (N,) bool -- mask of the fixed spheres
+    """
+
+    step: int
+    t: float
+    positions: np.ndarray
+    U: np.ndarray
+    V: np.ndarray | None
+    fixed: np.ndarray
+
+    @property
+    def n_mobile(self) -> int:
+        return int((~np.asarray(self.fixed, bool)).sum())
+
+    def copy(self) -> "State":
+        return State(int(self.step), float(self.t), np.array(self.positions, np.float64),
+                     np.array(self.U, np.float64),
+                     None if self.V is None else np.array(self.V, np.float64),
+                     np.array(self.fixed, bool))
+
+
+@dataclass
+class StepStats:
+    """Diagnostics of one step.
+
+    Attributes
+    ----------
+    step, t : the step number and time (a/U0) after the step
+    E : (1/N_m) sum |U_a|^2 (U0^2)
+    H : mean height of the mobile spheres above the fixed layer (a)
+    iterations : Krylov iterations summed over the step's solves
+    residual : residual norm of the last solve
+    solves : resistance solves in the step
+    wall_time : seconds
+    collisions : collisions in the step (mobile-mobile plus mobile-fixed)
+    min_gap : smallest surface gap (a) after the step (inf when no pair is within 2 a)
+    substeps : sub-steps the step was split into
+    collisions_fixed : the mobile-fixed part of ``collisions``
+    """
+
+    step: int
+    t: float
+    E: float
+    H: float
+    iterations: int
+    residual: float
+    solves: int
+    wall_time: float
+    collisions: int
+    min_gap: float
+    substeps: int = 1
+    collisions_fixed: int = 0
+
+
+def _mpi(comm):
+    return comm.tompi4py() if hasattr(comm, "tompi4py") else comm
+
+
+class Simulation:
+    """Time stepping of a scene (collective over ``comm``).
+
+    Parameters
+    ----------
+    scene : Scene -- validated scene (physics, accuracy, solver, time, output sections are used)
+    comm : communicator (petsc4py or mpi4py); default ``PETSc.COMM_WORLD``
+    writer : optional object with ``write_step(state, stats)`` (called every
+        ``output.every`` steps) and ``write_checkpoint(state)`` (every
+        ``output.checkpoint_every`` steps), on every rank (the writer decides who writes)
+    state : optional `State` to start from (a checkpoint, or chosen initial velocities);
+        default: the scene's initial positions (`initial_conditions.initial_positions`) at
+        rest, ``U = 0``.  A state without V gets one solve; St = 0 sets ``U = V``; quasi-2D
+        motion zeroes ``U_y`` and keeps each sphere's y
+    log_steps : log a line every ``output.every`` steps (rank 0)
+
+    Solves use ``TerminalVelocitySolver`` (PETSc options prefix ``fb_``), or the dense direct
+    solve when ``solver.method = "direct"``; ``solver.options`` are inserted into the PETSc
+    options database first.
+    """
+
+    def __init__(self, scene: Scene, comm=None, writer=None, state: State | None = None, *,
+                 log_steps: bool = True):
+        if not isinstance(scene, Scene):
+            raise InputError(f"scene: expected a Scene, got {type(scene).__name__}")
+        self.scene = scene
+        self.comm = PETSc.COMM_WORLD if comm is None else comm
+        self.rank = _mpi(self.comm).Get_rank()
+        self.writer = writer
+        self.log_steps = bool(log_steps)
+        self.box = Box(scene.box.size)
+        ph = scene.physics
+        self.stokes = float(ph.stokes)
+        self.quasi2d = ph.motion == "quasi2d"
+        self.collisions = bool(ph.collisions)
+        self.u_inf = np.array([0.0, 0.0, float(ph.u_inf)])
+        self.total_solves = 0
+        if scene.solver.options.strip():
+            PETSc.Options().insertString(scene.solver.options)
+        if state is None:
+            from .initial_conditions import initial_positions
+            x, fixed = initial_positions(scene, self.comm)
+            nm = int((~fixed).sum())
+            state = State(0, 0.0, x, np.zeros((nm, 3)), None, fixed)
+        self.state = self._checked_state(state)
+        self.fixed = self.state.fixed
+        self.mobile = ~self.fixed
+        self.n_mobile = int(self.mobile.sum())
+        self.x_fixed = np.ascontiguousarray(self.state.positions[self.fixed])
+        self.y0 = self.state.positions[self.mobile, 1].copy()
+        self.forces = np.tile(np.asarray(ph.gravity, float), (self.n_mobile, 1))
+        self.z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
+        self._its = 0
+        self._res = float("nan")
+        if self.state.V is None:
+            self.state.V = self._solve(self.state.positions[self.mobile])
+        if self.stokes == 0.0:
+            # no inertia: the particle velocity is the terminal velocity
+            self.state.U = self.state.V.copy()
+        if self.quasi2d:
+            # in-plane motion: a given U_y (e.g. random initial velocities) is dropped
+            self.state.U[:, 1] = 0.0
+            self.state.V[:, 1] = 0.0
+        if self.rank == 0:
+            log.info("simulation: %d mobile + %d fixed spheres, box %s, %s, St = %g, u_inf = %g, "
+                     "hydrodynamics %s%s, scheme %s, dt = %g, collisions %s, %d rank(s)",
+                     self.n_mobile, int(self.fixed.sum()), tuple(scene.box.size), ph.motion,
+                     self.stokes, ph.u_inf, ph.hydrodynamics,
+                     " + lubrication" if ph.lubrication else "", scene.time.scheme,
+                     scene.time.dt, "on" if self.collisions else "off", _mpi(self.comm).Get_size())
+
+    # -- input checks ---------------------------------------------------------------------
+
+    def _checked_state(self, state: State) -> State:
+        """A validated private copy of ``state`` (InputError naming the field)."""
+        sc = self.scene
+        if not isinstance(state, State):
+            raise InputError(f"state: expected a State, got {type(state).__name__}")
+        s = state.copy()
+        n = sc.n_total
+        if s.fixed.shape != (n,):
+            raise InputError(f"state.fixed: expected shape ({n},) for the scene's {n} spheres "
+                             f"(particles.n_mobile + fixed layer), got {s.fixed.shape}")
+        nm = int((~s.fixed).sum())
+        if nm != sc.particles.n_mobile:
+            raise InputError(f"state.fixed: {nm} mobile spheres, but particles.n_mobile = "
+                             f"{sc.particles.n_mobile}")
+        s.positions = validate_positions(s.positions, self.box, name="state.positions")
+        if s.positions.shape[0] != n:
+            raise InputError(f"state.positions: expected shape ({n}, 3), got {s.positions.shape}")
+        for name in ("U", "V"):
+            a = getattr(s, name)
+            if a is None:
+                if name == "U":
+                    raise InputError("state.U: missing (expected (N_mobile, 3) velocities, U0)")
+                continue
+            if a.shape != (nm, 3):
+                raise InputError(f"state.{name}: expected shape ({nm}, 3), got {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise InputError(f"state.{name}: must be finite (no NaN/inf)")
+        if not (math.isfinite(s.t) and s.step >= 0):
+            raise InputError(f"state.step = {s.step}, state.t = {s.t}: need step >= 0, finite t")
+        return s
+
+    # -- terminal velocity ----------------------------------------------------------------
+
+    def _full(self, xm: np.ndarray) -> np.ndarray:
+        x = np.empty((self.fixed.size, 3))
+        x[self.mobile] = xm
+        x[self.fixed] = self.x_fixed
+        return x
+
+    def _solve(self, xm: np.ndarray) -> np.ndarray:
+        """Terminal velocities V (N_m, 3) of the mobile spheres at wrapped positions ``xm``."""
+        sc = self.scene
+        x = self._full(xm)
+        ph, acc = sc.physics, sc.accuracy
+        lub_cutoff = acc.lub_cutoff or DEFAULT_LUB_CUTOFF
+        if sc.solver.method == "direct":
+            V, _ = dense_terminal_velocity(x, self.box, self.forces, self.fixed, self.u_inf,
+                                           lubrication=ph.lubrication,
+                                           hydrodynamics=ph.hydrodynamics, lub_cutoff=lub_cutoff)
+            its, res = 0, 0.0
+        else:
+            s = TerminalVelocitySolver(self.comm, x, self.box, self.fixed,
+                                       lubrication=ph.lubrication, hydrodynamics=ph.hydrodynamics,
+                                       lub_cutoff=lub_cutoff, tol=acc.tol,
+                                       solver_tol=acc.solver_tol or None,
+                                       max_iterations=sc.solver.max_iterations)
+            try:
+                V, info = s.solve(self.forces, self.u_inf)
+            finally:
+                s.destroy()
+            its, res = int(info["iterations"]), float(info["residual"])
+        self._its += its
+        self._res = res
+        self.total_solves += 1
+        V = np.array(V, dtype=np.float64)
+        if self.quasi2d:
+            V[:, 1] = 0.0
+        return V
+
+    def _collide(self, x0: np.ndarray, dx: np.ndarray, h: float, carried=None):
+        return resolve_collisions(x0, dx / h, h, self.box, self.x_fixed, quasi2d=self.quasi2d,
+                                  carried=carried)
+
+    def _velocity_field(self, x0: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """V(x) for the scheme's stage positions, which start from the sub-step start ``x0``."""
+        def field_(xs: np.ndarray) -> np.ndarray:
+            xs = np.array(xs, dtype=np.float64)
+            if self.quasi2d:
+                xs[:, 1] = self.y0
+            if self.collisions:
+                xs = self._collide(x0, xs - x0, 1.0).positions
+            return self._solve(wrap(xs, self.box))
+        return field_
+
+    # -- stepping -------------------------------------------------------------------------
+
+    def step(self) -> StepStats:
+        """Advance one step of ``time.dt`` (collective); returns its `StepStats`."""
+        t_start = time.perf_counter()
+        sc = self.scene
+        tm = sc.time
+        st = self.state
+        self._its, self._res = 0, float("nan")
+        solves0 = self.total_solves
+        x = np.ascontiguousarray(st.positions[self.mobile])
+        U, V = st.U, st.V
+        n = integrator.substeps(U, V, tm.dt, self.stokes, tm.max_displacement, tm.scheme)
+        h = tm.dt / n
+        n_mm = n_mf = 0
+        for _ in range(n):
+            x1, U1, _solves = integrator.step(tm.scheme, x, U, h, self.stokes,
+                                              self._velocity_field(x), V0=V)
+            if self.collisions:
+                res = self._collide(x, x1 - x, h, carried=None if self.stokes == 0.0 else U1)
+                x1 = res.positions
+                if res.carried is not None:
+                    U1 = res.carried
+                n_mm += res.mobile
+                n_mf += res.fixed
+            if self.quasi2d:
+                x1[:, 1] = self.y0
+                U1[:, 1] = 0.0
+            x = wrap(x1, self.box)
+            if self.quasi2d:
+                x[:, 1] = self.y0
+            V = self._solve(x)
+            U = V.copy() if self.stokes == 0.0 else U1
+        positions = self._full(x)
+        self.state = State(st.step + 1, st.t + tm.dt, positions, U, V, self.fixed)
+        stats = StepStats(
+            step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),
+            iterations=self._its, residual=self._res, solves=self.total_solves - solves0,
+            wall_time=time.perf_counter() - t_start, collisions=n_mm + n_mf,
+            min_gap=min_gap(positions, self.box, self.fixed, self.quasi2d), substeps=n,
+            collisions_fixed=n_mf)
+        out = sc.output
+        if self.writer is not None:
+            if self.state.step % out.every == 0:
+                self.writer.write_step(self.state, stats)
+            if self.state.step % out.checkpoint_every == 0:
+                self.writer.write_checkpoint(self.state)
+        if self.log_steps and self.rank == 0 and self.state.step % out.every == 0:
+            log.info("step %d t %.4g E %.4g H %.4g its %d solves %d substeps %d collisions %d "
+                     "min gap %.3g wall %.3g s", stats.step, stats.t, stats.E, stats.H,
+                     stats.iterations, stats.solves, stats.substeps, stats.collisions,
+                     stats.min_gap, stats.wall_time)
+        return stats
+
+    def run(self, n_steps: int | None = None,
+            callback: Callable[[State, StepStats], Any] | None = None) -> State:
+        """Run ``n_steps`` steps (default: up to ``time.t_end``, i.e. ``time.n_steps`` in all).
+
+        ``callback(state, stats)`` is called after every step; a truthy return stops the run.
+        Returns the final `State` (also ``self.state``).
+        """
+        if n_steps is None:
+            n_steps = max(0, self.scene.time.n_steps - self.state.step)
+        if not (isinstance(n_steps, (int, np.integer)) and n_steps >= 0):
+            raise InputError(f"n_steps = {n_steps!r}: must be an integer >= 0")
+        for _ in range(int(n_steps)):
+            stats = self.step()
+            if callback is not None and callback(self.state, stats):
+                break
+        return self.state
+
+    # -- observables ----------------------------------------------------------------------
+
+    def energy(self, U: np.ndarray | None = None) -> float:
+        """``E = (1/N_m) sum_a |U_a|^2`` (U0^2)."""
+        U = self.state.U if U is None else U
+        return float(np.einsum("ij,ij->", U, U) / max(1, U.shape[0]))
+
+    def height(self, xm: np.ndarray | None = None) -> float:
+        """``H``: mean height of the mobile spheres above the fixed layer (a)."""
+        xm = self.state.positions[self.mobile] if xm is None else xm
+        if xm.shape[0] == 0:
+            return 0.0
+        return float(np.mean(np.mod(xm[:, 2] - self.z_ref, self.box.L[2])))
