@@ -88,6 +88,40 @@ def pair_row_starts(prow_local: np.ndarray, n_rows: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
 
+def build_block_csr(layout, pair_i, pair_j, rvec, a_off, b_off=None, a_diag=None,
+                    b_diag=None, diag_shift: float = 0.0):
+    """Local rows as block CSR (indptr, indices, values (nnzb, 3, 3)); see `assemble_block_matrix`."""
+    n_rows = layout.n_local
+    P = pair_i.size
+    z = np.zeros(P)
+    b_off = z if b_off is None else b_off
+    a_diag = z if a_diag is None else a_diag
+    b_diag = z if b_diag is None else b_diag
+    prow = layout.iperm[pair_i] - layout.start
+    row_start = pair_row_starts(prow, n_rows)
+    pcol = layout.iperm[pair_j]
+    diag_col = layout.iperm[layout.owned]
+    return _block_csr(
+        n_rows, row_start, np.ascontiguousarray(pcol), np.ascontiguousarray(rvec),
+        np.ascontiguousarray(a_off, dtype=float), np.ascontiguousarray(b_off, dtype=float),
+        np.ascontiguousarray(a_diag, dtype=float), np.ascontiguousarray(b_diag, dtype=float),
+        np.ascontiguousarray(diag_col), float(diag_shift), layout.n_global)
+
+
+def petsc_block_matrix(layout, csr, prefix: str | None = None):
+    """PETSc MATMPIBAIJ (bs 3) from local block CSR rows, assembled; caller destroys it."""
+    indptr, indices, values = csr
+    n = 3 * layout.n_global
+    nl = 3 * layout.n_local
+    A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3,
+                               csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType),
+                                    values.reshape(-1)), comm=layout.comm)
+    if prefix:
+        A.setOptionsPrefix(prefix)
+    A.assemble()
+    return A
+
+
 def assemble_block_matrix(layout, pair_i, pair_j, rvec, a_off, b_off=None, a_diag=None,
                           b_diag=None, diag_shift: float = 0.0, prefix: str | None = None):
     """Local rows -> PETSc MATMPIBAIJ (block size 3), assembled; caller destroys it.
@@ -102,27 +136,5 @@ def assemble_block_matrix(layout, pair_i, pair_j, rvec, a_off, b_off=None, a_dia
     a_diag, b_diag : (P,) block added at (i, i) (e.g. the R11 part of a pair).
     diag_shift : constant added to every diagonal entry (e.g. the Ewald self term).
     """
-    n_rows = layout.n_local
-    P = pair_i.size
-    z = np.zeros(P)
-    b_off = z if b_off is None else b_off
-    a_diag = z if a_diag is None else a_diag
-    b_diag = z if b_diag is None else b_diag
-    prow = layout.iperm[pair_i] - layout.start
-    row_start = pair_row_starts(prow, n_rows)
-    pcol = layout.iperm[pair_j]
-    diag_col = layout.iperm[layout.owned]
-    indptr, indices, values = _block_csr(
-        n_rows, row_start, np.ascontiguousarray(pcol), np.ascontiguousarray(rvec),
-        np.ascontiguousarray(a_off, dtype=float), np.ascontiguousarray(b_off, dtype=float),
-        np.ascontiguousarray(a_diag, dtype=float), np.ascontiguousarray(b_diag, dtype=float),
-        np.ascontiguousarray(diag_col), float(diag_shift), layout.n_global)
-    n = 3 * layout.n_global
-    nl = 3 * n_rows
-    A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3,
-                               csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType),
-                                    values.reshape(-1)), comm=layout.comm)
-    if prefix:
-        A.setOptionsPrefix(prefix)
-    A.assemble()
-    return A
+    csr = build_block_csr(layout, pair_i, pair_j, rvec, a_off, b_off, a_diag, b_diag, diag_shift)
+    return petsc_block_matrix(layout, csr, prefix)

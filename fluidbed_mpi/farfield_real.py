@@ -19,7 +19,7 @@ import math
 import numba
 import numpy as np
 
-from .block_sparse import assemble_block_matrix
+from .block_sparse import build_block_csr, petsc_block_matrix
 from .ewald_parameters import EwaldParameters, real_space_FG, self_term
 from .geometry import Box, image_pairs
 
@@ -66,7 +66,8 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     PETSc Mat (MATMPIBAIJ, bs 3, global size 3N x 3N, symmetric), assembled.
     """
     pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
-    d = np.sqrt(np.einsum("ij,ij->i", r, r))
-    F, G = real_space_FG_pairs(d, float(params.xi))
-    return assemble_block_matrix(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi),
-                                 prefix=prefix)
+    F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
+    csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi))
+    # the pair list is as large as the matrix: free it before PETSc copies the CSR
+    del pi, pj, r, F, G
+    return petsc_block_matrix(layout, csr, prefix=prefix)
