@@ -212,8 +212,11 @@ class ReciprocalEwald:
         xi, eta = params.xi, params.eta
         self.alpha = 2.0 * xi * xi / eta
         self.gnorm = (2.0 * xi * xi / (np.pi * eta)) ** 1.5
+        # FFTW_ESTIMATE: a deterministic plan.  FFTW_MEASURE times candidate
+        # plans and may pick a different one in each process, which changes
+        # the last bits of the result and breaks bit-identical restarts.
         self.fft = PFFT(self.mpi, tuple(int(m) for m in self.M), axes=(0, 1, 2), dtype=np.float64,
-                        grid=(-1, 1, 1), backend="fftw")
+                        grid=(-1, 1, 1), backend="fftw", planner_effort="FFTW_ESTIMATE")
         rs = self.fft.local_slice(False)
         self.plane_start, self.plane_end = rs[0].start, rs[0].stop
         # who owns each x-plane of the real-space grid

@@ -124,6 +124,9 @@ UNITS: dict[str, str] = {
     "force": "6 pi mu a U0",
 }
 
+# Stored on every dataset beside its own ``units``, so a dataset read alone is self-describing.
+_UNIT_SYSTEM = "; ".join(f"{q} in {u}" for q, u in UNITS.items())
+
 #: Per-frame arrays: name -> (rows: "N" all spheres or "M" mobile ones, units, description).
 FRAME_ARRAYS: dict[str, tuple[str, str, str]] = {
     "positions": ("N", "a", "sphere centres (x, y, z), all spheres (mobile and fixed), "
@@ -140,8 +143,8 @@ SERIES: dict[str, tuple[str, str, str]] = {
     "time": ("f8", "a/U0", "simulation time of the frame"),
     "step": ("i8", "1", "step number of the frame (steps of nominal length time.dt)"),
     "E": ("f8", "U0^2", "E(t) = (1/N) sum |U_a|^2 over the mobile spheres (thesis 4.1)"),
-    "H": ("f8", "a", "H(t) = (1/N) sum z_a over the mobile spheres, fixed layer at z = 0 "
-                     "(thesis 4.2)"),
+    "H": ("f8", "a", "H(t) = (1/N) sum z_a over the mobile spheres, z measured from the "
+                     "fixed layer (thesis 4.2)"),
     "iterations": ("i8", "1", "Krylov iterations of the step, all solves; -1 = not reported"),
     "residual": ("f8", "1", "final residual norm of the step's last solve, as reported by the "
                             "solver; NaN = not reported"),
@@ -843,14 +846,17 @@ class TrajectoryWriter:
                 ds = f.create_dataset(name, shape=(0, r, 3), maxshape=(None, r or None, 3),
                                       chunks=(per, max(r, 1), 3), dtype="f8")
                 ds.attrs["units"] = units
+                ds.attrs["unit_system"] = _UNIT_SYSTEM
                 ds.attrs["description"] = desc
             for name, (dtype, units, desc) in SERIES.items():
                 ds = f.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(512,),
                                       dtype=dtype)
                 ds.attrs["units"] = units
+                ds.attrs["unit_system"] = _UNIT_SYSTEM
                 ds.attrs["description"] = desc
             ds = f.create_dataset("fixed", shape=(n,), dtype=bool)
             ds.attrs["units"] = "1"
+            ds.attrs["unit_system"] = _UNIT_SYSTEM
             ds.attrs["description"] = ("True for the fixed spheres (the distributor); rows of "
                                        "U and V are the spheres with fixed == False, in order")
             f["time"].make_scale("time")
@@ -894,7 +900,8 @@ class TrajectoryWriter:
             pid = _writer_alive(attrs)
             if pid is not None:
                 raise InputError(f"resume {str(p)!r}: the file is still being written by process "
-                                 f"{pid} on this host; stop it first")
+                                 f"{pid} on this host; stop it first (if that process is not "
+                                 "a fluidbed writer, clear the flags with h5clear -s FILE)")
             _clear_write_flags(p)  # the writer was killed; SWMR kept the file consistent
         try:
             f = h5py.File(p, "r+", libver="latest")
@@ -1012,13 +1019,17 @@ class TrajectoryWriter:
             integer = SERIES[name][0] == "i8"
             out[name] = (-1 if integer else math.nan) if v is None else (
                 int(v) if integer else float(v))
-        # Without stats (e.g. the initial frame) E and H follow from the state (thesis 4.1-4.2).
+        # Without stats (e.g. the initial frame) E and H follow from the state as the
+        # simulation measures them (thesis 4.1-4.2): H is the height above the fixed layer,
+        # z - fixed_layer.z taken modulo Lz (plain z without a layer).
         if _get(stats, "E") is None and a["U"] is not None and np.shape(a["U"])[0]:
             out["E"] = float(np.mean(np.sum(np.asarray(a["U"], float) ** 2, axis=1)))
         if _get(stats, "H") is None and a["positions"] is not None and a["fixed"] is not None:
             mobile = ~np.asarray(a["fixed"], dtype=bool)
             if np.shape(a["positions"]) == (mobile.size, 3) and mobile.any():
-                out["H"] = float(np.mean(np.asarray(a["positions"], float)[mobile, 2]))
+                z_ref = self.scene.fixed_layer.z if self.scene.n_fixed else 0.0
+                z = np.asarray(a["positions"], float)[mobile, 2]
+                out["H"] = float(np.mean(np.mod(z - z_ref, self.scene.box.size[2])))
         return out
 
     def write_step(self, state: Any, stats: Any = None) -> None:

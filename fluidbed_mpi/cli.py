@@ -1,0 +1,478 @@
+"""The ``fluidbed`` command line.
+
+::
+
+    fluidbed run SCENE.toml|NAME [--set key=value ...] [--output FILE] [--steps N]
+                 [--overwrite] [--verbose] [PETSc options, e.g. -fb_ksp_monitor -fb_ksp_type gmres]
+    fluidbed resume FILE [--steps N] [--verbose] [PETSc options]
+    fluidbed info FILE
+    fluidbed plot FILE [--out DIR] [--snapshots N]
+    fluidbed scenes
+
+``run`` builds the scene (shipped name or TOML file, then ``--set`` overrides, validated),
+writes the initial configuration as frame 0, then the trajectory and checkpoints while the
+simulation runs (progress and ETA on rank 0), a last checkpoint at the end (so ``resume`` starts
+there), then the XDMF index and the summary plots if ``output.xdmf`` / ``output.plots``. ``resume``
+continues a run from its last checkpoint (bit-identically), by ``--steps`` more steps or up to
+``time.t_end``. ``info`` and ``plot`` read any trajectory file (also a running or killed one)
+and need no simulation module and no MPI run.
+
+Options that argparse does not know are PETSc options: they go after the other arguments and
+reach the PETSc options database before any PETSc object is created (``petsc4py.init`` when
+PETSc is not yet initialised; otherwise, since importing this package already initialised it,
+they are inserted into the options database, which every ``setFromOptions()`` reads).
+
+Run under MPI as ``mpirun -n 4 fluidbed run thesis_cell``. Exit status: 0 success, 2 bad input
+(message on stderr, no traceback), 1 any other failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import signal
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any, Sequence, TextIO
+
+from .errors import InputError
+
+__all__ = ["main", "Progress", "build_parser"]
+
+PROG = "fluidbed"
+
+
+# --------------------------------------------------------------------------------------------
+# Progress
+
+
+def _hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--:--"
+    s = int(round(seconds))
+    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class Progress:
+    """Progress of a run: a bar with ETA on a terminal, else a log line every ~10%.
+
+    Call it with the State (or anything with a ``step``) after each step; it is usable directly
+    as ``Simulation.run(callback=...)`` whatever the callback's arguments (the first one with a
+    ``step`` attribute is used). Silent when ``enabled`` is False (ranks other than 0).
+
+    Args:
+        total: steps this run will take.
+        start_step: step number of the initial state.
+        dt: nominal step, a/U0 (to show the time).
+    """
+
+    def __init__(self, total: int, start_step: int = 0, dt: float = 0.0, *,
+                 enabled: bool = True, stream: TextIO | None = None, width: int = 30):
+        self.total = max(int(total), 1)
+        self.start_step = int(start_step)
+        self.dt = float(dt)
+        self.enabled = enabled
+        self.stream = stream if stream is not None else sys.stdout
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.width = width
+        self._t0 = time.perf_counter()
+        self._last_draw = -1.0
+        self._next_decile = 1
+        self._done = 0
+
+    def __call__(self, *args: Any, **kwargs: Any) -> None:
+        for obj in (*args, *kwargs.values()):
+            step = getattr(obj, "step", None)
+            if step is not None:
+                self.update(int(step))
+                return
+
+    def _line(self, done: int) -> tuple[float, str]:
+        frac = min(max(done / self.total, 0.0), 1.0)
+        elapsed = time.perf_counter() - self._t0
+        eta = elapsed * (1 - frac) / frac if frac > 0 else math.inf
+        step = self.start_step + done
+        t = f"  t = {step * self.dt:.4g}" if self.dt else ""
+        return frac, (f"{frac * 100:5.1f}%  step {step}/{self.start_step + self.total}{t}  "
+                      f"elapsed {_hms(elapsed)}  ETA {_hms(eta)}")
+
+    def update(self, step: int) -> None:
+        """Report that ``step`` (absolute step number) is done."""
+        if not self.enabled:
+            return
+        self._done = done = step - self.start_step
+        frac, text = self._line(done)
+        if self.tty:
+            now = time.perf_counter()
+            if now - self._last_draw < 0.2 and done < self.total:
+                return  # redrawing more often only costs time
+            self._last_draw = now
+            filled = int(round(frac * self.width))
+            bar = "#" * filled + "." * (self.width - filled)
+            self.stream.write(f"\r[{bar}] {text}")
+            self.stream.flush()
+        elif frac * 10 >= self._next_decile:
+            self._next_decile = int(frac * 10) + 1
+            self.stream.write(f"[{PROG}] {text}\n")
+            self.stream.flush()
+
+    def finish(self) -> None:
+        """End the bar's line (terminal) and report the total time."""
+        if not self.enabled:
+            return
+        if self.tty:
+            self._last_draw = -1.0
+            self.update(self.start_step + self._done)
+            self.stream.write("\n")
+        elapsed = time.perf_counter() - self._t0
+        self.stream.write(f"[{PROG}] {self._done} steps in {_hms(elapsed)}\n")
+        self.stream.flush()
+
+
+# --------------------------------------------------------------------------------------------
+# Parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (PETSc options are left over by ``parse_known_args``)."""
+    # allow_abbrev=False and no one-letter options: single-dash PETSc options such as
+    # -fb_ksp_monitor must never be mistaken for ours.
+    p = argparse.ArgumentParser(
+        prog=PROG, allow_abbrev=False,
+        description="Stokesian dynamics of the ideal fluidized bed (Ichiki 1996), MPI/PETSc.",
+        epilog="Unknown single-dash options (after the other arguments) are PETSc options.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    run = sub.add_parser("run", allow_abbrev=False, help="run a scene",
+                         description="Run a scene; PETSc options may follow the arguments.")
+    run.add_argument("scene", metavar="SCENE", help="TOML file or shipped scene name "
+                     "(see 'fluidbed scenes')")
+    run.add_argument("--set", dest="overrides", metavar="KEY=VALUE", nargs="+",
+                     action="extend", default=[],
+                     help="override scene fields, e.g. --set physics.u_inf=0.2 time.t_end=50")
+    run.add_argument("--output", metavar="FILE", help="trajectory file (sets output.file)")
+    run.add_argument("--steps", type=int, metavar="N",
+                     help="number of steps (default: up to time.t_end)")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace an existing output file and its checkpoint")
+    run.add_argument("--verbose", action="store_true",
+                     help="log every output step on rank 0 (default: only when stdout is not "
+                          "a terminal, where the progress bar would be overwritten)")
+
+    res = sub.add_parser("resume", allow_abbrev=False, help="continue a run from its checkpoint",
+                         description="Continue a run from its last checkpoint.")
+    res.add_argument("file", metavar="FILE", help="trajectory file of the run")
+    res.add_argument("--steps", type=int, metavar="N",
+                     help="steps to add (default: up to time.t_end)")
+    res.add_argument("--verbose", action="store_true", help="as for run")
+
+    info = sub.add_parser("info", allow_abbrev=False, help="describe a trajectory file")
+    info.add_argument("file", metavar="FILE")
+
+    plot = sub.add_parser("plot", allow_abbrev=False, help="snapshot and E/H plots of a file")
+    plot.add_argument("file", metavar="FILE")
+    plot.add_argument("--out", metavar="DIR", help="output folder (default: the file's)")
+    plot.add_argument("--snapshots", type=int, default=8, metavar="N",
+                      help="number of snapshot strips (default 8)")
+
+    sub.add_parser("scenes", allow_abbrev=False, help="list the shipped scenes")
+    return p
+
+
+def _petsc_args(parser: argparse.ArgumentParser, extras: list[str]) -> list[str]:
+    """Check that what argparse left over looks like PETSc options (-name [value] ...)."""
+    if not extras:
+        return []
+    if not extras[0].startswith("-") or extras[0] == "-":
+        parser.error(f"unexpected argument {extras[0]!r}")
+    for tok in extras:
+        if tok.startswith("--"):
+            parser.error(f"unrecognized option {tok!r} (PETSc options have one dash)")
+    return extras
+
+
+def _init_petsc(petsc_args: list[str]) -> Any:
+    """Initialise PETSc with the command-line options; returns the PETSc module.
+
+    ``petsc4py.init`` only takes effect before PETSc is first imported. Importing this package
+    already imports it (the far-field modules), so the options are then put into the options
+    database directly: every ``setFromOptions()`` afterwards sees them.
+    """
+    import petsc4py
+    already = "petsc4py.PETSc" in sys.modules
+    petsc4py.init([sys.argv[0] or PROG] + list(petsc_args))
+    from petsc4py import PETSc
+    if already and petsc_args:
+        opts = PETSc.Options()
+        for name, value in _option_pairs(petsc_args):
+            opts.setValue(name, value)
+        if any(n.startswith("log_view") for n, _ in _option_pairs(petsc_args)):
+            PETSc.Log.begin()  # -log_view needs logging on from the start
+    return PETSc
+
+
+def _is_number(tok: str) -> bool:
+    try:
+        float(tok)
+    except ValueError:
+        return False
+    return True
+
+
+def _option_pairs(args: Sequence[str]) -> list[tuple[str, str | None]]:
+    """``[-a, 1, -b]`` -> ``[("a", "1"), ("b", None)]`` (a negative number is a value)."""
+    pairs: list[tuple[str, str | None]] = []
+    for tok in args:
+        if tok.startswith("-") and not _is_number(tok):
+            pairs.append((tok.lstrip("-"), None))
+        elif pairs and pairs[-1][1] is None:
+            pairs[-1] = (pairs[-1][0], tok)
+        else:
+            raise InputError(f"PETSc option value {tok!r} does not follow an option name")
+    return pairs
+
+
+# --------------------------------------------------------------------------------------------
+# Commands
+
+
+def _setup_logging(rank: int, size: int, verbose: bool) -> None:
+    """Rank-aware logging: rank 0 informative, the other ranks warnings only.
+
+    On a terminal the progress bar shows the run, so the per-step INFO lines of the simulation
+    are kept for ``--verbose``; in a batch job (stdout not a terminal) they go to the log.
+    """
+    informative = rank == 0 and (verbose or not sys.stdout.isatty())
+    logging.basicConfig(
+        level=logging.INFO if informative else logging.WARNING,
+        format=f"%(asctime)s [rank {rank}/{size}] %(name)s %(levelname)s: %(message)s")
+
+
+def _say(rank: int, *msg: Any) -> None:
+    if rank == 0:
+        print(f"[{PROG}]", *msg, flush=True)
+
+
+def _with_output_and_steps(scene: Any, output: str | None, end_step: int | None) -> Any:
+    """The scene with output.file set and, if needed, t_end extended to reach ``end_step``."""
+    if output is not None:
+        scene = dataclasses.replace(scene, output=dataclasses.replace(scene.output, file=output))
+    if end_step is not None and end_step > scene.time.n_steps:
+        scene = dataclasses.replace(
+            scene, time=dataclasses.replace(scene.time, t_end=end_step * scene.time.dt))
+    return scene
+
+
+def _solver_info(scene: Any, petsc_args: list[str], comm: Any) -> dict:
+    """Solver settings known before the run starts (stored in the trajectory)."""
+    info: dict[str, Any] = {
+        "method": scene.solver.method, "options": scene.solver.options,
+        "max_iterations": scene.solver.max_iterations, "accuracy": scene.accuracy.to_dict(),
+        "petsc_command_line": list(petsc_args), "mpi_size": comm.getSize(),
+    }
+    return info
+
+
+def _final_outputs(scene: Any, path: Path, rank: int) -> None:
+    """XDMF index and plots (rank 0); a failure here never costs the run."""
+    if rank != 0:
+        return
+    from .output import write_xdmf
+    if scene.output.xdmf:
+        try:
+            _say(rank, f"XDMF index: {write_xdmf(path)}")
+        except InputError as exc:
+            _say(rank, f"no XDMF index: {exc}")
+    if scene.output.plots:
+        try:
+            from .plots import plot_all
+            for png in plot_all(path):
+                _say(rank, f"plot: {png}")
+        except Exception as exc:  # plotting is a convenience; the data are safe on disk
+            _say(rank, f"plots failed: {type(exc).__name__}: {exc}")
+
+
+def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps: int | None,
+              start_step: int, *, state: Any = None, resume: bool = False,
+              overwrite: bool = False, verbose: bool = False) -> int:
+    """Writer + Simulation + final checkpoint, XDMF and plots. PETSc is initialised already."""
+    from .output import TrajectoryWriter
+    from .simulation import Simulation
+
+    comm = PETSc.COMM_WORLD
+    rank = comm.getRank()
+    _setup_logging(rank, comm.getSize(), verbose)
+    total = n_steps if n_steps is not None else scene.time.n_steps - start_step
+    _say(rank, f"{'resuming' if resume else 'running'} {scene.n_total} spheres "
+               f"({scene.particles.n_mobile} mobile), {total} steps of dt = {scene.time.dt:g} "
+               f"a/U0 from step {start_step} on {comm.getSize()} rank(s) -> {path}")
+    progress = Progress(total, start_step, scene.time.dt, enabled=rank == 0)
+    with TrajectoryWriter(path, scene, comm, solver_info=_solver_info(scene, petsc_args, comm),
+                          resume=resume, overwrite=overwrite) as writer:
+        sim = Simulation(scene, comm, writer, state=state)
+        if not resume and sim.state.step % scene.output.every == 0:
+            # The initial configuration as frame 0 (the simulation writes after each step).
+            writer.write_step(sim.state, None)
+        final = sim.run(n_steps=n_steps, callback=progress)
+        if final is not None and writer.last_checkpoint_step != int(final.step):
+            writer.write_checkpoint(final)  # so that resume starts from the very end
+    progress.finish()
+    _final_outputs(scene, path, rank)
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace, petsc_args: list[str]) -> int:
+    from .config import apply_overrides, load_scene
+    if args.steps is not None and args.steps < 1:
+        raise InputError(f"--steps {args.steps}: must be >= 1")
+    scene = apply_overrides(load_scene(args.scene), args.overrides)
+    scene = _with_output_and_steps(scene, args.output, args.steps)
+    PETSc = _init_petsc(petsc_args)  # before anything that creates PETSc objects
+    return _simulate(PETSc, scene, Path(scene.output.file), petsc_args, args.steps, 0,
+                     overwrite=args.overwrite, verbose=args.verbose)
+
+
+def _cmd_resume(args: argparse.Namespace, petsc_args: list[str]) -> int:
+    PETSc = _init_petsc(petsc_args)  # before the simulation module is imported
+    from .output import read_checkpoint
+    if args.steps is not None and args.steps < 1:
+        raise InputError(f"--steps {args.steps}: must be >= 1")
+    path = Path(args.file)
+    if not path.exists():
+        raise InputError(f"resume {str(path)!r}: no such file")
+    scene, state = read_checkpoint(path)
+    start = int(state.step)
+    end = start + args.steps if args.steps is not None else None
+    scene = _with_output_and_steps(scene, str(path), end)
+    if end is None and start >= scene.time.n_steps:
+        print(f"[{PROG}] {path}: the checkpoint is at step {start}, already at time.t_end = "
+              f"{scene.time.t_end:g}; use --steps N to continue further")
+        return 0
+    return _simulate(PETSc, scene, path, petsc_args, args.steps if args.steps is not None
+                     else scene.time.n_steps - start, start, state=state, resume=True,
+                     verbose=args.verbose)
+
+
+def _fmt_range(a: Any, fmt: str = "{:.6g}") -> str:
+    import numpy as np
+    a = np.asarray(a, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return "not reported"
+    return (f"mean {fmt.format(a.mean())}, min {fmt.format(a.min())}, "
+            f"max {fmt.format(a.max())}")
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from .output import open_trajectory
+    with open_trajectory(args.file) as tr:
+        a, s, n = tr.attrs, tr.scene, tr.n_frames
+        series = tr.series()
+        status = ("closed cleanly" if tr.closed_cleanly else
+                  "still being written, or its writer was killed (HDF5 write flags set)")
+        try:
+            ck = tr.checkpoint_info()
+            ck_text = ("none" if ck is None else
+                       f"step {ck['step']}, t = {ck['t']:.6g} a/U0, written {ck['written_at']} "
+                       f"({ck['path']})" + ("  [belongs to ANOTHER run]" if ck["other_run"]
+                                            else ""))
+        except InputError as exc:
+            ck_text = f"unreadable: {exc}"
+        out = [
+            f"file:        {tr.path}",
+            f"format:      {a.get('format')} v{a.get('format_version')}, code "
+            f"{tr.code_version}, run {tr.run_id}, created {a.get('created', '?')}",
+            f"status:      {status}",
+            f"spheres:     N = {s.n_total} ({s.particles.n_mobile} mobile, {s.n_fixed} fixed), "
+            f"box {' x '.join(f'{x:g}' for x in s.box.size)} a",
+            f"units:       length {a.get('units_length')}, velocity {a.get('units_velocity')}, "
+            f"time {a.get('units_time')}, force {a.get('units_force')}",
+        ]
+        if n:
+            steps, t = series["step"], series["time"]
+            out.append(f"frames:      {n}, steps {int(steps[0])} .. {int(steps[-1])} (every "
+                       f"{s.output.every}), t = {t[0]:.6g} .. {t[-1]:.6g} a/U0")
+        else:
+            out.append("frames:      0")
+        out.append(f"checkpoint:  {ck_text}")
+        resumes = json.loads(a.get("resumes_json", "[]"))
+        if resumes:
+            out.append("resumed:     " + "; ".join(
+                f"at step {r['checkpoint_step']} ({r['at']}, {r['frames_dropped']} frames "
+                "dropped)" for r in resumes))
+        out.append(f"solver info: {json.dumps(tr.solver_info, sort_keys=True)}")
+        if n:
+            it = series["iterations"]
+            out.append(f"statistics over the {n} written frames (one step each):")
+            out.append(f"  Krylov iterations/step:  "
+                       + _fmt_range(np.where(it >= 0, it, np.nan), "{:.1f}"))
+            out.append(f"  final residual:          {_fmt_range(series['residual'], '{:.3g}')}")
+            sv = series["solves"]
+            out.append(f"  solves/step:             "
+                       + _fmt_range(np.where(sv >= 0, sv, np.nan), "{:.2f}"))
+            out.append(f"  wall time/step (s):      {_fmt_range(series['wall_time'], '{:.3g}')}")
+            co = series["collisions"]
+            out.append(f"  collisions/step:         "
+                       + _fmt_range(np.where(co >= 0, co, np.nan), "{:.2f}"))
+            out.append(f"  min gap (a):             {_fmt_range(series['min_gap'], '{:.3g}')}")
+            out.append(f"  E (U0^2):                {_fmt_range(series['E'], '{:.4g}')}")
+            out.append(f"  H (a):                   {_fmt_range(series['H'], '{:.4g}')}")
+        out.append("scene:")
+        out.extend(("  " + line).rstrip() for line in s.to_toml().rstrip().splitlines())
+    print("\n".join(out))
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from .plots import plot_all
+    for png in plot_all(args.file, args.out, n=args.snapshots):
+        print(png)
+    return 0
+
+
+def _cmd_scenes(args: argparse.Namespace) -> int:
+    from .config import list_scenes, load_scene
+    folder = resources.files(__name__.rpartition(".")[0] + ".scenes")
+    for name in list_scenes():
+        s = load_scene(name)
+        text = folder.joinpath(f"{name}.toml").read_text(encoding="utf-8")
+        first = next((ln.lstrip("# ").strip() for ln in text.splitlines()
+                      if ln.startswith("#")), "")
+        box = "x".join(f"{x:g}" for x in s.box.size)
+        print(f"{name:<18} N = {s.n_total:<5} ({s.particles.n_mobile} mobile + {s.n_fixed} "
+              f"fixed)  box {box:<12} u_inf = {s.physics.u_inf:<4g} St = {s.physics.stokes:<5g}"
+              f" {s.physics.motion:<7}  {first}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``fluidbed`` console script; returns the exit status."""
+    parser = build_parser()
+    args, extras = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        if args.command in ("run", "resume"):
+            petsc_args = _petsc_args(parser, extras)
+            _option_pairs(petsc_args)  # reject a dangling value before anything runs
+            return (_cmd_run if args.command == "run" else _cmd_resume)(args, petsc_args)
+        if extras:
+            parser.error(f"unrecognized arguments: {' '.join(extras)}")
+        if argv is None and hasattr(signal, "SIGPIPE"):
+            # Read-only commands behave like Unix tools under `| head` (PETSc, initialised on
+            # import, would otherwise catch SIGPIPE and call MPI_Abort).
+            signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+        return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes}[args.command](args)
+    except InputError as exc:  # includes ConfigError: a message, not a traceback
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
