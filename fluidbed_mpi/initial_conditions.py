@@ -14,8 +14,8 @@ Fixed layer (``fixed_layer``)
 Mobile spheres (``particles.init``)
     ``"random"``: `packing.random_hard_spheres` (uniform, non-overlapping) with centres in
     ``particles.region_z`` (default: the whole height clear of the layer, ``|z - z_layer| >= 2``
-    periodically), at ``y = Ly/2`` for quasi-2D motion; any overlap with the fixed layer is then
-    removed by push-apart moves of the mobile spheres only.
+    periodically), at ``y = Ly/2`` for quasi-2D motion; when ``region_z`` reaches the layer,
+    overlaps with it are then removed by push-apart moves of the mobile spheres only.
     ``"lattice"``: a simple cubic (quasi-2D: square, at ``y = Ly/2``) lattice filled x first,
     then y, then upwards from the bottom of the placement range, horizontal spacing
     ``L/floor(L/2.2)``, vertical spacing ``LATTICE_SPACING`` = 2.2.
@@ -23,7 +23,8 @@ Mobile spheres (``particles.init``)
     (the fixed rows must then match the layer built from the scene); wrapped into the box.
     ``"settled"``: ``"random"``, then settled by the model itself at ``u_inf = 0`` and St = 0
     (pure Stokesian dynamics, `settle`), as in the thesis, until the mean terminal speed is
-    below ``SETTLE_TOL`` or ``SETTLE_MAX_STEPS`` steps are done (a bounded cost, logged).
+    below ``SETTLE_TOL``, the bed height is steady, or ``SETTLE_MAX_STEPS`` steps are done (a
+    bounded cost, logged).
 """
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ from .packing import random_hard_spheres
 
 __all__ = ["initial_positions", "fixed_layer_positions", "mobile_positions", "settle",
            "LATTICE_SPACING", "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT",
-           "SETTLE_MAX_DISPLACEMENT"]
+           "SETTLE_MAX_DISPLACEMENT", "SETTLE_HEIGHT_TOL", "SETTLE_WINDOW"]
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,14 @@ SETTLE_MAX_STEPS = 200
 #: "settled": step (a/U0) and largest move per sub-step (a) of the settling run; collisions
 #: are exact at any step, and only the end state (a packed bed) matters, so both are coarse
 SETTLE_DT = 1.0
-SETTLE_MAX_DISPLACEMENT = 0.25
+SETTLE_MAX_DISPLACEMENT = 0.5
+#: "settled": also stop when the mean height of the mobile spheres changed by less than
+#: SETTLE_HEIGHT_TOL (a) over the last SETTLE_WINDOW steps: the bed has stopped compacting.
+#: (Elastic collisions keep every contact gap open by about the relative move of a step, so
+#: a bed resting on the fixed layer creeps down with mean |V| ~ 0.1 instead of reaching 1e-3:
+#: the load is carried only by lubrication.  The height criterion is what ends a real bed.)
+SETTLE_HEIGHT_TOL = 0.05
+SETTLE_WINDOW = 10
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
 SETTLE_MIN_TOL = 1e-3
 
@@ -271,9 +279,9 @@ def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
 
     Pure Stokesian dynamics (exp1, U = V) with the scene's hydrodynamics, elastic collisions,
     steps of ``SETTLE_DT`` split so that no sphere moves more than ``SETTLE_MAX_DISPLACEMENT``
-    per sub-step.  Stops when ``mean_a |V_a| < tol`` or after ``max_steps`` steps; logs one line
-    either way.  Deterministic (no wall-clock budget), so all ranks stop together.
-    Without lubrication touching spheres keep a finite V, so only the step budget ends it.
+    per sub-step.  Stops when ``mean_a |V_a| < tol``, when the mean height has changed by less
+    than ``SETTLE_HEIGHT_TOL`` over ``SETTLE_WINDOW`` steps, or after ``max_steps`` steps; logs
+    one line either way.  Deterministic (no wall-clock budget), so all ranks stop together.
     """
     from .simulation import Simulation, State   # the dynamics drives the settling
 
@@ -296,13 +304,23 @@ def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
                    V=None, fixed=fixed)
     sim = Simulation(settle_scene, comm=comm, state=state0, log_steps=False)
     mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
+    heights = [sim.height()]
     steps = 0
-    while mean_v >= tol and steps < max_steps:
+    status = "converged: mean |V| below target"
+    while mean_v >= tol:
+        if steps >= max_steps:
+            status = "step budget reached"
+            break
+        if (len(heights) > SETTLE_WINDOW
+                and abs(heights[-1] - heights[-1 - SETTLE_WINDOW]) < SETTLE_HEIGHT_TOL):
+            status = (f"bed height steady: changed < {SETTLE_HEIGHT_TOL:g} a over the last "
+                      f"{SETTLE_WINDOW} steps")
+            break
         sim.step()
         steps += 1
         mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
+        heights.append(sim.height())
     if _rank0(comm):
-        status = "converged" if mean_v < tol else "step budget reached"
         log.info("settled initial bed: %s after %d steps of %g a/U0 (t = %g), mean |V| = %.3e U0 "
                  "(target %.1e), %d solves, mean height %.3f a", status, steps, SETTLE_DT,
                  sim.state.t, mean_v, tol, sim.total_solves, float(sim.state.positions[:nm, 2].mean()))

@@ -231,6 +231,8 @@ class Simulation:
     def _solve(self, xm: np.ndarray) -> np.ndarray:
         """Terminal velocities V (N_m, 3) of the mobile spheres at wrapped positions ``xm``."""
         sc = self.scene
+        if self.n_mobile == 0:                    # a fixed layer alone: nothing moves
+            return np.zeros((0, 3))
         x = self._full(xm)
         ph, acc = sc.physics, sc.accuracy
         lub_cutoff = acc.lub_cutoff or DEFAULT_LUB_CUTOFF
