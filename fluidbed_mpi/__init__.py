@@ -15,6 +15,8 @@ Public API (stable):
 * `terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0, 0, 0),
   lubrication=True, lub_cutoff=None, tol=1e-6, method="auto", comm=None,
   return_info=False)` -> (N_mobile, 3)
+* `Simulation(scene, comm=None, writer=None, state=None).run()` -> State (the bed dynamics)
+* `TrajectoryWriter`, `open_trajectory`, `read_checkpoint`, `write_xdmf` (HDF5/XDMF output)
 """
 from .errors import InputError, SolverError
 from .geometry import Box
@@ -24,11 +26,14 @@ from .packing import random_hard_spheres, volume_fraction
 from .config import ConfigError, Scene, list_scenes, load_scene
 from .resistance_functions import resistance_functions, two_sphere_mobility
 from .resistance_solve import terminal_velocity
+from .simulation import Simulation, State, StepStats
+from .output import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
 
 __all__ = [
     "InputError", "SolverError", "ConfigError", "Box", "EwaldParameters", "choose_parameters",
     "apply_mobility", "mobility_matrix", "far_field_parameters", "random_hard_spheres",
     "volume_fraction", "Scene", "load_scene", "list_scenes", "resistance_functions",
-    "two_sphere_mobility", "terminal_velocity",
+    "two_sphere_mobility", "terminal_velocity", "Simulation", "State", "StepStats",
+    "TrajectoryWriter", "open_trajectory", "read_checkpoint", "write_xdmf",
 ]
 __version__ = "0.1.0"
