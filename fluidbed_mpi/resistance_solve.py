@@ -233,11 +233,14 @@ class TerminalVelocitySolver:
             d.destroy()
         return K
 
-    def solve(self, forces_mobile: np.ndarray, u_inf: np.ndarray):
+    def solve(self, forces_mobile: np.ndarray, u_inf: np.ndarray, guess: np.ndarray | None = None):
         """V of the mobile spheres (N_m, 3) and info dict (collective).
 
         forces_mobile : (N_m, 3) forces on the mobile spheres, in mobile order
         u_inf : (3,) uniform inflow velocity (U0)
+        guess : optional (N, 3) initial guess of the unknown vector (V at the mobile
+            spheres, F at the fixed ones), e.g. ``info["solution"]`` of the previous
+            time step; the converged answer is the same to the solver tolerance.
         """
         t0 = time.perf_counter()
         N = self.layout.n_global
@@ -281,6 +284,10 @@ class TerminalVelocitySolver:
             else:
                 b.getArray()[:] = lay.local_from_global(F).reshape(-1)
             self.inner_its = 0
+            use_guess = guess is not None and self.formulation == "mobility"
+            if use_guess:
+                z.getArray()[:] = lay.local_from_global(np.asarray(guess, float)).reshape(-1)
+            self.ksp.setInitialGuessNonzero(bool(use_guess))
             self.ksp.solve(b, z)
             reason = self.ksp.getConvergedReason()
             its = self.ksp.getIterationNumber()
@@ -298,7 +305,7 @@ class TerminalVelocitySolver:
             V = zg
         else:
             V = zg + np.asarray(u_inf, float)
-        info.update(iterations=its, residual=float(res), reason=_reason_name(reason),
+        info.update(iterations=its, residual=float(res), reason=_reason_name(reason), solution=zg,
                     inner_iterations=self.inner_its, fixed_forces=zg[self.fixed],
                     ksp_type=self.ksp.getType(), pc_type=self.ksp.getPC().getType(),
                     solve_time=time.perf_counter() - t0, setup_time=self.setup_time)

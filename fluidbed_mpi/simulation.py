@@ -59,6 +59,9 @@ class State:
     V : (N_mobile, 3) float64 or None -- terminal velocities at ``positions`` (U0); None means
         "not known yet" (the Simulation solves for it)
     fixed : (N,) bool -- mask of the fixed spheres
+    solver_guess : (N, 3) float64 or None -- the last solve's unknown vector (V of the mobile,
+        F of the fixed spheres), the Krylov initial guess of the next solve (part of the
+        state so that a restart continues bit-identically)
     """
 
     step: int
@@ -67,6 +70,7 @@ class State:
     U: np.ndarray
     V: np.ndarray | None
     fixed: np.ndarray
+    solver_guess: np.ndarray | None = None
 
     @property
     def n_mobile(self) -> int:
@@ -76,7 +80,8 @@ class State:
         return State(int(self.step), float(self.t), np.array(self.positions, np.float64),
                      np.array(self.U, np.float64),
                      None if self.V is None else np.array(self.V, np.float64),
-                     np.array(self.fixed, bool))
+                     np.array(self.fixed, bool),
+                     None if self.solver_guess is None else np.array(self.solver_guess, np.float64))
 
 
 @dataclass
@@ -170,6 +175,8 @@ class Simulation:
         self.z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
         self._its = 0
         self._res = float("nan")
+        g = self.state.solver_guess
+        self._guess = None if g is None else np.array(g, np.float64)
         if self.state.V is None:
             self.state.V = self._solve(self.state.positions[self.mobile])
         if self.stokes == 0.0:
@@ -218,6 +225,10 @@ class Simulation:
                 raise InputError(f"state.{name}: must be finite (no NaN/inf)")
         if not (math.isfinite(s.t) and s.step >= 0):
             raise InputError(f"state.step = {s.step}, state.t = {s.t}: need step >= 0, finite t")
+        g = s.solver_guess
+        if g is not None and (g.shape != (n, 3) or not np.all(np.isfinite(g))):
+            raise InputError(f"state.solver_guess: expected finite shape ({n}, 3) or None, got "
+                             f"{g.shape}")
         return s
 
     # -- terminal velocity ----------------------------------------------------------------
@@ -248,9 +259,11 @@ class Simulation:
                                        solver_tol=acc.solver_tol or None,
                                        max_iterations=sc.solver.max_iterations)
             try:
-                V, info = s.solve(self.forces, self.u_inf)
+                # the previous solution is a good initial guess: positions move little per step
+                V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
             finally:
                 s.destroy()
+            self._guess = info.get("solution")
             its, res = int(info["iterations"]), float(info["residual"])
         self._its += its
         self._res = res
@@ -309,7 +322,8 @@ class Simulation:
             V = self._solve(x)
             U = V.copy() if self.stokes == 0.0 else U1
         positions = self._full(x)
-        self.state = State(st.step + 1, st.t + tm.dt, positions, U, V, self.fixed)
+        self.state = State(st.step + 1, st.t + tm.dt, positions, U, V, self.fixed,
+                           solver_guess=self._guess)
         stats = StepStats(
             step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),
             iterations=self._its, residual=self._res, solves=self.total_solves - solves0,
