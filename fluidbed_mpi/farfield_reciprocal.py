@@ -27,7 +27,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 from mpi4py import MPI
-from mpi4py_fft import PFFT, newDistArray
+from mpi4py_fft import PFFT, fftw, newDistArray
 
 from .ewald_parameters import EwaldParameters
 
@@ -226,6 +226,20 @@ class ReciprocalEwald:
             self.plane_owner[a:b] = r
         self._real = [newDistArray(self.fft, False) for _ in range(3)]
         self._spec = [newDistArray(self.fft, True) for _ in range(3)]
+        self._serial = self.mpi.Get_size() == 1
+        if self._serial:
+            # one rank: plain FFTW 3-D plans (one call each) instead of PFFT's
+            # sequence of 1-D transforms and transposes: ~2x faster on small grids
+            shape = tuple(int(m) for m in self.M)
+            flags = (fftw.FFTW_ESTIMATE,)      # deterministic plan (see above)
+            self._fwd, self._bwd = [], []
+            for c in range(3):
+                f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=flags)
+                b = fftw.irfftn(f.output_array.copy(), s=shape, axes=(0, 1, 2), flags=flags)
+                self._fwd.append(f)
+                self._bwd.append(b)
+            self._real = [f.input_array for f in self._fwd]
+            self._spec = [f.output_array for f in self._fwd]
         # plain ndarray views for indexing (DistArray indexing is restricted)
         self._real_v = [np.asarray(a) for a in self._real]
         self._spec_v = [np.asarray(a) for a in self._spec]
@@ -349,11 +363,19 @@ class ReciprocalEwald:
             _spread(x, st, f, self.h, self.M, self.PP, self.alpha, self.gnorm, self._ext_start, ext)
         self._fold(ext, self._plan)
         for c in range(3):
-            self.fft.forward(self._real[c], self._spec[c], normalize=False)
+            if self._serial:
+                self._fwd[c]()                       # input_array -> output_array (= _spec[c])
+            else:
+                self.fft.forward(self._real[c], self._spec[c], normalize=False)
         H0, H1, H2 = self._spec_v
         _project_scale(H0, H1, H2, self.khat[0], self.khat[1], self.khat[2], self.scale)
         for c in range(3):
-            self.fft.backward(self._spec[c], self._real[c], normalize=True)
+            if self._serial:
+                b = self._bwd[c]
+                b.input_array[...] = self._spec_v[c]   # c2r transforms overwrite their input
+                self._real_v[c][...] = b(normalize=True)
+            else:
+                self.fft.backward(self._spec[c], self._real[c], normalize=True)
         ext = self._unfold(self._plan, self._n_ext)
         u_sorted = np.zeros((x.shape[0], 3))
         if x.shape[0]:
