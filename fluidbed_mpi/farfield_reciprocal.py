@@ -51,6 +51,28 @@ def _window_1d(x, s, h, P, alpha):
     return w
 
 
+@numba.njit(cache=True)
+def _axis_points(w, s, P, M, idx, wt):
+    """Grid indices and weights of one axis' window, folded onto the grid.
+
+    A window longer than the periodic grid (P > M, e.g. Ly = 2 in the thesis
+    cell) visits some grid points more than once; summing its weights per grid
+    point first does the same work with M points instead of P.  Returns the
+    number of points filled into idx, wt.
+    """
+    if P <= M:
+        for q in range(P):
+            idx[q] = (s + q) % M
+            wt[q] = w[q]
+        return P
+    for j in range(M):
+        idx[j] = j
+        wt[j] = 0.0
+    for q in range(P):
+        wt[(s + q) % M] += w[q]
+    return M
+
+
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
 def _spread(x, st, f, h, M, PP, alpha, norm, ext_start, out):
     """out[i0 - ext_start, i1 mod M1, i2 mod M2, c] += norm f_c g0 g1 g2 for every sphere."""
@@ -60,30 +82,28 @@ def _spread(x, st, f, h, M, PP, alpha, norm, ext_start, out):
     P0 = PP[0]
     P1 = PP[1]
     P2 = PP[2]
-    i1 = np.empty(P1, np.int64)
-    i2 = np.empty(P2, np.int64)
+    i1 = np.empty(max(P1, M1), np.int64)
+    i2 = np.empty(max(P2, M2), np.int64)
+    v1 = np.empty(max(P1, M1))
+    v2 = np.empty(max(P2, M2))
     for p in range(n):
         s0 = st[p, 0]
         s1 = st[p, 1]
         s2 = st[p, 2]
         w0 = _window_1d(x[p, 0], s0, h[0], P0, alpha)
-        w1 = _window_1d(x[p, 1], s1, h[1], P1, alpha)
-        w2 = _window_1d(x[p, 2], s2, h[2], P2, alpha)
-        for q in range(P1):
-            i1[q] = (s1 + q) % M1
-        for q in range(P2):
-            i2[q] = (s2 + q) % M2
+        n1 = _axis_points(_window_1d(x[p, 1], s1, h[1], P1, alpha), s1, P1, M1, i1, v1)
+        n2 = _axis_points(_window_1d(x[p, 2], s2, h[2], P2, alpha), s2, P2, M2, i2, v2)
         f0 = norm * f[p, 0]
         f1 = norm * f[p, 1]
         f2 = norm * f[p, 2]
         for a in range(P0):
             ia = s0 + a - ext_start
-            for b in range(P1):
-                wab = w0[a] * w1[b]
+            for b in range(n1):
+                wab = w0[a] * v1[b]
                 jb = i1[b]
                 row = out[ia, jb]
-                for c in range(P2):
-                    w = wab * w2[c]
+                for c in range(n2):
+                    w = wab * v2[c]
                     kc = i2[c]
                     row[kc, 0] += f0 * w
                     row[kc, 1] += f1 * w
@@ -99,30 +119,28 @@ def _gather(x, st, grid, h, M, PP, alpha, norm, ext_start, u):
     P0 = PP[0]
     P1 = PP[1]
     P2 = PP[2]
-    i1 = np.empty(P1, np.int64)
-    i2 = np.empty(P2, np.int64)
+    i1 = np.empty(max(P1, M1), np.int64)
+    i2 = np.empty(max(P2, M2), np.int64)
+    v1 = np.empty(max(P1, M1))
+    v2 = np.empty(max(P2, M2))
     for p in range(n):
         s0 = st[p, 0]
         s1 = st[p, 1]
         s2 = st[p, 2]
         w0 = _window_1d(x[p, 0], s0, h[0], P0, alpha)
-        w1 = _window_1d(x[p, 1], s1, h[1], P1, alpha)
-        w2 = _window_1d(x[p, 2], s2, h[2], P2, alpha)
-        for q in range(P1):
-            i1[q] = (s1 + q) % M1
-        for q in range(P2):
-            i2[q] = (s2 + q) % M2
+        n1 = _axis_points(_window_1d(x[p, 1], s1, h[1], P1, alpha), s1, P1, M1, i1, v1)
+        n2 = _axis_points(_window_1d(x[p, 2], s2, h[2], P2, alpha), s2, P2, M2, i2, v2)
         u0 = 0.0
         u1 = 0.0
         u2 = 0.0
         for a in range(P0):
             ia = s0 + a - ext_start
-            for b in range(P1):
-                wab = w0[a] * w1[b]
+            for b in range(n1):
+                wab = w0[a] * v1[b]
                 jb = i1[b]
                 row = grid[ia, jb]
-                for c in range(P2):
-                    w = wab * w2[c]
+                for c in range(n2):
+                    w = wab * v2[c]
                     kc = i2[c]
                     u0 += row[kc, 0] * w
                     u1 += row[kc, 1] * w
