@@ -18,7 +18,7 @@ preconditioner is the sparse matrix that A becomes with M_inf ~ I,
 
     K = (I + R_lub) P_m - P_f,
 
-factored incompletely (additive Schwarz, overlap 2, ILU(2) per subdomain by
+factored incompletely (additive Schwarz, overlap 2, ILU(0) per subdomain by
 default: `-fb_pc_type`, `-fb_pc_asm_overlap`, `-fb_sub_pc_factor_levels` change it).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
 terms, so iteration counts stay flat as gaps close.  The alternative nested
 formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Sierou & Brady
@@ -201,12 +201,12 @@ class TerminalVelocitySolver:
             ksp.setType(PETSc.KSP.Type.CG)
             ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setOperators(self.op, self.pcmat)
-        # ILU(2) on each block: on the thesis cell 46 GMRES iterations instead of
-        # 63 with ILU(0), the same as an exact LU of K (measured, tol 1e-4);
-        # a default only: -fb_sub_pc_factor_levels on the command line wins
+        # ILU(0) on each subdomain.  ILU(2) (or an exact LU) saves ~25 % of the
+        # iterations on one rank (thesis cell: 46 vs 63), but on 2 ranks a
+        # settled thesis-cell bed made GMRES break down with it (stagnation at
+        # 3e-3 after 400 iterations) while ILU(0) converged (measured); a
+        # default only: -fb_sub_pc_factor_levels on the command line wins
         opts = PETSc.Options()
-        if not opts.hasName(prefix + "sub_pc_factor_levels"):
-            opts.setValue(prefix + "sub_pc_factor_levels", 2)
         if not opts.hasName(prefix + "pc_asm_overlap"):
             opts.setValue(prefix + "pc_asm_overlap", 2)
         ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))

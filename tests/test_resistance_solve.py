@@ -192,3 +192,19 @@ def test_bad_input():
         terminal_velocity(x, 10.0, forces=np.ones((3, 3)))
     with pytest.raises(fb.InputError, match="method"):
         terminal_velocity(x, 10.0, method="cholesky")
+
+
+@pytest.mark.mpi
+def test_settled_thesis_cell_converges():
+    # regression: a bed settled by the model itself (spheres resting on each
+    # other and on the fixed layer, each touching its own images at +-Ly);
+    # with ILU(2) subdomains GMRES broke down on 2 ranks for this configuration
+    import os
+    d = np.load(os.path.join(os.path.dirname(__file__), "data", "settled_thesis_cell.npz"))
+    x, fixed = d["x"], d["fixed"]
+    V, info = terminal_velocity(x, (34.0, 2.0, 100.0), fixed=fixed, u_inf=(0, 0, 0.3), tol=1e-4,
+                                method="fast", return_info=True, comm=PETSc.COMM_WORLD)
+    assert info["reason"].startswith("CONVERGED") and np.all(np.isfinite(V))
+    V1 = terminal_velocity(x, (34.0, 2.0, 100.0), fixed=fixed, u_inf=(0, 0, 0.3), tol=1e-4,
+                           method="fast", comm=PETSc.COMM_SELF)
+    assert rel_err(V, V1) < 1e-4
