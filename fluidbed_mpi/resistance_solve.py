@@ -74,7 +74,7 @@ class _MobilityFormOperator:
             s.rlub.mult(s.w, s.t)
             s.t.axpy(-1.0, s.g)
         else:
-            s.t.copy(s.g)
+            s.g.copy(s.t)                        # t = P_f z (petsc4py: x.copy(y) sets y = x)
             s.t.scale(-1.0)
         s.minf.mult(s.t, y)
         y.axpy(1.0, s.w)

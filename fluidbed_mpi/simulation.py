@@ -322,7 +322,8 @@ class Simulation:
             V = self._solve(x)
             U = V.copy() if self.stokes == 0.0 else U1
         positions = self._full(x)
-        self.state = State(st.step + 1, st.t + tm.dt, positions, U, V, self.fixed,
+        # t from the step count: accumulating t + dt drifts (4.999999999999998 after 50 steps)
+        self.state = State(st.step + 1, (st.step + 1) * tm.dt, positions, U, V, self.fixed,
                            solver_guess=self._guess)
         stats = StepStats(
             step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),

@@ -46,6 +46,25 @@ def test_fast_equals_direct(phi, with_fixed):
             assert rel_err(inf["fixed_forces"], infd["fixed_forces"]) <= tol
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("hydro,lub", [("full", False), ("farfield", False), ("stokes_drag", False)])
+def test_hydrodynamics_levels_with_fixed_spheres(hydro, lub):
+    # every hydrodynamics level of a scene, with fixed spheres and inflow: fast == direct
+    n = 30
+    L = 11.0
+    x = fb.random_hard_spheres(n, L, seed=12)
+    fixed = np.zeros(n, bool)
+    fixed[::5] = True
+    kw = dict(fixed=fixed, u_inf=(0.0, 0.0, 0.3), lubrication=lub, hydrodynamics=hydro)
+    Vd, infd = terminal_velocity(x, L, method="direct", return_info=True, **kw)
+    Vf, inf = terminal_velocity(x, L, method="fast", tol=1e-6, return_info=True,
+                                comm=PETSc.COMM_WORLD, **kw)
+    assert rel_err(Vf, Vd) <= 1e-6
+    assert rel_err(inf["fixed_forces"], infd["fixed_forces"]) <= 1e-6
+    if hydro == "stokes_drag":
+        np.testing.assert_allclose(Vf, np.tile([0.0, 0.0, -0.7], (int((~fixed).sum()), 1)))
+
+
 @pytest.mark.parametrize("gap", [1e-4, 1e-3, 1e-2, 0.1, 1.0, 4.0])
 @pytest.mark.parametrize("direction", ["along", "across", "oblique"])
 def test_two_spheres_reproduce_exact_mobility(gap, direction):
