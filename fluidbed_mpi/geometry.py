@@ -203,9 +203,12 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
                     j = head[(c0 * nc[1] + c1) * nc[2] + c2]
                     while j >= 0:
                         if not (j == i and s0 == 0 and s1 == 0 and s2 == 0):
-                            r0 = x[j, 0] + s0 * L[0] - xi0
-                            r1 = x[j, 1] + s1 * L[1] - xi1
-                            r2 = x[j, 2] + s2 * L[2] - xi2
+                            # (x_j - x_i) first: the (j, i) pair then gets the
+                            # bit-exact negative vector, so near-contact gaps (and
+                            # lubrication blocks) are identical from both ends
+                            r0 = (x[j, 0] - xi0) + s0 * L[0]
+                            r1 = (x[j, 1] - xi1) + s1 * L[1]
+                            r2 = (x[j, 2] - xi2) + s2 * L[2]
                             rr = r0 * r0 + r1 * r1 + r2 * r2
                             if rr < rc2:
                                 if not count_only:

@@ -338,11 +338,16 @@ def dense_terminal_velocity(positions, box: Box, forces_mobile, fixed, u_inf, *,
         R = 0.5 * (R + R.T)
         if lubrication and hydrodynamics == "full":
             R += dense_lubrication(positions, box, lub_cutoff, fixed)
+    R = 0.5 * (R + R.T)                      # Cholesky reads one triangle only
     m = np.repeat(~fixed, 3)
     f = np.repeat(fixed, 3)
     RU = R @ np.tile(u, N)                   # lab frame: R V = F + R U, V_f = 0
     rhs = np.asarray(forces_mobile, float).reshape(-1) + RU[m]
-    Vm = sla.cho_solve(sla.cho_factor(R[np.ix_(m, m)]), rhs)
+    try:
+        Vm = sla.cho_solve(sla.cho_factor(R[np.ix_(m, m)]), rhs)
+    except np.linalg.LinAlgError as e:
+        raise SolverError(f"dense direct solve: R_mm is not positive definite to round-off ({e}); "
+                          "gaps this small need method='fast'", "CHOLESKY_FAILED", 0) from e
     Ff = R[np.ix_(f, m)] @ Vm - RU[f]
     return Vm.reshape(-1, 3), Ff.reshape(-1, 3)
 

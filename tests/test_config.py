@@ -78,9 +78,12 @@ def test_thesis_cell_is_the_reference_cell():
     assert s.particles.init == "settled"
     fl = s.fixed_layer
     assert (fl.arrangement, fl.count, fl.z) == ("line", (10, 1), 0.0)
-    # The defaults are the thesis cell, apart from the scene-specific placement and file name.
+    # The defaults are the thesis cell, apart from the scene-specific placement, file name
+    # and the explicit lubrication cut-off the thesis scenes choose (docs/solver_benchmarks.md).
+    assert s.accuracy.lub_cutoff == 10.0
     assert dataclasses.replace(s, particles=dataclasses.replace(s.particles, region_z=None),
-                               output=dataclasses.replace(s.output, file="fluidbed.h5")) == Scene()
+                               output=dataclasses.replace(s.output, file="fluidbed.h5"),
+                               accuracy=dataclasses.replace(s.accuracy, lub_cutoff=0.0)) == Scene()
 
 
 def test_variants_differ_from_thesis_cell_only_where_stated():

@@ -196,3 +196,17 @@ def test_compiled_real_space_kernel_matches_numpy():
         F2, G2 = real_space_FG_pairs(d, xi)
         np.testing.assert_allclose(F2, F1, rtol=1e-12, atol=1e-300)
         np.testing.assert_allclose(G2, G1, rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("tol", [1e-3, 1e-4, 1e-6])
+def test_fast_matches_direct_dense_small_box(tol):
+    # regression: phi 0.3 in a small cube (N = 60, grid ~15^3), where the
+    # window error once came out at 1.06 tol; several configurations
+    N = 60
+    L = (N * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    F = np.random.default_rng(3).standard_normal((N, 3))
+    for seed in (2, 14):
+        x = fb.random_hard_spheres(N, L, seed=seed)
+        ref = (ewald_mobility_matrix(x, Box((L, L, L))) @ F.reshape(-1)).reshape(-1, 3)
+        U = fb.apply_mobility(x, L, F, tol=tol, method="fast")
+        assert rel_err(U, ref) <= tol

@@ -227,3 +227,21 @@ def test_settled_thesis_cell_converges():
     V1 = terminal_velocity(x, (34.0, 2.0, 100.0), fixed=fixed, u_inf=(0, 0, 0.3), tol=1e-4,
                            method="fast", comm=PETSc.COMM_SELF)
     assert rel_err(V, V1) < 1e-4
+
+
+def test_pair_across_boundary_is_symmetric_at_tiny_gap():
+    # regression: a near-contact pair across the periodic boundary must give the
+    # bit-identical gap from both ends (else R_lub is not symmetric at gap 1e-8
+    # and the Cholesky oracle fails); reproducer from the solver benchmark
+    from fluidbed_mpi.lubrication import dense_lubrication
+    L = 16.11991954
+    box = fb.Box((L, L, L))
+    xi = np.array([13.39180184, 9.5681363, 1.13250207])
+    r = np.array([-0.44351088, 0.19927934, -1.93999643])
+    r *= (2 + 1e-8) / np.linalg.norm(r)
+    x = np.array([xi, np.mod(xi + r, L), [5.0, 5.0, 8.0]])
+    R = dense_lubrication(x, box, 4.0)
+    assert np.array_equal(R, R.T)
+    Vf = terminal_velocity(x, box.lengths, method="fast", tol=1e-8)
+    Vd = terminal_velocity(x, box.lengths, method="direct")
+    assert rel_err(Vf, Vd) < 1e-7
