@@ -40,8 +40,9 @@ from scipy.special import erfc
 from .errors import InputError
 
 SHAPE_C = 0.976     # Gaussian shape factor m = SHAPE_C sqrt(pi P)
-WINDOW_PREFACTOR = 20.0  # prefactor of the window error estimates, calibrated: at N = 60, phi 0.3,
-                         # grid 15^3 the measured window error was 5x the estimate with 4.0
+WINDOW_PREFACTOR = 10.0  # prefactor of the window error estimates, calibrated: at N = 60, phi 0.3,
+                         # grid 15^3 the measured window error was 5x the estimate with 4.0 (then
+                         # 1.06 tol); with 10 it is 0.75-0.87 tol there (tested), 20 cost +35 % at 1e5
 
 # Cost model constants (seconds, one core), measured on the CI-class machine
 # with bench/bench_farfield.py; only their ratios matter for the choice of xi.

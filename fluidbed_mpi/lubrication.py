@@ -40,8 +40,11 @@ from .resistance_functions import lubrication_functions, lubrication_pair_sum_fu
 #: smallest surface gap used in the resistance functions (a)
 GAP_FLOOR = 1e-12
 
-#: default lubrication cut-off (centre distance, a); see bench/bench_solve.py
-#: ("lub_cutoff" table) for the measured error-versus-cost trade
+#: default lubrication cut-off (centre distance, a).  This is a model parameter:
+#: the translation-only pair correction decays like s^-4, so V converges only
+#: like 1/cutoff (docs/solver_benchmarks.md: cubic box 12 %, thesis cell 56 %
+#: from the value at 12 when the cut-off is 4).  Scenes set it explicitly
+#: (thesis cells 10, the 3D bed 6); 4 keeps the API cheap for large N.
 DEFAULT_LUB_CUTOFF = 4.0
 
 
