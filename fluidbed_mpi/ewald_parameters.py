@@ -18,14 +18,17 @@ grid silently gives nonsense, so all of them are derived here together:
 
   with m(k) the scalar part of Mrecip; the grid M_i >= k_max L_i / pi per
   axis (Nyquist), so any box shape is covered;
-* window (spreading/quadrature) error of the Gaussian of shape parameter
-  m = 0.976 sqrt(pi P): ~ exp(-1.5 P) relative (Lindbo & Tornberg 2010,
-  calibrated against the direct sum in tests/test_farfield.py);
+* window error of the Gaussian of shape parameter m = 0.976 sqrt(pi P)
+  (Lindbo & Tornberg 2010): truncation C erfc(m / sqrt 2) plus aliasing
+  C exp(-Q (2 eta - eta^2)), Q = (pi/h)^2 / (4 xi^2), which sets the grid
+  spacing h; C = WINDOW_PREFACTOR is calibrated against the direct sum
+  (tests/test_farfield.py);
 
-each set to ``tol / 2`` (relative to the velocity of an isolated sphere,
-which is 1 in our units).  Among all xi meeting the targets, the one with the
-smallest modelled cost per apply is taken.  Every knob may be forced by hand;
-the chosen values and the error estimates are reported by `describe`.
+each set to ``tol / 5`` (relative to the velocity of an isolated sphere,
+which is 1 in our units; the estimates are statistical).  Among all xi and
+supports P meeting the targets, the one with the smallest modelled cost per
+apply is taken.  Every knob may be forced by hand; the chosen values and the
+error estimates are reported by `describe`.
 
 Units: lengths in sphere radii a, xi in 1/a, k in 1/a.
 """

@@ -20,7 +20,7 @@ import numba
 import numpy as np
 
 from .block_sparse import build_block_csr, petsc_block_matrix
-from .ewald_parameters import EwaldParameters, real_space_FG, self_term
+from .ewald_parameters import EwaldParameters, self_term
 from .geometry import Box, image_pairs
 
 

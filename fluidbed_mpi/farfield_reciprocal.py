@@ -225,7 +225,6 @@ class ReciprocalEwald:
         self.params = params
         self.M = np.array(params.grid, dtype=np.int64)
         self.h = self.L / self.M
-        self.P = int(params.support)
         self.PP = np.array(params.support_axes, dtype=np.int64)
         xi, eta = params.xi, params.eta
         self.alpha = 2.0 * xi * xi / eta
@@ -242,10 +241,11 @@ class ReciprocalEwald:
         self.plane_owner = np.empty(self.M[0], dtype=np.int64)
         for r, (a, b) in enumerate(ranges):
             self.plane_owner[a:b] = r
-        self._real = [newDistArray(self.fft, False) for _ in range(3)]
-        self._spec = [newDistArray(self.fft, True) for _ in range(3)]
         self._serial = self.mpi.Get_size() == 1
-        if self._serial:
+        if not self._serial:
+            self._real = [newDistArray(self.fft, False) for _ in range(3)]
+            self._spec = [newDistArray(self.fft, True) for _ in range(3)]
+        else:
             # one rank: plain FFTW 3-D plans (one call each) instead of PFFT's
             # sequence of 1-D transforms and transposes: ~2x faster on small grids
             shape = tuple(int(m) for m in self.M)

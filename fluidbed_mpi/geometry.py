@@ -105,7 +105,9 @@ def validate_positions(positions, box: Box, *, check_overlap: bool = True,
             f"{name}[{i}] = {x[i]}: outside the box; allowed 0 <= x < {L[0]}, "
             f"0 <= y < {L[1]}, 0 <= z < {L[2]} (wrap positions into the box first)")
     if check_overlap:
-        i, j, r = min_separation(x, box)
+        # only pairs closer than contact matter here: a cut-off of 2 keeps the
+        # search ~8x smaller than min_separation's reach of 4
+        i, j, r = min_separation(x, box, reach=2.0 * (1.0 - CONTACT_SLACK))
         if r < 2.0 * (1.0 - CONTACT_SLACK):
             raise InputError(
                 f"{name}: spheres {i} and {j} overlap (centre distance {r:.6g} < 2, "
@@ -257,10 +259,10 @@ def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
     return pi, pj, pr
 
 
-def min_separation(positions: np.ndarray, box: Box):
-    """Closest pair (i, j, distance) over all periodic images; (−1, −1, inf) if none < 4."""
+def min_separation(positions: np.ndarray, box: Box, reach: float = 4.0):
+    """Closest pair (i, j, distance) over all periodic images; (-1, -1, inf) if none < reach."""
     x = np.ascontiguousarray(positions, dtype=np.float64)
-    i, j, r = image_pairs(x, box, 4.0)
+    i, j, r = image_pairs(x, box, reach)
     if i.size == 0:
         return -1, -1, float("inf")
     d = np.sqrt(np.einsum("ij,ij->i", r, r))
