@@ -125,7 +125,10 @@ raises `InputError` (a ValueError) naming s and the allowed range.  They
 are vectorised: Python loops run only over series terms, table intervals
 and fixed-size chunks, never over separations.  Measured (one core of a
 loaded 2-core Xeon): 1e6 separations in ~0.10 s (resistance_functions,
-2 < s < 10), ~0.05 s (s >= 8), ~0.07 s (pair sums).
+2 < s < 10), ~0.05 s (s >= 8), ~0.07 s (pair sums).  The two lubrication
+functions, which the R_lub assembly evaluates for every image pair of every
+solve, run as compiled per-pair kernels (`_lubrication_kernel`: ~70 ns per
+separation, 1.3-1.8x the NumPy path, which stays as the tested reference).
 """
 from __future__ import annotations
 
@@ -135,6 +138,7 @@ import os
 from fractions import Fraction
 from typing import Any, Tuple
 
+import numba
 import numpy as np
 
 from .errors import InputError
@@ -735,6 +739,120 @@ def rpy_two_body_resistance(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray,
     return _shape((dx, -x * dx, dy, -y * dy), shape, scalar)
 
 
+# --------------------------------------------------------------------------
+# compiled evaluation of the lubrication correction (the per-step hot path)
+# --------------------------------------------------------------------------
+# The same formulas as `_near_lubrication` / `_far_lubrication` and the pair
+# sums, in one pass per separation (no temporaries, no sorting by table
+# interval): the assembly of R_lub evaluates them for every image pair in
+# every resistance solve.  Agreement with the NumPy path: <= 2e-15 relative
+# (tests/test_resistance_functions.py).
+@numba.njit(cache=True, inline="always")
+def _cheb_rows(cheb, x, h, first, nrows, out):
+    """out[f] = remainder row first+f at x = ln(s - 2) from the Chebyshev table."""
+    xc = min(max(x, _X_MIN), _X_MAX)
+    v = (xc - _X_MIN) / h
+    i = min(int(v), _N_INT - 1)
+    y = 2.0 * (v - i) - 1.0
+    for f in range(nrows):
+        out[f] = 0.0
+    t0 = 1.0
+    t1 = y
+    for f in range(nrows):
+        out[f] += cheb[i, first + f, 0] * t0 + cheb[i, first + f, 1] * t1
+    for k in range(2, cheb.shape[2]):
+        t2 = 2.0 * y * t1 - t0
+        for f in range(nrows):
+            out[f] += cheb[i, first + f, k] * t2
+        t0 = t1
+        t1 = t2
+
+
+@numba.njit(cache=True, inline="always")
+def _far_series(coef, t, out):
+    """out[f] = sum_j coef[f, j] (t^2)^j (Horner), f = 0..3."""
+    w = t * t
+    J = coef.shape[1]
+    for f in range(4):
+        acc = 0.0
+        for j in range(J - 1, -1, -1):
+            acc = acc * w + coef[f, j]
+        out[f] = acc
+
+
+@numba.njit(cache=True)
+def _lubrication_kernel(s, cheb, h, lub):
+    """(X11, X12, Y11, Y12) of the lubrication correction, each (n,), for s > 2."""
+    n = s.shape[0]
+    X11 = np.empty(n)
+    X12 = np.empty(n)
+    Y11 = np.empty(n)
+    Y12 = np.empty(n)
+    R = np.empty(4)
+    for p in range(n):
+        sp = s[p]
+        t = 2.0 / sp
+        if sp < S_FAR:
+            xi = sp - 2.0
+            u = xi * (sp + 2.0) / (sp * sp)
+            lnu = math.log(u)
+            L = math.log((sp + 2.0) / xi)
+            _cheb_rows(cheb, math.log(xi), h, 0, 4, R)
+            x11 = G1X / u - G2X * lnu - G3X * u * lnu + (1.0 - G1X) + R[0]
+            x12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + R[1])
+            y11 = -G2Y * lnu + 1.0 + R[2]
+            y12 = -(G2Y * L + R[3])
+            inv = 1.0 / sp
+            inv3 = inv * inv * inv
+            x = 1.5 * inv - inv3
+            y = 0.75 * inv + 0.5 * inv3
+            dx = 1.0 / (1.0 - x * x)
+            dy = 1.0 / (1.0 - y * y)
+            X11[p] = x11 - dx
+            X12[p] = x12 + x * dx
+            Y11[p] = y11 - dy
+            Y12[p] = y12 + y * dy
+        else:
+            _far_series(lub, t, R)
+            X11[p] = R[0]
+            X12[p] = -t * R[1]
+            Y11[p] = R[2]
+            Y12[p] = -t * R[3]
+    return X11, X12, Y11, Y12
+
+
+@numba.njit(cache=True)
+def _lubrication_pair_sum_kernel(s, cheb, h, lub):
+    """(X11 + X12, Y11 + Y12) of the lubrication correction, each (n,), for s >= 2."""
+    n = s.shape[0]
+    Xs = np.empty(n)
+    Ys = np.empty(n)
+    R = np.empty(4)
+    for p in range(n):
+        sp = s[p]
+        t = 2.0 / sp
+        if sp < S_FAR:
+            xi = sp - 2.0
+            u = xi * (sp + 2.0) / (sp * sp)
+            l1t = math.log1p(t)
+            x_ln = math.log(xi) if xi > 0.0 else -math.inf
+            _cheb_rows(cheb, x_ln, h, 4, 2, R)
+            xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
+                  + (1.0 - G1X) + R[0])
+            ys = -2.0 * G2Y * l1t + 1.0 + R[1]
+            inv = 1.0 / sp
+            inv3 = inv * inv * inv
+            x = 1.5 * inv - inv3
+            y = 0.75 * inv + 0.5 * inv3
+            Xs[p] = xs - 1.0 / (1.0 + x)
+            Ys[p] = ys - 1.0 / (1.0 + y)
+        else:
+            _far_series(lub, t, R)
+            Xs[p] = R[0] - t * R[1]
+            Ys[p] = R[2] - t * R[3]
+    return Xs, Ys
+
+
 def lubrication_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Lubrication correction R_2B - (M_2B_inf)^-1 per direction (thesis 3.75).
 
@@ -753,8 +871,15 @@ def lubrication_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, n
     X11, X12, Y11, Y12 : ndarray, shape of `s`, float64 (units of 6 pi mu a).
     """
     flat, shape, scalar = _as_s(s, allow_contact=False)
-    out = _dispatch(flat, _near_lubrication, _far_lubrication, 4)
+    tb = _tables()
+    out = _lubrication_kernel(np.ascontiguousarray(flat), tb.cheb, tb.h, tb.lub)
     return _shape(tuple(out), shape, scalar)
+
+
+def _lubrication_functions_numpy(s: np.ndarray) -> tuple:
+    """Vectorised NumPy evaluation of `lubrication_functions` (the reference of the kernel)."""
+    flat, shape, scalar = _as_s(s, allow_contact=False)
+    return _shape(tuple(_dispatch(flat, _near_lubrication, _far_lubrication, 4)), shape, scalar)
 
 
 def lubrication_pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
@@ -773,8 +898,16 @@ def lubrication_pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
     XA_lub_sum, YA_lub_sum : ndarray, shape of `s`, float64.
     """
     flat, shape, scalar = _as_s(s, allow_contact=True)
-    out = _dispatch(flat, _near_lub_pair_sums, _far_lub_pair_sums, 2)
+    tb = _tables()
+    out = _lubrication_pair_sum_kernel(np.ascontiguousarray(flat), tb.cheb, tb.h, tb.lub)
     return _shape(tuple(out), shape, scalar)
+
+
+def _lubrication_pair_sum_functions_numpy(s: np.ndarray) -> tuple:
+    """Vectorised NumPy evaluation of `lubrication_pair_sum_functions` (kernel reference)."""
+    flat, shape, scalar = _as_s(s, allow_contact=True)
+    return _shape(tuple(_dispatch(flat, _near_lub_pair_sums, _far_lub_pair_sums, 2)), shape,
+                  scalar)
 
 
 def two_sphere_mobility(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -463,3 +463,25 @@ def test_bad_input_raises_contact_allowed(bad):
               rf.rpy_two_body_resistance):
         with pytest.raises(InputError, match=r"\bs\b.*s >= 2"):
             f(bad)
+
+
+def test_compiled_lubrication_kernel_matches_numpy_path():
+    """The compiled per-pair kernels (the R_lub assembly path) evaluate the same formulas as
+    the vectorised NumPy path.  They differ only in rounding: below S_FAR the correction is a
+    difference of O(1) terms (X11A - X11inf), whose cancellation the module docstring bounds by
+    4e-12 relative; the assertion allows 1e-11.  Covers contact-close gaps, the switch-over at
+    S_FAR, large s and s = inf (pair sums also s = 2 exactly)."""
+    s = np.concatenate([2.0 + np.geomspace(1e-15, 0.1, 400), np.linspace(2.1, rf.S_FAR, 600),
+                        [rf.S_FAR, np.nextafter(rf.S_FAR, 0.0), 1e6, np.inf],
+                        np.linspace(rf.S_FAR, 40.0, 300)])
+    fast = rf.lubrication_functions(s)
+    ref = rf._lubrication_functions_numpy(s)
+    for a, b in zip(fast, ref):
+        scale = np.maximum(np.abs(b), 1e-300)
+        assert np.all(np.isfinite(a))
+        assert np.max(np.abs(a - b) / scale) < 1e-11
+    s2 = np.concatenate([[2.0], s])
+    fast = rf.lubrication_pair_sum_functions(s2)
+    ref = rf._lubrication_pair_sum_functions_numpy(s2)
+    for a, b in zip(fast, ref):
+        assert np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)) < 1e-11
