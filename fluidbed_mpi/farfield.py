@@ -63,6 +63,7 @@ class FarFieldMobility:
     box : Box
     params : EwaldParameters
     prefix : PETSc options prefix of the operator
+    pairs : optional owned-row `image_pairs` result with cut-off >= params.real_cutoff
 
     Attributes
     ----------
@@ -73,14 +74,16 @@ class FarFieldMobility:
     """
 
     def __init__(self, layout: ParticleLayout, positions: np.ndarray, box: Box,
-                 params: EwaldParameters, prefix: str = "fb_minf_", recip: ReciprocalEwald | None = None):
+                 params: EwaldParameters, prefix: str = "fb_minf_", recip: ReciprocalEwald | None = None,
+                 pairs=None):
         t0 = time.perf_counter()
         self.layout = layout
         self.box = box
         self.params = params
         self.comm = layout.comm
         self.x_local = layout.local_from_global(positions)
-        self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_")
+        self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_",
+                                          pairs=pairs)
         self._own_recip = recip is None
         self.recip = recip if recip is not None else ReciprocalEwald(layout.comm, box.L, params)
         self.recip.set_positions(self.x_local)

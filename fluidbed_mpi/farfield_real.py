@@ -21,7 +21,7 @@ import numpy as np
 
 from .block_sparse import build_block_csr, petsc_block_matrix
 from .ewald_parameters import EwaldParameters, self_term
-from .geometry import Box, image_pairs
+from .geometry import Box, image_pairs, pairs_within
 
 
 @numba.njit(cache=True)
@@ -51,7 +51,7 @@ def real_space_FG_pairs(d, xi):
 
 
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
-                        prefix: str = "fb_mreal_"):
+                        prefix: str = "fb_mreal_", pairs=None):
     """Assemble M_real (including the Ewald self term) for the owned rows.
 
     Parameters
@@ -60,12 +60,18 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     positions : (N, 3) float64 global centres (a)
     box : Box
     params : EwaldParameters (uses ``xi`` and ``real_cutoff``)
+    pairs : optional ``image_pairs(positions, box, c, rows=layout.owned)`` result for some
+        cut-off ``c >= params.real_cutoff`` (one search shared with the lubrication assembly)
 
     Returns
     -------
     PETSc Mat (MATMPIBAIJ, bs 3, global size 3N x 3N, symmetric), assembled.
     """
-    pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
+    if pairs is None:
+        pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
+    else:
+        pi, pj, r = pairs_within(pairs, params.real_cutoff)
+        pairs = None
     F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
     csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi))
     # the pair list is as large as the matrix: free it before PETSc copies the CSR

@@ -259,6 +259,21 @@ def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
     return pi, pj, pr
 
 
+def pairs_within(pairs, cutoff: float):
+    """The subset of an `image_pairs` result closer than ``cutoff`` (order kept).
+
+    ``pairs = (i, j, r)`` from a search with a cut-off >= ``cutoff``; the result equals
+    ``image_pairs(positions, box, cutoff, rows)`` (same test ``|r|^2 < cutoff^2``, same
+    order), so one search can serve several operators with different cut-offs.
+    """
+    pi, pj, r = pairs
+    rr = (r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]) + r[:, 2] * r[:, 2]
+    keep = rr < float(cutoff) * float(cutoff)
+    if keep.all():
+        return pi, pj, r
+    return pi[keep], pj[keep], r[keep]
+
+
 def min_separation(positions: np.ndarray, box: Box, reach: float = 4.0):
     """Closest pair (i, j, distance) over all periodic images; (-1, -1, inf) if none < reach."""
     x = np.ascontiguousarray(positions, dtype=np.float64)

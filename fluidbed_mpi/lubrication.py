@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from .block_sparse import assemble_block_matrix
-from .geometry import Box, image_pairs
+from .geometry import Box, image_pairs, pairs_within
 from .resistance_functions import lubrication_functions, lubrication_pair_sum_functions
 
 #: smallest surface gap used in the resistance functions (a)
@@ -49,7 +49,7 @@ DEFAULT_LUB_CUTOFF = 4.0
 
 
 def assemble_lubrication(layout, positions: np.ndarray, box: Box, lub_cutoff: float,
-                         fixed: np.ndarray | None = None, prefix: str = "fb_rlub_"):
+                         fixed: np.ndarray | None = None, prefix: str = "fb_rlub_", pairs=None):
     """Assemble R_lub for the owned rows (MATMPIBAIJ, bs 3, symmetric), assembled.
 
     Parameters
@@ -59,8 +59,13 @@ def assemble_lubrication(layout, positions: np.ndarray, box: Box, lub_cutoff: fl
     box : Box
     lub_cutoff : centre-distance cut-off (a), > 2
     fixed : optional (N,) bool mask of fixed spheres
+    pairs : optional ``image_pairs(positions, box, c, rows=layout.owned)`` result for some
+        cut-off ``c >= lub_cutoff`` (shared with the real-space Ewald assembly)
     """
-    pi, pj, r = image_pairs(positions, box, lub_cutoff, rows=layout.owned)
+    if pairs is None:
+        pi, pj, r = image_pairs(positions, box, lub_cutoff, rows=layout.owned)
+    else:
+        pi, pj, r = pairs_within(pairs, lub_cutoff)
     d = np.sqrt(np.einsum("ij,ij->i", r, r))
     s = np.maximum(d, 2.0 + GAP_FLOOR)
     together = pi == pj

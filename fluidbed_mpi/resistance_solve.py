@@ -40,7 +40,7 @@ from .errors import InputError, SolverError
 from .ewald_parameters import choose_parameters
 from .farfield import FarFieldMobility, _check_tol, _resolve_comm
 from .farfield_direct import ewald_mobility_matrix
-from .geometry import Box, as_box, validate_positions, validate_vectors
+from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
 
 #: `method="auto"` uses the dense direct path up to this many spheres.
@@ -155,11 +155,18 @@ class TerminalVelocitySolver:
         # ask the far field for tol/10 (measured: tests/test_resistance_solve.py)
         self.far_tol = max(1e-12, 0.1 * self.tol)
         self.params = choose_parameters(box.L, N, self.far_tol, **(ewald_overrides or {}))
-        self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_")
+        pairs = None
+        if self.lubrication:
+            # one neighbour search serves both short-ranged operators
+            pairs = image_pairs(positions, box, max(self.lub_cutoff, self.params.real_cutoff),
+                                rows=lay.owned)
+        self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
+                                    pairs=pairs)
         self.minf = self.far.mat
         if self.lubrication:
             self.rlub = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
-                                             prefix=prefix + "rlub_")
+                                             prefix=prefix + "rlub_", pairs=pairs)
+        del pairs
         # masks and work vectors
         fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
         self.mask_f = lay.create_vec()

@@ -62,6 +62,10 @@ class State:
     solver_guess : (N, 3) float64 or None -- the last solve's unknown vector (V of the mobile,
         F of the fixed spheres), the Krylov initial guess of the next solve (part of the
         state so that a restart continues bit-identically)
+    solver_guess_prev : (N, 3) float64 or None -- the unknown vector at the start of the
+        previous (sub)step, ``solver_guess_h`` (a/U0) before ``solver_guess``: the two are
+        extrapolated linearly in time to the first solve of the next (sub)step
+    solver_guess_h : float -- the (sub)step length between the two guesses (0: none)
     """
 
     step: int
@@ -71,6 +75,8 @@ class State:
     V: np.ndarray | None
     fixed: np.ndarray
     solver_guess: np.ndarray | None = None
+    solver_guess_prev: np.ndarray | None = None
+    solver_guess_h: float = 0.0
 
     @property
     def n_mobile(self) -> int:
@@ -81,7 +87,10 @@ class State:
                      np.array(self.U, np.float64),
                      None if self.V is None else np.array(self.V, np.float64),
                      np.array(self.fixed, bool),
-                     None if self.solver_guess is None else np.array(self.solver_guess, np.float64))
+                     None if self.solver_guess is None else np.array(self.solver_guess, np.float64),
+                     None if self.solver_guess_prev is None
+                     else np.array(self.solver_guess_prev, np.float64),
+                     float(self.solver_guess_h))
 
 
 @dataclass
@@ -177,6 +186,9 @@ class Simulation:
         self._res = float("nan")
         g = self.state.solver_guess
         self._guess = None if g is None else np.array(g, np.float64)
+        g = self.state.solver_guess_prev
+        self._guess_prev = None if g is None else np.array(g, np.float64)
+        self._guess_h = float(self.state.solver_guess_h)
         if self.state.V is None:
             self.state.V = self._solve(self.state.positions[self.mobile])
         if self.stokes == 0.0:
@@ -225,10 +237,13 @@ class Simulation:
                 raise InputError(f"state.{name}: must be finite (no NaN/inf)")
         if not (math.isfinite(s.t) and s.step >= 0):
             raise InputError(f"state.step = {s.step}, state.t = {s.t}: need step >= 0, finite t")
-        g = s.solver_guess
-        if g is not None and (g.shape != (n, 3) or not np.all(np.isfinite(g))):
-            raise InputError(f"state.solver_guess: expected finite shape ({n}, 3) or None, got "
-                             f"{g.shape}")
+        for name in ("solver_guess", "solver_guess_prev"):
+            g = getattr(s, name)
+            if g is not None and (g.shape != (n, 3) or not np.all(np.isfinite(g))):
+                raise InputError(f"state.{name}: expected finite shape ({n}, 3) or None, got "
+                                 f"{g.shape}")
+        if not (math.isfinite(s.solver_guess_h) and s.solver_guess_h >= 0.0):
+            raise InputError(f"state.solver_guess_h = {s.solver_guess_h}: must be finite, >= 0")
         return s
 
     # -- terminal velocity ----------------------------------------------------------------
@@ -273,6 +288,21 @@ class Simulation:
             V[:, 1] = 0.0
         return V
 
+    def _extrapolated_guess(self, z0, h: float, scheme: str):
+        """Krylov initial guess for the first solve of a sub-step of length ``h`` from ``x``.
+
+        The unknowns (V of the mobile, F of the fixed spheres) are smooth in time, so the
+        linear extrapolation ``z0 + c (z0 - z_prev)`` of the values at the starts of this and the
+        previous sub-step, to the time of the first solve (``t + h`` for exp1/exp2, ``t + h/2``
+        for rk4), starts GMRES closer than ``z0`` itself.  The answer does not depend on the
+        guess beyond the solver tolerance; the history is part of `State`, so restarts stay
+        bit-identical.
+        """
+        if z0 is None or self._guess_prev is None or not self._guess_h > 0.0:
+            return z0
+        c = (0.5 if scheme == "rk4" else 1.0) * h / self._guess_h
+        return z0 + c * (z0 - self._guess_prev)
+
     def _collide(self, x0: np.ndarray, dx: np.ndarray, h: float, carried=None):
         return resolve_collisions(x0, dx / h, h, self.box, self.x_fixed, quasi2d=self.quasi2d,
                                   carried=carried)
@@ -304,6 +334,8 @@ class Simulation:
         h = tm.dt / n
         n_mm = n_mf = 0
         for _ in range(n):
+            z0 = self._guess                  # the solve's unknowns at x (start of the sub-step)
+            self._guess = self._extrapolated_guess(z0, h, tm.scheme)
             x1, U1, _solves = integrator.step(tm.scheme, x, U, h, self.stokes,
                                               self._velocity_field(x), V0=V)
             if self.collisions:
@@ -321,10 +353,13 @@ class Simulation:
                 x[:, 1] = self.y0
             V = self._solve(x)
             U = V.copy() if self.stokes == 0.0 else U1
+            if z0 is not None:
+                self._guess_prev, self._guess_h = z0, h
         positions = self._full(x)
         # t from the step count: accumulating t + dt drifts (4.999999999999998 after 50 steps)
         self.state = State(st.step + 1, (st.step + 1) * tm.dt, positions, U, V, self.fixed,
-                           solver_guess=self._guess)
+                           solver_guess=self._guess, solver_guess_prev=self._guess_prev,
+                           solver_guess_h=self._guess_h)
         stats = StepStats(
             step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),
             iterations=self._its, residual=self._res, solves=self.total_solves - solves0,

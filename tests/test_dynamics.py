@@ -367,6 +367,40 @@ def test_restart_is_bit_identical():
 
 
 @pytest.mark.mpi
+def test_restart_from_checkpoint_file_is_bit_identical(tmp_path):
+    """Through the HDF5 checkpoint (not an in-memory copy): the solver's warm-start history
+    (solver_guess, solver_guess_prev, solver_guess_h) is part of the State, so a run resumed
+    from the file repeats the uninterrupted one bit for bit."""
+    from fluidbed_mpi.output import TrajectoryWriter, read_checkpoint
+    scene = make_scene(**SMALL_CELL)
+    ref = Simulation(scene, log_steps=False).run(6)
+    first = Simulation(scene, log_steps=False)
+    mid = first.run(3)
+    assert mid.solver_guess_prev is not None and mid.solver_guess_h > 0.0
+    path = MPI.COMM_WORLD.bcast(str(tmp_path / "ck.h5"), root=0)
+    with TrajectoryWriter(path, scene, MPI.COMM_WORLD, overwrite=True) as w:
+        w.write_checkpoint(mid)
+    _, back = read_checkpoint(path)
+    assert np.array_equal(back.solver_guess_prev, mid.solver_guess_prev)
+    cont = Simulation(scene, state=back, log_steps=False).run(3)
+    assert cont.step == ref.step and cont.t == ref.t
+    assert np.array_equal(cont.positions, ref.positions)
+    assert np.array_equal(cont.U, ref.U) and np.array_equal(cont.V, ref.V)
+
+
+def test_extrapolated_solver_guess():
+    """The first solve of a sub-step starts from z0 + c (z0 - z_prev), c = (stage time)/h_prev:
+    exact for unknowns linear in time; falls back to z0 without history."""
+    sim = Simulation(make_scene(**SMALL_CELL), log_steps=False)
+    z0, zp = np.full((15, 3), 2.0), np.full((15, 3), 1.0)
+    sim._guess_prev, sim._guess_h = zp, 0.1
+    assert np.array_equal(sim._extrapolated_guess(z0, 0.05, "exp2"), np.full((15, 3), 2.5))
+    assert np.array_equal(sim._extrapolated_guess(z0, 0.1, "rk4"), np.full((15, 3), 2.5))
+    sim._guess_prev = None
+    assert sim._extrapolated_guess(z0, 0.1, "exp2") is z0
+
+
+@pytest.mark.mpi
 def test_one_and_all_ranks_agree():
     # thesis-like small cell, lubrication, tol 1e-8 (Krylov rtol 1e-9): a run on COMM_SELF
     # (one rank) and on COMM_WORLD agree to 1e-6 after 5 steps (solver tolerance, amplified

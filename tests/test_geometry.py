@@ -71,3 +71,17 @@ def test_layout_round_trip():
     size, rank = comm.getSize(), comm.getRank()
     xs = x[lay.owned, 0]
     assert np.all((xs >= rank * 20.0 / size) & (xs < (rank + 1) * 20.0 / size + 1e-12))
+
+
+def test_pairs_within_equals_a_search_at_the_smaller_cutoff():
+    """One search at the larger cut-off, filtered, is the same list (same order) as a search
+    at the smaller one: the solver shares one search between R_lub and M_real."""
+    from fluidbed_mpi.geometry import pairs_within
+    box = Box((34.0, 2.0, 20.0))
+    x = np.random.default_rng(1).random((40, 3)) * box.L
+    rows = np.arange(5, 30)
+    big = image_pairs(x, box, 9.0, rows=rows)
+    for rc in (2.5, 6.0, 9.0):
+        a, b = pairs_within(big, rc), image_pairs(x, box, rc, rows=rows)
+        for u, v in zip(a, b):
+            assert np.array_equal(u, v)
