@@ -74,8 +74,10 @@ def test_layout_round_trip():
 
 
 def test_pairs_within_equals_a_search_at_the_smaller_cutoff():
-    """One search at the larger cut-off, filtered, is the same list (same order) as a search
-    at the smaller one: the solver shares one search between R_lub and M_real."""
+    """One search at the larger cut-off, filtered, holds the same image pairs as a search at
+    the smaller one, still grouped by row in the order of ``rows`` (what the block assembly
+    needs; within a row the visit order depends on the cell grid): the solver shares one
+    search between R_lub and M_real."""
     from fluidbed_mpi.geometry import pairs_within
     box = Box((34.0, 2.0, 20.0))
     x = np.random.default_rng(1).random((40, 3)) * box.L
@@ -83,5 +85,6 @@ def test_pairs_within_equals_a_search_at_the_smaller_cutoff():
     big = image_pairs(x, box, 9.0, rows=rows)
     for rc in (2.5, 6.0, 9.0):
         a, b = pairs_within(big, rc), image_pairs(x, box, rc, rows=rows)
-        for u, v in zip(a, b):
-            assert np.array_equal(u, v)
+        assert np.array_equal(a[0], b[0])                 # same rows, same grouping
+        key = lambda p: sorted(zip(p[0].tolist(), p[1].tolist(), np.round(p[2], 12).tolist()))
+        assert key(a) == key(b)
