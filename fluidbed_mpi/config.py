@@ -508,8 +508,12 @@ class TimeConfig(_Section):
             (second-order exponential predictor-corrector, two solves per step) or ``"rk4"``;
             default ``"exp2"``.
         max_displacement: largest distance in a that any sphere may move in one (sub)step,
-            ``0 < max_displacement < 2``; default 0.05. It keeps lubrication and collision
-            detection resolved; a move of a diameter or more could jump over a sphere.
+            ``0 < max_displacement < 2``; default 0.25. Collisions are resolved exactly
+            inside a step whatever its length; the limit bounds the time-integration error of
+            fast spheres. Measured (bench/bench_time_step.py, thesis cell, exp2, dt 0.1): with
+            1 sub-step per step the position error over T = 2 is 2e-5 a rms (1e-4 a max), the
+            limit 0.05 (3 sub-steps) cuts it to 7e-6 a at 3x the cost; both are below what
+            the default tol = 1e-4 allows in V (1e-4 relative: up to ~2e-4 a over T = 2).
     """
 
     section: ClassVar[str] = "time"
@@ -517,7 +521,7 @@ class TimeConfig(_Section):
     t_end: float = _spec(100.0, "end time, a/U0; t_end >= dt", rule=_Range(lo=0.0, lo_open=True))
     scheme: str = _spec("exp2", "time integration scheme", choices=("exp1", "exp2", "rk4"))
     max_displacement: float = _spec(
-        0.05, "largest move of a sphere per (sub)step, a",
+        0.25, "largest move of a sphere per (sub)step, a",
         rule=_Range(lo=0.0, hi=2.0, lo_open=True, hi_open=True))
 
     def _cross_check(self) -> None:
