@@ -110,7 +110,7 @@ class TerminalVelocitySolver:
     lubrication : add R_lub (hydrodynamics "full")
     hydrodynamics : "full", "farfield" (R = M_inf^-1) or "stokes_drag" (R = I)
     lub_cutoff : centre-distance cut-off of R_lub (a)
-    tol : far-field tolerance; the Krylov relative tolerance is ``solver_tol`` or tol/100
+    tol : far-field tolerance; the Krylov relative tolerance is ``solver_tol`` or tol/10
     formulation : "mobility" (default) or "nested"
     prefix : PETSc options prefix ("fb_": -fb_ksp_type, -fb_pc_type, ...)
     """
@@ -136,8 +136,12 @@ class TerminalVelocitySolver:
         self.lub_cutoff = float(lub_cutoff)
         self.tol = float(tol)
         # the velocity error is ~ (condition of the preconditioned operator) x
-        # the residual; a residual target of tol/100 keeps it below tol (measured)
-        self.solver_tol = float(solver_tol) if solver_tol else 0.01 * float(tol)
+        # the residual.  Measured error of V / tol against the dense solve (N = 40,
+        # phi 0.1-0.5, with and without fixed spheres and inflow, tol 1e-4 and 1e-6)
+        # at a residual target of tol/10: <= 0.35; against a tol 1e-8 solve of the
+        # thesis cell (random and settled, u_inf 0 and 0.3): <= 0.46.  tol/100 cut
+        # that error by only ~2x at 15-40 % more iterations.
+        self.solver_tol = float(solver_tol) if solver_tol else 0.1 * float(tol)
         self.layout = ParticleLayout.from_positions(comm, positions, box.L)
         lay = self.layout
         self.params = None
