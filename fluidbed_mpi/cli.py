@@ -317,7 +317,12 @@ def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps
         if not resume and sim.state.step % scene.output.every == 0:
             # The initial configuration as frame 0 (the simulation writes after each step).
             writer.write_step(sim.state, None)
-        final = sim.run(n_steps=n_steps, callback=progress)
+        try:
+            final = sim.run(n_steps=n_steps, callback=progress)
+        finally:
+            close = getattr(sim, "close", None)     # frees the FFT plans kept for the run
+            if close is not None:
+                close()
         if final is not None and writer.last_checkpoint_step != int(final.step):
             writer.write_checkpoint(final)  # so that resume starts from the very end
     progress.finish()

@@ -320,6 +320,7 @@ def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
         steps += 1
         mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
         heights.append(sim.height())
+    sim.close()
     if _rank0(comm):
         log.info("settled initial bed: %s after %d steps of %g a/U0 (t = %g), mean |V| = %.3e U0 "
                  "(target %.1e), %d solves, mean height %.3f a", status, steps, SETTLE_DT,

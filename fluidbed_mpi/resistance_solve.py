@@ -113,11 +113,15 @@ class TerminalVelocitySolver:
     tol : far-field tolerance; the Krylov relative tolerance is ``solver_tol`` or tol/10
     formulation : "mobility" (default) or "nested"
     prefix : PETSc options prefix ("fb_": -fb_ksp_type, -fb_pc_type, ...)
+    recip : optional ReciprocalEwald of an earlier solver on the same comm and box (see
+        `take_reciprocal`): reused when its parameters equal this solve's, which saves the FFT
+        planning and the k-space multiplier (~3 ms a solve in the thesis cell)
     """
 
     def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
                  hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
-                 max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None):
+                 max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
+                 recip=None):
         if formulation not in FORMULATIONS:
             raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
         if hydrodynamics not in HYDRODYNAMICS:
@@ -164,8 +168,10 @@ class TerminalVelocitySolver:
             # one neighbour search serves both short-ranged operators
             pairs = image_pairs(positions, box, max(self.lub_cutoff, self.params.real_cutoff),
                                 rows=lay.owned)
+        if recip is not None and recip.params != self.params:
+            recip = None                      # another tolerance or N: plan afresh
         self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
-                                    pairs=pairs)
+                                    pairs=pairs, recip=recip)
         self.minf = self.far.mat
         if self.lubrication:
             self.rlub = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
@@ -321,6 +327,14 @@ class TerminalVelocitySolver:
                     ksp_type=self.ksp.getType(), pc_type=self.ksp.getPC().getType(),
                     solve_time=time.perf_counter() - t0, setup_time=self.setup_time)
         return V[mob], info
+
+    def take_reciprocal(self):
+        """Hand the reciprocal-space operator (FFT plans) to the caller, who destroys it, for
+        reuse by the next solver (``recip=``); None if this solver has no far field."""
+        if self.far is None:
+            return None
+        self.far._own_recip = False
+        return self.far.recip
 
     def destroy(self):
         for obj in [self.ksp, self.inner, getattr(self, "op", None), getattr(self, "pcmat", None),

@@ -184,6 +184,7 @@ class Simulation:
         self.z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
         self._its = 0
         self._res = float("nan")
+        self._recip = None                    # ReciprocalEwald shared by every solve of the run
         g = self.state.solver_guess
         self._guess = None if g is None else np.array(g, np.float64)
         g = self.state.solver_guess_prev
@@ -272,7 +273,11 @@ class Simulation:
                                        lubrication=ph.lubrication, hydrodynamics=ph.hydrodynamics,
                                        lub_cutoff=lub_cutoff, tol=acc.tol,
                                        solver_tol=acc.solver_tol or None,
-                                       max_iterations=sc.solver.max_iterations)
+                                       max_iterations=sc.solver.max_iterations,
+                                       recip=self._recip)
+            if self._recip is None:
+                # the FFT plans depend on the box and the tolerance only: keep them for the run
+                self._recip = s.take_reciprocal()
             try:
                 # the previous solution is a good initial guess: positions move little per step
                 V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
@@ -378,6 +383,12 @@ class Simulation:
                      stats.iterations, stats.solves, stats.substeps, stats.collisions,
                      stats.min_gap, stats.wall_time)
         return stats
+
+    def close(self) -> None:
+        """Free the FFT plans kept for the run (collective; idempotent)."""
+        if self._recip is not None:
+            self._recip.destroy()
+            self._recip = None
 
     def run(self, n_steps: int | None = None,
             callback: Callable[[State, StepStats], Any] | None = None) -> State:
