@@ -505,8 +505,9 @@ class TimeConfig(_Section):
             ``max_displacement``); ``dt`` is the nominal step and the output clock.
         t_end: end time in a/U0, ``t_end >= dt``; default 100.
         scheme: ``"exp1"`` (first-order exponential integrator, one solve per step), ``"exp2"``
-            (second-order exponential predictor-corrector, two solves per step) or ``"rk4"``;
-            default ``"exp2"``.
+            (second-order exponential predictor-corrector, two solves per step), ``"exp2ab"``
+            (second-order exponential Adams-Bashforth, one solve per step, history in the
+            state) or ``"rk4"``; default ``"exp2"``.
         max_displacement: largest distance in a that any sphere may move in one (sub)step,
             ``0 < max_displacement < 2``; default 0.25. Collisions are resolved exactly
             inside a step whatever its length; the limit bounds the time-integration error of
@@ -519,7 +520,8 @@ class TimeConfig(_Section):
     section: ClassVar[str] = "time"
     dt: float = _spec(0.1, "time step, a/U0", rule=_Range(lo=0.0, lo_open=True))
     t_end: float = _spec(100.0, "end time, a/U0; t_end >= dt", rule=_Range(lo=0.0, lo_open=True))
-    scheme: str = _spec("exp2", "time integration scheme", choices=("exp1", "exp2", "rk4"))
+    scheme: str = _spec("exp2", "time integration scheme",
+                        choices=("exp1", "exp2", "exp2ab", "rk4"))
     max_displacement: float = _spec(
         0.25, "largest move of a sphere per (sub)step, a",
         rule=_Range(lo=0.0, hi=2.0, lo_open=True, hi_open=True))

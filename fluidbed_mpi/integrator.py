@@ -36,6 +36,13 @@ Schemes (each takes ``velocity_field(x) -> V`` of the mobile spheres and returns
   interpolation error is ``O(h^2)``, the local error is ``O(h^3)`` and the scheme is second order
   for every St, uniformly: at St = 0 it is Heun's method on ``dx/dt = V(x)``, at large St the
   velocity relaxation is still exact.  Two solves per step (``V(x*)`` and the next ``V0``).
+* ``"exp2ab"``: exponential Adams-Bashforth (the multistep ETD2 of Cox & Matthews 2002): the
+  same exact integration with V linear in time as exp2, but with the end value extrapolated
+  from the last two terminal velocities instead of solved for at a predicted position,
+  ``V1 = V0 + (h/h_prev)(V0 - V_prev)``.  One solve per step (the next ``V0``), second order
+  (the extrapolation error is O(h^2), so the local error is O(h^3)); the first step, without
+  history, is exp1 (one O(h^2) local error, which leaves the global order 2).  Its error
+  constant is larger than exp2's (extrapolated rather than interpolated V) at half the solves.
 * ``"rk4"``: classical Runge-Kutta on the first-order system (x, U) (as in the thesis); for
   St = 0 it is RK4 on ``dx/dt = V(x)``.  Four solves per step.  Explicit: stable only for
   ``h/St <= 2.78``, so `substeps` adds sub-steps to keep ``h/St <= RK4_MAX_H_OVER_ST``.
@@ -59,16 +66,17 @@ from .errors import InputError
 
 __all__ = [
     "SCHEMES", "SOLVES_PER_STEP", "RK4_MAX_H_OVER_ST", "relaxation_factors", "psi",
-    "exponential_update", "exp1_step", "exp2_step", "rk4_step", "step", "substeps",
+    "exponential_update", "linear_forcing_update", "exp1_step", "exp2_step", "exp2ab_step",
+    "rk4_step", "step", "substeps",
     "predicted_displacement",
 ]
 
 VelocityField = Callable[[np.ndarray], np.ndarray]
 
 #: the scheme names accepted by `step` (and by ``time.scheme`` in a scene)
-SCHEMES = ("exp1", "exp2", "rk4")
+SCHEMES = ("exp1", "exp2", "exp2ab", "rk4")
 #: resistance solves per (sub)step, counting the final V(x_{n+1}) reused by the next step
-SOLVES_PER_STEP = {"exp1": 1, "exp2": 2, "rk4": 4}
+SOLVES_PER_STEP = {"exp1": 1, "exp2": 2, "exp2ab": 1, "rk4": 4}
 #: classical RK4 is stable on dU/dt = -U/St for h/St < 2.785; keep a margin
 RK4_MAX_H_OVER_ST = 2.5
 
@@ -182,14 +190,44 @@ def exp2_step(x: np.ndarray, U: np.ndarray, dt: float, stokes: float,
     if V0 is None:
         V0, solves = velocity_field(x), 1
     e, p1 = relaxation_factors(dt, stokes)
-    W = U - V0
-    xp = x + V0 * dt + W * (dt * p1)                # exp1 predictor of the position
+    xp = x + V0 * dt + (U - V0) * (dt * p1)         # exp1 predictor of the position
     V1 = velocity_field(xp)
     solves += 1
+    x1, U1 = linear_forcing_update(x, U, V0, V1, dt, stokes)
+    return x1, U1, solves
+
+
+def linear_forcing_update(x: np.ndarray, U: np.ndarray, V0: np.ndarray, V1: np.ndarray,
+                          dt: float, stokes: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``(x(t+dt), U(t+dt))`` for V varying linearly in time from V0 to V1 over dt.
+
+    The update of exp2 and exp2ab (module docstring); all arrays ``(N, 3)`` float64.
+    """
+    e, p1 = relaxation_factors(dt, stokes)
+    W = U - V0
     ps = 0.0 if stokes == 0.0 else psi(dt / stokes)
     D = V1 - V0
     x1 = x + (0.5 * dt) * (V0 + V1) + W * (dt * p1) - D * (dt * ps)
     U1 = V1 + W * e - D * p1
+    return x1, U1
+
+
+def exp2ab_step(x: np.ndarray, U: np.ndarray, dt: float, stokes: float,
+                velocity_field: VelocityField, V0: np.ndarray | None = None,
+                V_prev: np.ndarray | None = None, h_prev: float = 0.0):
+    """Exponential Adams-Bashforth 2. Returns ``(x_new, U_new, n_solves)``.
+
+    ``V_prev`` is the terminal velocity at the start of the previous step, ``h_prev`` (> 0)
+    that step's length; without them the step is exp1.  No solve here when ``V0`` is given.
+    """
+    solves = 0
+    if V0 is None:
+        V0, solves = velocity_field(x), 1
+    if V_prev is None or not h_prev > 0.0:
+        x1, U1 = exponential_update(x, U, V0, dt, stokes)
+        return x1, U1, solves
+    V1 = V0 + (dt / h_prev) * (V0 - V_prev)
+    x1, U1 = linear_forcing_update(x, U, V0, V1, dt, stokes)
     return x1, U1, solves
 
 
@@ -228,19 +266,25 @@ def rk4_step(x: np.ndarray, U: np.ndarray, dt: float, stokes: float,
     return x1, U1, solves + 3
 
 
-_STEPPERS = {"exp1": exp1_step, "exp2": exp2_step, "rk4": rk4_step}
+_STEPPERS = {"exp1": exp1_step, "exp2": exp2_step, "exp2ab": exp2ab_step, "rk4": rk4_step}
 
 
 def step(scheme: str, x: np.ndarray, U: np.ndarray, dt: float, stokes: float,
-         velocity_field: VelocityField, V0: np.ndarray | None = None):
-    """One step of ``scheme`` ("exp1", "exp2" or "rk4"): ``(x_new, U_new, n_solves)``.
+         velocity_field: VelocityField, V0: np.ndarray | None = None,
+         V_prev: np.ndarray | None = None, h_prev: float = 0.0):
+    """One step of ``scheme`` (one of `SCHEMES`): ``(x_new, U_new, n_solves)``.
 
     Arrays are ``(N_mobile, 3)`` float64; positions are not wrapped (the caller wraps them).
+    ``V_prev``, ``h_prev``: the terminal velocity at the start of the previous step and its
+    length, used by the multistep "exp2ab" only.
     """
     try:
         stepper = _STEPPERS[scheme]
     except KeyError:
         raise InputError(f"time.scheme = {scheme!r}: allowed values are {SCHEMES}") from None
     _check(dt, stokes)
+    if scheme == "exp2ab":
+        return stepper(np.asarray(x, np.float64), np.asarray(U, np.float64), dt, stokes,
+                       velocity_field, V0, V_prev, h_prev)
     return stepper(np.asarray(x, np.float64), np.asarray(U, np.float64), dt, stokes,
                    velocity_field, V0)

@@ -66,6 +66,9 @@ class State:
         previous (sub)step, ``solver_guess_h`` (a/U0) before ``solver_guess``: the two are
         extrapolated linearly in time to the first solve of the next (sub)step
     solver_guess_h : float -- the (sub)step length between the two guesses (0: none)
+    V_prev : (N_mobile, 3) float64 or None -- the terminal velocities at the start of the
+        previous (sub)step, ``V_prev_h`` before ``V`` (the history of the multistep "exp2ab")
+    V_prev_h : float -- that (sub)step's length (0: none)
     """
 
     step: int
@@ -77,6 +80,8 @@ class State:
     solver_guess: np.ndarray | None = None
     solver_guess_prev: np.ndarray | None = None
     solver_guess_h: float = 0.0
+    V_prev: np.ndarray | None = None
+    V_prev_h: float = 0.0
 
     @property
     def n_mobile(self) -> int:
@@ -90,7 +95,9 @@ class State:
                      None if self.solver_guess is None else np.array(self.solver_guess, np.float64),
                      None if self.solver_guess_prev is None
                      else np.array(self.solver_guess_prev, np.float64),
-                     float(self.solver_guess_h))
+                     float(self.solver_guess_h),
+                     None if self.V_prev is None else np.array(self.V_prev, np.float64),
+                     float(self.V_prev_h))
 
 
 @dataclass
@@ -190,6 +197,9 @@ class Simulation:
         g = self.state.solver_guess_prev
         self._guess_prev = None if g is None else np.array(g, np.float64)
         self._guess_h = float(self.state.solver_guess_h)
+        g = self.state.V_prev
+        self._V_prev = None if g is None else np.array(g, np.float64)
+        self._V_prev_h = float(self.state.V_prev_h)
         if self.state.V is None:
             self.state.V = self._solve(self.state.positions[self.mobile])
         if self.stokes == 0.0:
@@ -226,7 +236,7 @@ class Simulation:
         s.positions = validate_positions(s.positions, self.box, name="state.positions")
         if s.positions.shape[0] != n:
             raise InputError(f"state.positions: expected shape ({n}, 3), got {s.positions.shape}")
-        for name in ("U", "V"):
+        for name in ("U", "V", "V_prev"):
             a = getattr(s, name)
             if a is None:
                 if name == "U":
@@ -243,8 +253,10 @@ class Simulation:
             if g is not None and (g.shape != (n, 3) or not np.all(np.isfinite(g))):
                 raise InputError(f"state.{name}: expected finite shape ({n}, 3) or None, got "
                                  f"{g.shape}")
-        if not (math.isfinite(s.solver_guess_h) and s.solver_guess_h >= 0.0):
-            raise InputError(f"state.solver_guess_h = {s.solver_guess_h}: must be finite, >= 0")
+        for name in ("solver_guess_h", "V_prev_h"):
+            v = getattr(s, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise InputError(f"state.{name} = {v}: must be finite and >= 0 (a/U0)")
         return s
 
     # -- terminal velocity ----------------------------------------------------------------
@@ -342,7 +354,9 @@ class Simulation:
             z0 = self._guess                  # the solve's unknowns at x (start of the sub-step)
             self._guess = self._extrapolated_guess(z0, h, tm.scheme)
             x1, U1, _solves = integrator.step(tm.scheme, x, U, h, self.stokes,
-                                              self._velocity_field(x), V0=V)
+                                              self._velocity_field(x), V0=V,
+                                              V_prev=self._V_prev, h_prev=self._V_prev_h)
+            V_start = V
             if self.collisions:
                 res = self._collide(x, x1 - x, h, carried=None if self.stokes == 0.0 else U1)
                 x1 = res.positions
@@ -360,11 +374,13 @@ class Simulation:
             U = V.copy() if self.stokes == 0.0 else U1
             if z0 is not None:
                 self._guess_prev, self._guess_h = z0, h
+            self._V_prev, self._V_prev_h = V_start, h
         positions = self._full(x)
         # t from the step count: accumulating t + dt drifts (4.999999999999998 after 50 steps)
         self.state = State(st.step + 1, (st.step + 1) * tm.dt, positions, U, V, self.fixed,
                            solver_guess=self._guess, solver_guess_prev=self._guess_prev,
-                           solver_guess_h=self._guess_h)
+                           solver_guess_h=self._guess_h, V_prev=self._V_prev,
+                           V_prev_h=self._V_prev_h)
         stats = StepStats(
             step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),
             iterations=self._its, residual=self._res, solves=self.total_solves - solves0,

@@ -450,13 +450,17 @@ def test_order_of_convergence(St):
 
     def run(scheme, dt):
         x, U = x0.copy(), U0.copy()
+        V_prev = None                       # the multistep exp2ab's history
         for _ in range(round(T / dt)):
-            x, U, _ = integrator.step(scheme, x, U, dt, St, field_)
+            V0 = field_(x)
+            x, U, _ = integrator.step(scheme, x, U, dt, St, field_, V0=V0, V_prev=V_prev,
+                                      h_prev=dt)
+            V_prev = V0
         return x, U
 
     xr, Ur = run("rk4", 0.025)
     dts = np.array([0.2, 0.1, 0.05])
-    for scheme, expected in (("exp1", 1.0), ("exp2", 2.0)):
+    for scheme, expected in (("exp1", 1.0), ("exp2", 2.0), ("exp2ab", 2.0)):
         ex, eu = [], []
         for dt in dts:
             x, U = run(scheme, dt)
