@@ -265,7 +265,7 @@ def test_section_not_a_table():
     ("physics", "motion", "2d", 'one of "3d", "quasi2d"'),
     ("physics", "hydrodynamics", "rpy", '"full", "farfield", "stokes_drag"'),
     ("particles", "init", "rand", '"random", "settled", "lattice", "file"'),
-    ("time", "scheme", "euler", '"exp1", "exp2", "rk4"'),
+    ("time", "scheme", "euler", '"exp1", "exp2", "exp2ab", "rk4"'),
     ("solver", "method", "lu", '"auto", "fast", "direct"'),
 ])
 def test_bad_choice(section, key, value, allowed):

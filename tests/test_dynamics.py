@@ -93,7 +93,7 @@ def test_exponential_update_limits():
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("scheme", ["exp1", "exp2", "rk4"])
+@pytest.mark.parametrize("scheme", ["exp1", "exp2", "exp2ab", "rk4"])
 def test_lone_sphere_relaxes_exactly(scheme):
     St, u_inf, dt, n = 2.0, 0.25, 0.1, 30
     scene = make_scene(box={"size": [20.0, 20.0, 20.0]},
