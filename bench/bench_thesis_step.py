@@ -1,14 +1,17 @@
 #!/usr/bin/env python3
-"""Time per step of the default scene (thesis cell) from a random start. Prints; asserts nothing.
+"""Time per step of the default scene (thesis cell) in a moving, colliding bed. Prints; asserts nothing.
 
-    .venv/bin/python bench/bench_thesis_step.py [STEPS]
-    mpirun -n 2 .venv/bin/python bench/bench_thesis_step.py [STEPS]
+    .venv/bin/python bench/bench_thesis_step.py [--steps 50] [--spin-up 10] [--set KEY=VALUE ...]
+    mpirun -n 2 .venv/bin/python bench/bench_thesis_step.py
 
-Scene thesis_cell (256 mobile + 10 fixed, (34, 2, 100), quasi-2D, St 10, u_inf 0.3, exp2,
-dt 0.1, tol 1e-4, lub_cutoff 10) with particles.init = random (skips the ~1 min settling);
-one warm-up step (JIT, first cold solve), then STEPS timed steps (default 5).
+Scene thesis_cell (256 mobile + 10 fixed, (34, 2, 100), quasi-2D, St 10, u_inf 0.3, dt 0.1,
+tol 1e-4, lub_cutoff 10, max_displacement 0.25, scheme exp2 unless --set changes it) with
+``particles.init = random`` (skips the ~1 min settling), run untimed for ``--spin-up`` time units
+so that the spheres have fallen onto the distributor and collide (the first steps from rest are
+cheaper: smooth motion, good warm starts), then ``--steps`` timed steps.  "1000 t.u." projects
+the time for 1000 a/U0 at this rate (the issue's target: 600 s on 2 cores).
 """
-import sys
+import argparse
 import time
 
 from mpi4py import MPI
@@ -16,18 +19,29 @@ from mpi4py import MPI
 import fluidbed_mpi as fb
 from fluidbed_mpi.config import apply_overrides
 
-steps = int(sys.argv[1]) if len(sys.argv) > 1 else 5
-sc = apply_overrides(fb.load_scene("thesis_cell"), ["particles.init=random", "time.t_end=1000.0"])
+ap = argparse.ArgumentParser()
+ap.add_argument("--steps", type=int, default=50)
+ap.add_argument("--spin-up", type=float, default=10.0)
+ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+args = ap.parse_args()
+comm = MPI.COMM_WORLD
+sc = apply_overrides(fb.load_scene("thesis_cell"),
+                     ["particles.init=random", "time.t_end=100000"] + list(args.set))
 sim = fb.Simulation(sc, log_steps=False)
-sim.run(1)
+sim.run(max(1, int(round(args.spin_up / sc.time.dt))))
 rec = []
-MPI.COMM_WORLD.Barrier()
+comm.Barrier()
 t0 = time.perf_counter()
-sim.run(steps, callback=lambda s, x: rec.append((x.iterations, x.solves)))
-dt = time.perf_counter() - t0
-solves = sum(b for _, b in rec)
-if MPI.COMM_WORLD.rank == 0:
-    print("| ranks | s/step | solves/step | GMRES its/solve | s/solve |")
-    print("|---|---|---|---|---|")
-    print(f"| {MPI.COMM_WORLD.size} | {dt / steps:.3f} | {solves / steps:.1f} | "
-          f"{sum(a for a, _ in rec) / solves:.1f} | {dt / solves:.3f} |")
+sim.run(args.steps, callback=lambda s, x: rec.append(x))
+wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+sim.close()
+solves = sum(x.solves for x in rec)
+its = sum(x.iterations for x in rec)
+per_step = wall / args.steps
+if comm.rank == 0:
+    print(f"thesis_cell {sc.time.scheme}, {comm.size} rank(s), steps {args.steps} after "
+          f"t = {args.spin_up}, collisions {sum(x.collisions for x in rec)}")
+    print("| ranks | scheme | s/step | solves/step | GMRES its/solve | s/solve | 1000 t.u. (s) |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| {comm.size} | {sc.time.scheme} | {per_step:.3f} | {solves / args.steps:.2f} | "
+          f"{its / solves:.1f} | {wall / solves:.3f} | {per_step * 1000.0 / sc.time.dt:.0f} |")

@@ -507,7 +507,9 @@ class TimeConfig(_Section):
         scheme: ``"exp1"`` (first-order exponential integrator, one solve per step), ``"exp2"``
             (second-order exponential predictor-corrector, two solves per step), ``"exp2ab"``
             (second-order exponential Adams-Bashforth, one solve per step, history in the
-            state) or ``"rk4"``; default ``"exp2"``.
+            state) or ``"rk4"``; default ``"exp2ab"``: in the thesis cell its position errors
+            equal exp2's (2e-5 a rms over T = 2 at dt 0.1) at ~0.7x the time (half the solves,
+            but colder Krylov starts; bench/bench_time_step.py, bench/bench_thesis_step.py).
         max_displacement: largest distance in a that any sphere may move in one (sub)step,
             ``0 < max_displacement < 2``; default 0.25. Collisions are resolved exactly
             inside a step whatever its length; the limit bounds the time-integration error of
@@ -520,7 +522,7 @@ class TimeConfig(_Section):
     section: ClassVar[str] = "time"
     dt: float = _spec(0.1, "time step, a/U0", rule=_Range(lo=0.0, lo_open=True))
     t_end: float = _spec(100.0, "end time, a/U0; t_end >= dt", rule=_Range(lo=0.0, lo_open=True))
-    scheme: str = _spec("exp2", "time integration scheme",
+    scheme: str = _spec("exp2ab", "time integration scheme",
                         choices=("exp1", "exp2", "exp2ab", "rk4"))
     max_displacement: float = _spec(
         0.25, "largest move of a sphere per (sub)step, a",
