@@ -48,6 +48,11 @@ from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrica
 #: N=2: 0.023/0.004, N=10: 0.044/0.008, N=40: 0.178/0.024, N=80: 0.58/0.045 --
 #: the fast path wins at every N, so "auto" always takes it.
 AUTO_DIRECT_MAX_N = 0
+#: the far field is asked for FAR_TOL_FACTOR * tol, GMRES for a relative residual
+#: SOLVER_TOL_FACTOR * tol (both errors are amplified in V by the lubrication stiffness;
+#: measured in the comments where they are used)
+FAR_TOL_FACTOR = 0.1
+SOLVER_TOL_FACTOR = 0.1
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
 HYDRODYNAMICS = ("full", "farfield", "stokes_drag")
@@ -145,7 +150,7 @@ class TerminalVelocitySolver:
         # at a residual target of tol/10: <= 0.35; against a tol 1e-8 solve of the
         # thesis cell (random and settled, u_inf 0 and 0.3): <= 0.46.  tol/100 cut
         # that error by only ~2x at 15-40 % more iterations.
-        self.solver_tol = float(solver_tol) if solver_tol else 0.1 * float(tol)
+        self.solver_tol = float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol)
         self.layout = ParticleLayout.from_positions(comm, positions, box.L)
         lay = self.layout
         self.params = None
@@ -161,7 +166,7 @@ class TerminalVelocitySolver:
             return
         # far-field errors are amplified by the lubrication stiffness in V:
         # ask the far field for tol/10 (measured: tests/test_resistance_solve.py)
-        self.far_tol = max(1e-12, 0.1 * self.tol)
+        self.far_tol = max(1e-12, FAR_TOL_FACTOR * self.tol)
         self.params = choose_parameters(box.L, N, self.far_tol, **(ewald_overrides or {}))
         pairs = None
         if self.lubrication:
