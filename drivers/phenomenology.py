@@ -24,7 +24,7 @@ a/U0 at St = 10, so ``--t-fluid 1000`` (>= 5 periods after a transient of ~ 100-
 ``--t-rest 200``; see docs/dynamics_benchmarks.md for the measured cost per time unit.
 
 Run:  OMP_NUM_THREADS=1 mpirun -n 2 .venv/bin/python drivers/phenomenology.py [--t-fluid 10]
-      [--t-rest 5] [--scheme exp2] [--every 2] [--outdir out/phenomenology] [--cases rest fluid]
+      [--t-rest 5] [--scheme exp2ab] [--every 2] [--outdir out/phenomenology] [--cases rest fluid]
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--t-rest", type=float, default=5.0, help="duration of the rest case (a/U0)")
     ap.add_argument("--t-fluid", type=float, default=10.0,
                     help="duration of the fluidized case (a/U0); full check: 1000")
-    ap.add_argument("--scheme", default="exp2", choices=["exp1", "exp2", "rk4"])
+    ap.add_argument("--scheme", default="exp2ab", choices=["exp1", "exp2", "exp2ab", "rk4"])
     ap.add_argument("--dt", type=float, default=0.1)
     ap.add_argument("--every", type=int, default=2, help="steps between trajectory frames")
     ap.add_argument("--seed", type=int, default=1, help="particles.seed of the settled bed")
