@@ -11,7 +11,7 @@ Table A (speed, thesis cell): steps/s, solves/s, s/solve, Krylov iterations per 
     dt = 0.1" (10^4 steps) is 10^4 / (steps/s) against the 600 s target.
 Table B (speed, 3D bed): scene ``bed3d`` enlarged to ``--n3d`` mobile spheres in a box
     (L, L, Lz) above a touching L/2 x L/2 fixed lattice, ``particles.init = "random"`` at the
-    placement volume fraction ``--phi3d``, exp1, ``--steps3d`` steps.  Reports the set-up (random
+    placement volume fraction ``--phi3d``, the scene's scheme (exp2ab), ``--steps3d`` steps.  Reports the set-up (random
     placement + first solve), time per step and the extrapolation to 1000 time units.
 Table C (error versus cost): the thesis cell (St = 10, u_inf = 0.3) from one collision-free state
     (random quasi-2D placement with surface gaps >= ``--min-gap`` in region z in ``--conv-region``,
@@ -133,8 +133,7 @@ def table_b(args, comm, say):
     zmax = zmin + height
     Lz = math.ceil(zmax + 6.0)
     ov = ["particles.init=random", f"particles.n_mobile={n}", f"box.size=[{L},{L},{Lz}]",
-          f"particles.region_z=[{zmin},{zmax:.4f}]", f"fixed_layer.count=[{nf},{nf}]",
-          "time.scheme=exp1"]
+          f"particles.region_z=[{zmin},{zmax:.4f}]", f"fixed_layer.count=[{nf},{nf}]"]
     scene = apply_overrides(load_scene("bed3d"), ov)
     comm.Barrier()
     t0 = time.perf_counter()
@@ -156,8 +155,8 @@ def table_b(args, comm, say):
         f"| {tot['its'] / tot['solves']:.3g} | {tot['sub'] / k:.3g} | {tot['coll'] / k:.3g} "
         f"| {per_tu:.3g} | {per_tu * TARGET_T / 3600:.3g} |")
     say("\nExtrapolation assumes the measured sub-steps/step and its/solve persist; from rest the "
-        "velocities are small, so a fluidized bed (|U| ~ 1, more sub-steps at max_displacement "
-        "0.05, more near contacts) will be slower, not faster.")
+        "velocities are small, so a fluidized bed (|U| ~ 1, more near contacts, colder Krylov "
+        "starts) will be slower, not faster.")
 
 
 # --------------------------------------------------------------------------- Table C
