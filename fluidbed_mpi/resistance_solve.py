@@ -234,6 +234,7 @@ class TerminalVelocitySolver:
         ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
         ksp.setFromOptions()
         self.ksp = ksp
+        self.ksp_rtol = ksp.getTolerances()[0]       # -fb_ksp_rtol wins over solver_tol
         self.setup_time = time.perf_counter() - t0
 
     def _near_field_preconditioner_matrix(self):
@@ -307,14 +308,43 @@ class TerminalVelocitySolver:
                 b.getArray()[:] = lay.local_from_global(F).reshape(-1)
             self.inner_its = 0
             use_guess = guess is not None and self.formulation == "mobility"
+            rtol = self.ksp_rtol
+            rhs, done = b, False
             if use_guess:
+                # Solve for the correction d of the guess z0, A d = r0 = b - A z0, to the
+                # residual target of the full problem, rtol ||b||.  Near contact a guess that is
+                # off by little in V has a huge residual (R_lub ~ 1/gap: 1e5 ||b|| at gaps of
+                # 1e-7 in a bed at rest, where PETSc's divergence test stopped the solve at
+                # iteration 0); a guess no better than zero is dropped, and one that already
+                # meets the target costs no Krylov iteration (nor a preconditioner set-up).
                 z.getArray()[:] = lay.local_from_global(np.asarray(guess, float)).reshape(-1)
-            self.ksp.setInitialGuessNonzero(bool(use_guess))
-            self.ksp.solve(b, z)
-            reason = self.ksp.getConvergedReason()
-            its = self.ksp.getIterationNumber()
-            res = self.ksp.getResidualNorm()
-            if reason < 0:
+                r0 = lay.create_vec()
+                self.op.mult(z, r0)
+                r0.aypx(-1.0, b)
+                rn, bn = r0.norm(), b.norm()
+                if not (rn < bn):
+                    z.set(0.0)
+                    r0.destroy()
+                elif rn <= rtol * bn:
+                    r0.destroy()
+                    done = True
+                    reason, its, res = "CONVERGED_GUESS", 0, rn
+                else:
+                    rhs = r0
+                    rtol = rtol * bn / rn
+            if not done:
+                d = z.duplicate() if rhs is not b else z
+                self.ksp.setTolerances(rtol=rtol)
+                self.ksp.setInitialGuessNonzero(False)
+                self.ksp.solve(rhs, d)
+                reason = self.ksp.getConvergedReason()
+                its = self.ksp.getIterationNumber()
+                res = self.ksp.getResidualNorm()
+                if d is not z:
+                    z.axpy(1.0, d)
+                    d.destroy()
+                    rhs.destroy()
+            if not isinstance(reason, str) and reason < 0:
                 raise SolverError(
                     f"terminal-velocity solve did not converge: reason {_reason_name(reason)} after "
                     f"{its} iterations (residual {res:.3e}, rtol {self.solver_tol:.1e}); try "
@@ -327,7 +357,8 @@ class TerminalVelocitySolver:
             V = zg
         else:
             V = zg + np.asarray(u_inf, float)
-        info.update(iterations=its, residual=float(res), reason=_reason_name(reason), solution=zg,
+        info.update(iterations=its, residual=float(res),
+                    reason=reason if isinstance(reason, str) else _reason_name(reason), solution=zg,
                     inner_iterations=self.inner_its, fixed_forces=zg[self.fixed],
                     ksp_type=self.ksp.getType(), pc_type=self.ksp.getPC().getType(),
                     solve_time=time.perf_counter() - t0, setup_time=self.setup_time)

@@ -245,3 +245,45 @@ def test_pair_across_boundary_is_symmetric_at_tiny_gap():
     Vf = terminal_velocity(x, box.lengths, method="fast", tol=1e-8)
     Vd = terminal_velocity(x, box.lengths, method="direct")
     assert rel_err(Vf, Vd) < 1e-7
+
+
+@pytest.mark.mpi
+def test_initial_guess_with_huge_residual_near_contact():
+    """Regression (a bed at rest, 03:09 UTC): at a gap of 1e-8 a guess that is only a little
+    off in V has a residual ~ 1e5 ||b|| (R_lub ~ 1/gap), which PETSc's divergence test took for
+    divergence at iteration 0 (DIVERGED_DTOL).  The solver corrects a guess instead (A d = b - A
+    z0 to the target of the full problem) and drops one no better than zero; either way the
+    answer equals the unguessed solve to the tolerance, and an exact guess costs 0 iterations."""
+    from fluidbed_mpi.geometry import Box
+    from fluidbed_mpi.resistance_solve import TerminalVelocitySolver
+    x = config_with_close_pair(30, (12.0, 12.0, 12.0), 1, 1e-8)
+    box = Box((12.0, 12.0, 12.0))
+    F = np.tile([0.0, 0.0, -1.0], (x.shape[0], 1))
+    s = TerminalVelocitySolver(PETSc.COMM_WORLD, x, box, None, tol=1e-6)
+    try:
+        V0, info0 = s.solve(F, np.zeros(3))
+        z = info0["solution"]
+        for scale in (1e-3, 1.0, 1e3):           # small, O(1) and wild perturbations of the guess
+            g = z + scale * np.random.default_rng(3).standard_normal(z.shape)
+            g = PETSc.COMM_WORLD.tompi4py().bcast(g, root=0)
+            V, info = s.solve(F, np.zeros(3), guess=g)
+            assert info["reason"].startswith("CONVERGED")
+            assert rel_err(V, V0) < 1e-5          # both meet the 1e-6 target (condition factor)
+    finally:
+        s.destroy()
+    # a guess that already meets the target (from a tighter solve of the same system): no
+    # Krylov iteration, the guess itself comes back.  (At gap 1e-8 round-off in A z ~ 1e8 z
+    # alone keeps the recomputed residual near 1e-7 ||b||, so this part uses gap 1e-2.)
+    x = config_with_close_pair(30, (12.0, 12.0, 12.0), 1, 1e-2)
+    F = np.tile([0.0, 0.0, -1.0], (x.shape[0], 1))
+    s = TerminalVelocitySolver(PETSc.COMM_WORLD, x, box, None, tol=1e-6)
+    try:
+        rtol = s.ksp_rtol
+        s.ksp_rtol = 1e-12
+        Vt, info_t = s.solve(F, np.zeros(3))
+        s.ksp_rtol = rtol
+        V, info = s.solve(F, np.zeros(3), guess=info_t["solution"])
+        assert info["iterations"] == 0 and info["reason"] == "CONVERGED_GUESS"
+        assert np.isfinite(info["residual"]) and np.array_equal(V, Vt)
+    finally:
+        s.destroy()
