@@ -18,7 +18,23 @@ grid silently gives nonsense, so all of them are derived here together:
 
   with m(k) the scalar part of Mrecip; the grid M_i >= k_max L_i / pi per
   axis (Nyquist), so any box shape is covered;
-* window error of the Gaussian of shape parameter m = 0.976 sqrt(pi P)
+* window error, for the window chosen (``window=``, `windows.WINDOWS`):
+
+  ``"es"`` (default), exponential of semicircle with P points per axis, shape
+  beta = 0.97 pi (1 - 1/(2 sigma)) P, on a grid that oversamples k_max by
+  sigma = pi / (h k_max) (M_i >= sigma k_max L_i / pi per axis); the full
+  Ewald factor is applied for |k| <= k_max.  Each mode k keeps a relative
+  aliasing error e(k h) from spreading and another from interpolation,
+  computed from the window's numerical Fourier transform
+  (`windows.es_alias_table`); for random forces::
+
+      e_window^2 = C_ES^2 n/(8 pi^3) int_0^kmax 4 pi k^2 (2/3) m(k)^2 2 * 3 <e^2>(k h) dk
+
+  with <e^2> the mean over one axis component of k (directions averaged),
+  h the largest spacing, C_ES = ES_PREFACTOR calibrated against the direct
+  sum (tests/test_farfield.py).  (sigma, P) are scanned.
+
+  ``"gaussian"``: window error of the Gaussian of shape parameter m = 0.976 sqrt(pi P)
   (Lindbo & Tornberg 2010): truncation C erfc(m / sqrt 2) plus aliasing
   C exp(-Q (2 eta - eta^2)), Q = (pi/h)^2 / (4 xi^2), which sets the grid
   spacing h; C = WINDOW_PREFACTOR is calibrated against the direct sum
@@ -41,17 +57,35 @@ import numpy as np
 from scipy.special import erfc
 
 from .errors import InputError
+from .windows import WINDOWS, es_alias_table, es_beta
 
 SHAPE_C = 0.976     # Gaussian shape factor m = SHAPE_C sqrt(pi P)
 WINDOW_PREFACTOR = 10.0  # prefactor of the window error estimates, calibrated: at N = 60, phi 0.3,
                          # grid 15^3 the measured window error was 5x the estimate with 4.0 (then
                          # 1.06 tol); with 10 it is 0.75-0.87 tol there (tested), 20 cost +35 % at 1e5
 
-# Cost model constants (seconds, one core), measured on the CI-class machine
-# with bench/bench_farfield.py; only their ratios matter for the choice of xi.
-COST_BLOCK = 3e-8       # one 3x3 block of the real-space SpMV (memory bound at large N)
-COST_FFT = 1e-9        # per grid point per log2(points) per scalar transform (mpi4py-fft)
-COST_SPREAD = 3.8e-9    # per particle per window point (3 components), spread or gather
+#: window used when choose_parameters is not told (see module docstring)
+DEFAULT_WINDOW = "es"
+ES_PREFACTOR = 1.5       # C_ES, calibrated: measured window error / estimate with C = 1 was <= 0.60 over the
+                         # test boxes (N = 40, 60, 400; tol 1e-2..1e-8, random and equal forces); 1.5 keeps 2.5x margin
+ES_UPSAMPLING = (1.2, 1.3, 1.4, 1.5, 1.65, 1.8, 2.0)   # sigma values scanned
+ES_SUPPORTS = tuple(range(3, 17))                      # P values scanned
+
+# Cost model constants (seconds, one core), measured with bench/profile_reciprocal.py and
+# bench/bench_farfield.py at N = 1e5 (1 rank, docs/farfield_benchmarks.md); only their ratios
+# matter for the choice of xi, support and upsampling.
+COST_BLOCK = 2.8e-8     # one 3x3 block of the real-space SpMV (memory bound at large N)
+COST_FFT = 0.5e-9       # per grid point per log2(points) per scalar transform (FFTW)
+COST_GRID = 1.5e-8      # per grid point: zeroing, ghost folding, scaling/projection, unfolding
+COST_SPREAD = 2.3e-9    # per particle per window point (3 components), spread or gather
+COST_SPREAD_PARTICLE = 3e-7   # per particle, spread or gather (window weights, set-up of its rows)
+
+
+def apply_cost(n_blocks: float, grid_points: float, n_particles: int, window_points: float) -> float:
+    """Modelled seconds of one far-field apply (real-space SpMV + reciprocal part)."""
+    fft = COST_FFT * 6 * grid_points * np.log2(max(grid_points, 2.0))
+    spread = 2 * n_particles * (COST_SPREAD_PARTICLE + COST_SPREAD * window_points)
+    return COST_BLOCK * n_blocks + fft + COST_GRID * grid_points + spread
 
 
 @dataclass(frozen=True)
@@ -67,8 +101,16 @@ class EwaldParameters:
     tol : float           the requested tolerance they were derived from
     k_max : float         reciprocal truncation radius implied (1/a)
     shape : float         Gaussian shape parameter m
-    eta : float           Gaussian width parameter (the window is exp(-2 xi^2 r^2/eta))
+    eta : float           Gaussian width parameter (the window is exp(-2 xi^2 r^2/eta)); 0 for ES
     est_real, est_recip, est_window : float   error estimates (relative)
+    box_lengths : (3,) box the grid was chosen for (a)
+    by_hand : names of the knobs that were set by hand
+    window : "gaussian" or "es" (the default of this dataclass is the Gaussian,
+        so parameter sets built by hand before the ES window existed keep their
+        meaning; `choose_parameters` defaults to DEFAULT_WINDOW)
+    beta : float          ES shape parameter (0 for the Gaussian)
+    upsampling : float    ES: sigma = pi / (h_max k_max), how finely the grid
+        resolves the kept modes |k| <= k_max (0 for the Gaussian)
     """
 
     xi: float
@@ -84,21 +126,33 @@ class EwaldParameters:
     est_window: float = 0.0
     box_lengths: tuple = ()
     by_hand: tuple = field(default_factory=tuple)
+    window: str = "gaussian"
+    beta: float = 0.0
+    upsampling: float = 0.0
 
     @property
     def support_axes(self) -> tuple:
-        """Window points per axis: the Gaussian is isotropic, so an axis with a finer
-        grid spacing needs more points to cover the same width P * max(h)."""
+        """Window points per axis.
+
+        Gaussian: the window is isotropic, so an axis with a finer grid spacing
+        needs more points to cover the same width P * max(h).  ES: a tensor
+        product with half-width P h_i / 2 per axis, so P points on every axis
+        (a finer axis is only better resolved).
+        """
         L = np.asarray(self.box_lengths) if self.box_lengths else None
-        if L is None:
+        if L is None or self.window == "es":
             return (self.support,) * 3
         h = L / np.asarray(self.grid)
         return tuple(int(np.ceil(self.support * h.max() / hi - 1e-9)) for hi in h)
 
     def describe(self) -> str:
         g = "x".join(str(m) for m in self.grid)
+        if self.window == "es":
+            win = f"window=es beta={self.beta:.4g} upsampling={self.upsampling:.3g} k_max={self.k_max:.4g}"
+        else:
+            win = f"window=gaussian eta={self.eta:.4g}"
         return (f"xi={self.xi:.5g} real_cutoff={self.real_cutoff:.5g} grid={g} "
-                f"support={self.support} (per axis {self.support_axes}) eta={self.eta:.4g} (tol={self.tol:.3g}; est real "
+                f"support={self.support} (per axis {self.support_axes}) {win} (tol={self.tol:.3g}; est real "
                 f"{self.est_real:.2e} recip {self.est_recip:.2e} window {self.est_window:.2e}"
                 + (f"; set by hand: {','.join(self.by_hand)}" if self.by_hand else "") + ")")
 
@@ -207,22 +261,43 @@ def support_for(tol: float) -> int:
 
 
 @functools.lru_cache(maxsize=64)
-def _choose_cached(L3, n_particles, tol, xi, real_cutoff, grid, support):
-    return _choose(L3, n_particles, tol, xi=xi, real_cutoff=real_cutoff, grid=grid, support=support)
+def _choose_cached(L3, n_particles, tol, xi, real_cutoff, grid, support, window):
+    return _choose(L3, n_particles, tol, xi=xi, real_cutoff=real_cutoff, grid=grid, support=support,
+                   window=window)
 
 
 def choose_parameters(box_lengths, n_particles: int, tol: float = 1e-6, *, xi=None, real_cutoff=None,
-                      grid=None, support=None) -> "EwaldParameters":
-    """Derive (xi, real_cutoff, grid, support) from one tolerance (cached); see `_choose`."""
+                      grid=None, support=None, window=None) -> "EwaldParameters":
+    """Derive (xi, real_cutoff, grid, support, window shape) from one tolerance (cached); see `_choose`."""
     g = None if grid is None else tuple(int(v) for v in grid)
+    w = DEFAULT_WINDOW if window is None else window
+    if w not in WINDOWS:
+        raise InputError(f"window = {window!r}: allowed values are {WINDOWS}")
     return _choose_cached(tuple(float(v) for v in np.asarray(box_lengths).reshape(-1)), int(n_particles),
-                          float(tol), xi, real_cutoff, g, support)
+                          float(tol), xi, real_cutoff, g, support, w)
+
+
+def es_window_error(P: int, sigma: float, kmax: float, hmax: float, xi: float, density: float) -> float:
+    """Estimated relative velocity error of the ES window (see the module docstring).
+
+    P points, shape beta = es_beta(P, sigma), modes |k| <= kmax (1/a) kept on a
+    grid of largest spacing hmax (a); random forces at number density
+    ``density`` (1/a^3).
+    """
+    u, _, e2_mean = es_alias_table(int(P), float(es_beta(P, sigma)))
+    k = np.linspace(kmax / 400.0, kmax, 400)
+    m = reciprocal_scalar(k * k, xi)
+    kh = np.minimum(k * hmax, u[-1])
+    # 2: spreading and interpolation; 3: three axes, each with its own images
+    w = 4 * np.pi * k**2 * (2.0 / 3.0) * m**2 * 6.0 * np.interp(kh, u, e2_mean)
+    integral = float(np.sum(0.5 * (w[1:] + w[:-1]) * np.diff(k)))
+    return ES_PREFACTOR * float(np.sqrt(density * integral / (8 * np.pi**3)))
 
 
 def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
-                      xi: float | None = None, real_cutoff: float | None = None,
-                      grid=None, support: int | None = None) -> EwaldParameters:
-    """Derive (xi, real_cutoff, grid, support) from one tolerance, for any box.
+            xi: float | None = None, real_cutoff: float | None = None,
+            grid=None, support: int | None = None, window: str = DEFAULT_WINDOW) -> EwaldParameters:
+    """Derive (xi, real_cutoff, grid, support, window shape) from one tolerance, for any box.
 
     Parameters
     ----------
@@ -231,6 +306,7 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
     tol : requested relative accuracy of the far-field velocities, 1e-12..1e-1
     xi, real_cutoff, grid, support : optional hand-set values (None/0 = automatic);
         the others are still derived to meet ``tol`` given the hand-set ones.
+    window : "es" or "gaussian" (`windows.WINDOWS`)
     """
     if not (np.isfinite(tol) and 1e-12 <= tol <= 1e-1):
         raise InputError(f"tol = {tol}: must be in [1e-12, 1e-1] (relative far-field accuracy)")
@@ -287,6 +363,10 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
             rc = float(_first_below(r, e, target))
             er = float(np.interp(rc, r, e))
         k, e = recip_error_curve(x, n)
+        N_eff = max(n_particles, 1)
+        nblock = N_eff * (1 + n * 4 * np.pi / 3 * rc**3)
+        if window == "es":
+            return _es_design(x, rc, er, k, e, nblock)
         options = []
         for P in P_cands:
             m = SHAPE_C * np.sqrt(np.pi * P)
@@ -311,17 +391,51 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
             ek = float(np.interp(kmax_eff, k, e)) if kmax_eff < k[-1] else 0.0
             wt, wa, eta = window_errors(P, float(np.max(h)) * x)
             PP = np.ceil(P * np.max(h) / h - 1e-9)
-            N_eff = max(n_particles, 1)
-            nblock = N_eff * (1 + n * 4 * np.pi / 3 * rc**3)
             Mtot = float(np.prod(M))
-            cost = (COST_BLOCK * nblock + COST_FFT * 6 * Mtot * np.log2(max(Mtot, 2))
-                    + COST_SPREAD * 2 * N_eff * float(np.prod(PP)))
+            cost = apply_cost(nblock, Mtot, N_eff, float(np.prod(PP)))
             options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
                                 k_max=kmax_eff, est_real=er, est_recip=ek, est_window=wt + wa,
                                 eta=eta, cost=cost, support=P, shape=m))
         if not options:
             return None
         return min(options, key=lambda d: d["cost"])
+
+    def _es_design(x, rc, er, k, e, nblock):
+        """Cheapest ES option (sigma, P, grid) for splitting xi = x meeting the targets.
+
+        Without a feasible option (hand-set grid or support too coarse) the
+        most accurate one is returned, with its estimates, as for a hand-set
+        cut-off.
+        """
+        kmax_target = float(_first_below(k, e, target))
+        N_eff = max(n_particles, 1)
+        options = []
+        for sigma in ES_UPSAMPLING:
+            if grid is not None:
+                M = np.array(grid)
+                kmax = min(kmax_target, float(np.min(np.pi * M / L)) / sigma)
+            else:
+                kmax = kmax_target
+                M = np.array([nice_fft_size(int(max(4, np.ceil(sigma * kmax * Li / np.pi - 1e-9))))
+                              for Li in L])
+            hmax = float(np.max(L / M))
+            ek = float(np.interp(kmax, k, e)) if kmax < k[-1] else 0.0
+            Mtot = float(np.prod(M))
+            for P in ([int(support)] if support else ES_SUPPORTS):
+                ew = es_window_error(P, sigma, kmax, hmax, x, n)
+                cost = apply_cost(nblock, Mtot, N_eff, float(P) ** 3)
+                options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
+                                    k_max=kmax, est_real=er, est_recip=ek, est_window=ew, eta=0.0,
+                                    cost=cost, support=P, shape=0.0, beta=float(es_beta(P, sigma)),
+                                    upsampling=float(np.pi / (hmax * kmax))))
+                if ew <= target:
+                    break          # larger P only costs more at this sigma
+        ok = [d for d in options if d["est_window"] <= target and d["est_recip"] <= target * (1 + 1e-9)]
+        if ok:
+            return min(ok, key=lambda d: d["cost"])
+        if grid is not None or support:
+            return min(options, key=lambda d: d["est_window"] + d["est_recip"])
+        return None
 
     if xi:
         best = design(float(xi))
@@ -332,9 +446,10 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
         lo = max(0.05, 1.0 / np.min(L) * 0.5) if n_particles > 0 else 0.05
         cands = np.geomspace(min(lo, 0.3), 3.0, 48)
         designs = [d for d in (design(x) for x in cands) if d is not None]
-        designs = [d for d in designs if d["eta"] <= 1.0 + 1e-12] or designs
+        if window == "gaussian":
+            designs = [d for d in designs if d["eta"] <= 1.0 + 1e-12] or designs
         best = min(designs, key=lambda d: d["cost"])
-    if best["eta"] > 1.0 + 1e-12:
+    if window == "gaussian" and best["eta"] > 1.0 + 1e-12:
         raise InputError(
             f"grid = {best['grid']} with support = {best['support']} and xi = {best['xi']:.4g} gives a Gaussian "
             f"window parameter eta = {best['eta']:.3g} > 1 (window wider than the reciprocal "
@@ -343,4 +458,5 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
         xi=best["xi"], real_cutoff=best["real_cutoff"], grid=best["grid"], support=best["support"],
         tol=float(tol), k_max=best["k_max"], shape=float(best["shape"]), eta=best["eta"],
         est_real=best["est_real"], est_recip=best["est_recip"], est_window=float(best["est_window"]),
-        by_hand=tuple(by_hand), box_lengths=tuple(float(v) for v in L))
+        by_hand=tuple(by_hand), box_lengths=tuple(float(v) for v in L), window=window,
+        beta=float(best.get("beta", 0.0)), upsampling=float(best.get("upsampling", 0.0)))

@@ -5,20 +5,27 @@
 
 evaluated by the spectral Ewald method (Lindbo & Tornberg 2010):
 
-1. spread each force onto a uniform grid with the Gaussian
-   g(r) = (2 xi^2/(pi eta))^{3/2} exp(-2 xi^2 r^2/eta), truncated to P points
-   per axis (its Fourier transform is exp(-eta k^2 / 8 xi^2));
+1. spread each force onto a uniform grid with a window of P points per axis
+   (`windows`): either the Gaussian g(r) = (2 xi^2/(pi eta))^{3/2}
+   exp(-2 xi^2 r^2/eta) (Fourier transform exp(-eta k^2 / 8 xi^2)), or the
+   "exponential of semicircle" (ES) tensor product psi_0(x) psi_1(y) psi_2(z),
+   psi_i(s) = exp(beta (sqrt(1 - (s/w_i)^2) - 1)), w_i = P h_i / 2
+   (Fourier transform by quadrature, per axis);
 2. FFT (FFTW through mpi4py-fft, grid distributed in slabs along x);
-3. multiply by m(k) exp(+eta k^2 / 4 xi^2) (the two windows' transforms are
-   divided out: "deconvolution") and project with (I - kk/k^2); drop k = 0;
+3. multiply by m(k) divided by the two windows' transforms ("deconvolution")
+   and project with (I - kk/k^2); drop k = 0.  Gaussian: the factor is
+   m(k) exp(+eta k^2 / 4 xi^2) on every grid mode.  ES: the factor is
+   m(k) / (psi_hat_0 psi_hat_1 psi_hat_2)^2 for |k| <= k_max and 0 beyond (the
+   grid oversamples k_max by the upsampling factor, so the deconvolution never
+   divides by a small transform);
 4. inverse FFT;
-5. interpolate back to the spheres with the same Gaussian (quadrature h^3 sum).
+5. interpolate back to the spheres with the same window (quadrature h^3 sum).
 
 Steps 1 and 5 touch grid planes owned by neighbouring ranks; they are done on
 an extended local buffer whose extra planes are summed onto (spreading) or
 copied from (interpolation) their owners with one Alltoallv each, so any slab
-thickness and any number of ranks work.  Parameters (grid per axis, P, eta)
-come from `ewald_parameters.choose_parameters`.
+thickness and any number of ranks work.  Parameters (window, grid per axis,
+P, eta or beta, k_max) come from `ewald_parameters.choose_parameters`.
 
 Units: lengths in a, forces in 6 pi mu a U0, velocities in U0.
 """
@@ -30,6 +37,10 @@ from mpi4py import MPI
 from mpi4py_fft import PFFT, fftw, newDistArray
 
 from .ewald_parameters import EwaldParameters
+from .windows import es_fourier
+
+#: window kinds as passed to the compiled kernels
+_GAUSSIAN, _ES = 0, 1
 
 
 def window_starts(x: np.ndarray, h: np.ndarray, PP: np.ndarray) -> np.ndarray:
@@ -41,14 +52,25 @@ def window_starts(x: np.ndarray, h: np.ndarray, PP: np.ndarray) -> np.ndarray:
     return np.ceil(x / h - 0.5 * PP).astype(np.int64)
 
 
-@numba.njit(cache=True)
-def _window_1d(x, s, h, P, alpha):
-    """The P Gaussian weights along one axis for a window starting at index s."""
-    w = np.empty(P)
-    for q in range(P):
-        d = (s + q) * h - x
-        w[q] = np.exp(-alpha * d * d)
-    return w
+@numba.njit(cache=True, fastmath=True)
+def _window_1d(x, s, h, P, kind, shape, beta, w):
+    """Fill w[:P] with the window weights along one axis for a window starting at grid index s.
+
+    kind _GAUSSIAN: exp(-shape d^2) (shape = 2 xi^2 / eta);
+    kind _ES: exp(beta (sqrt(1 - (shape d)^2) - 1)) (shape = 1 / half-width).
+    d = (s + q) h - x is the distance of grid point q from the sphere centre;
+    the window starts are chosen so that |d| <= P h / 2 for all q.  The
+    caller's buffer avoids an allocation per sphere and axis.
+    """
+    if kind == _GAUSSIAN:
+        for q in range(P):
+            d = (s + q) * h - x
+            w[q] = np.exp(-shape * d * d)
+    else:
+        for q in range(P):
+            z = ((s + q) * h - x) * shape
+            t = 1.0 - z * z
+            w[q] = np.exp(beta * (np.sqrt(t) - 1.0)) if t > 0.0 else 0.0
 
 
 @numba.njit(cache=True)
@@ -74,77 +96,129 @@ def _axis_points(w, s, P, M, idx, wt):
 
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
-def _spread(x, st, f, h, M, PP, alpha, norm, ext_start, out):
-    """out[i0 - ext_start, i1 mod M1, i2 mod M2, c] += norm f_c g0 g1 g2 for every sphere."""
+def _spread(x, st, f, h, M, PP, kind, shape, beta, norm, ext_start, out):
+    """out[i0 - ext_start, i1 mod M1, i2 mod M2, c] += norm f_c w0 w1 w2 for every sphere.
+
+    x (n, 3) sorted positions (a), st (n, 3) window starts, f (n, 3) forces,
+    out (n_ext, M1, M2, 3) extended grid buffer (summed into).  The innermost
+    loop runs over the 3 P2 contiguous values (z, component) of one grid row,
+    an axpy the compiler vectorises; a window that wraps around the z axis or
+    is folded (P2 > M2) takes the indexed path.
+    """
     n = x.shape[0]
     M1 = M[1]
     M2 = M[2]
     P0 = PP[0]
     P1 = PP[1]
     P2 = PP[2]
+    w0 = np.empty(P0)
+    w1 = np.empty(P1)
+    w2 = np.empty(P2)
     i1 = np.empty(max(P1, M1), np.int64)
     i2 = np.empty(max(P2, M2), np.int64)
     v1 = np.empty(max(P1, M1))
     v2 = np.empty(max(P2, M2))
+    fw = np.empty(3 * max(P2, M2))
+    flat = out.reshape((out.shape[0], M1, 3 * M2))
     for p in range(n):
         s0 = st[p, 0]
         s1 = st[p, 1]
         s2 = st[p, 2]
-        w0 = _window_1d(x[p, 0], s0, h[0], P0, alpha)
-        n1 = _axis_points(_window_1d(x[p, 1], s1, h[1], P1, alpha), s1, P1, M1, i1, v1)
-        n2 = _axis_points(_window_1d(x[p, 2], s2, h[2], P2, alpha), s2, P2, M2, i2, v2)
+        _window_1d(x[p, 0], s0, h[0], P0, kind, shape[0], beta, w0)
+        _window_1d(x[p, 1], s1, h[1], P1, kind, shape[1], beta, w1)
+        _window_1d(x[p, 2], s2, h[2], P2, kind, shape[2], beta, w2)
+        n1 = _axis_points(w1, s1, P1, M1, i1, v1)
+        n2 = _axis_points(w2, s2, P2, M2, i2, v2)
         f0 = norm * f[p, 0]
         f1 = norm * f[p, 1]
         f2 = norm * f[p, 2]
+        for c in range(n2):
+            fw[3 * c] = f0 * v2[c]
+            fw[3 * c + 1] = f1 * v2[c]
+            fw[3 * c + 2] = f2 * v2[c]
+        base = 3 * i2[0]
+        contiguous = P2 <= M2 and i2[0] + P2 <= M2
+        m3 = 3 * n2
+        um3 = np.uint64(m3)
+        ubase = np.uint64(base)
         for a in range(P0):
             ia = s0 + a - ext_start
             for b in range(n1):
                 wab = w0[a] * v1[b]
-                jb = i1[b]
-                row = out[ia, jb]
-                for c in range(n2):
-                    w = wab * v2[c]
-                    kc = i2[c]
-                    row[kc, 0] += f0 * w
-                    row[kc, 1] += f1 * w
-                    row[kc, 2] += f2 * w
+                row = flat[ia, i1[b]]
+                if contiguous:
+                    # unsigned indices: no negative-index wrap-around test, so
+                    # LLVM vectorises the loop
+                    for q in range(um3):
+                        row[ubase + q] += wab * fw[q]
+                else:
+                    for c in range(n2):
+                        kc = 3 * i2[c]
+                        row[kc] += wab * fw[3 * c]
+                        row[kc + 1] += wab * fw[3 * c + 1]
+                        row[kc + 2] += wab * fw[3 * c + 2]
 
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
-def _gather(x, st, grid, h, M, PP, alpha, norm, ext_start, u):
-    """u[p, c] = norm * sum over the window of grid[..., c] g0 g1 g2."""
+def _gather(x, st, grid, h, M, PP, kind, shape, beta, norm, ext_start, u):
+    """u[p, c] = norm * sum over the window of grid[..., c] w0 w1 w2.
+
+    Arguments as `_spread`, grid (n_ext, M1, M2, 3) read only, u (n, 3)
+    output.  The window's rows are accumulated into a 3 P2 vector first (a
+    vectorised loop over contiguous memory), then weighted along z.
+    """
     n = x.shape[0]
     M1 = M[1]
     M2 = M[2]
     P0 = PP[0]
     P1 = PP[1]
     P2 = PP[2]
+    w0 = np.empty(P0)
+    w1 = np.empty(P1)
+    w2 = np.empty(P2)
     i1 = np.empty(max(P1, M1), np.int64)
     i2 = np.empty(max(P2, M2), np.int64)
     v1 = np.empty(max(P1, M1))
     v2 = np.empty(max(P2, M2))
+    acc = np.empty(3 * max(P2, M2))
+    flat = grid.reshape((grid.shape[0], M1, 3 * M2))
     for p in range(n):
         s0 = st[p, 0]
         s1 = st[p, 1]
         s2 = st[p, 2]
-        w0 = _window_1d(x[p, 0], s0, h[0], P0, alpha)
-        n1 = _axis_points(_window_1d(x[p, 1], s1, h[1], P1, alpha), s1, P1, M1, i1, v1)
-        n2 = _axis_points(_window_1d(x[p, 2], s2, h[2], P2, alpha), s2, P2, M2, i2, v2)
-        u0 = 0.0
-        u1 = 0.0
-        u2 = 0.0
+        _window_1d(x[p, 0], s0, h[0], P0, kind, shape[0], beta, w0)
+        _window_1d(x[p, 1], s1, h[1], P1, kind, shape[1], beta, w1)
+        _window_1d(x[p, 2], s2, h[2], P2, kind, shape[2], beta, w2)
+        n1 = _axis_points(w1, s1, P1, M1, i1, v1)
+        n2 = _axis_points(w2, s2, P2, M2, i2, v2)
+        base = 3 * i2[0]
+        contiguous = P2 <= M2 and i2[0] + P2 <= M2
+        m3 = 3 * n2
+        um3 = np.uint64(m3)
+        ubase = np.uint64(base)
+        for q in range(m3):
+            acc[q] = 0.0
         for a in range(P0):
             ia = s0 + a - ext_start
             for b in range(n1):
                 wab = w0[a] * v1[b]
-                jb = i1[b]
-                row = grid[ia, jb]
-                for c in range(n2):
-                    w = wab * v2[c]
-                    kc = i2[c]
-                    u0 += row[kc, 0] * w
-                    u1 += row[kc, 1] * w
-                    u2 += row[kc, 2] * w
+                row = flat[ia, i1[b]]
+                if contiguous:
+                    for q in range(um3):
+                        acc[q] += wab * row[ubase + q]
+                else:
+                    for c in range(n2):
+                        kc = 3 * i2[c]
+                        acc[3 * c] += wab * row[kc]
+                        acc[3 * c + 1] += wab * row[kc + 1]
+                        acc[3 * c + 2] += wab * row[kc + 2]
+        u0 = 0.0
+        u1 = 0.0
+        u2 = 0.0
+        for c in range(n2):
+            u0 += acc[3 * c] * v2[c]
+            u1 += acc[3 * c + 1] * v2[c]
+            u2 += acc[3 * c + 2] * v2[c]
         u[p, 0] = norm * u0
         u[p, 1] = norm * u1
         u[p, 2] = norm * u2
@@ -211,7 +285,7 @@ class ReciprocalEwald:
     ----------
     comm : petsc4py Comm or mpi4py Comm (all ranks of the operator)
     box_lengths : (3,) side lengths (a)
-    params : EwaldParameters (uses xi, grid, support, eta)
+    params : EwaldParameters (uses window, xi, grid, support, eta or beta, k_max)
 
     Call `set_positions(x_local)` once per configuration and then
     `apply(f_local)` collectively: positions and forces (n_local, 3) of the
@@ -226,9 +300,23 @@ class ReciprocalEwald:
         self.M = np.array(params.grid, dtype=np.int64)
         self.h = self.L / self.M
         self.PP = np.array(params.support_axes, dtype=np.int64)
-        xi, eta = params.xi, params.eta
-        self.alpha = 2.0 * xi * xi / eta
-        self.gnorm = (2.0 * xi * xi / (np.pi * eta)) ** 1.5
+        xi = params.xi
+        if params.window == "es":
+            # per axis half-width P_i h_i / 2: the tensor-product window need
+            # not be isotropic, its transform is deconvolved axis by axis
+            self.kind = _ES
+            self.beta = float(params.beta)
+            self.shape = 2.0 / (self.PP * self.h)
+            # normalised to unit integral per axis (the transform at k = 0 is 1)
+            self.wnorm = float(1.0 / np.prod([es_fourier(np.zeros(1), 0.5 * P * h, self.beta)[0]
+                                              for P, h in zip(self.PP, self.h)]))
+        else:
+            eta = params.eta
+            self.kind = _GAUSSIAN
+            self.beta = 0.0
+            self.shape = np.full(3, 2.0 * xi * xi / eta)
+            self.wnorm = (2.0 * xi * xi / (np.pi * eta)) ** 1.5
+        self._stage_hook = None     # bench/profile_reciprocal.py times the stages through it
         # FFTW_ESTIMATE: a deterministic plan.  FFTW_MEASURE times candidate
         # plans and may pick a different one in each process, which changes
         # the last bits of the result and breaks bit-identical restarts.
@@ -263,21 +351,39 @@ class ReciprocalEwald:
         self._spec_v = [np.asarray(a) for a in self._spec]
         self._build_multiplier()
 
-    def _build_multiplier(self):
-        xi, eta = self.params.xi, self.params.eta
+    def _axis_wavenumbers(self):
+        """Local spectral slab's wave numbers (1/a) per axis, broadcastable to its shape."""
         ks = self.fft.local_slice(True)
         kx = 2 * np.pi * np.fft.fftfreq(self.M[0], d=1.0 / self.M[0]) / self.L[0]
         ky = 2 * np.pi * np.fft.fftfreq(self.M[1], d=1.0 / self.M[1]) / self.L[1]
         kz = 2 * np.pi * np.arange(self.M[2] // 2 + 1) / self.L[2]
-        kx = kx[ks[0]][:, None, None]
-        ky = ky[ks[1]][None, :, None]
-        kz = kz[ks[2]][None, None, :]
+        return kx[ks[0]][:, None, None], ky[ks[1]][None, :, None], kz[ks[2]][None, None, :]
+
+    def _build_multiplier(self):
+        """scale(k): m(k) divided by both windows' transforms; khat = k/|k| (local slab)."""
+        xi = self.params.xi
+        kx, ky, kz = self._axis_wavenumbers()
         k2 = kx * kx + ky * ky + kz * kz
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             q = k2 / (4 * xi * xi)
-            m = 6 * np.pi * (1 - k2 / 3) * (1 + q + 2 * q * q) * np.exp(-q) / k2
-            # divide out the two Gaussian windows, exp(-eta k^2/8xi^2) each
-            scale = m * np.exp(eta * q)
+            if self.kind == _GAUSSIAN:
+                m = 6 * np.pi * (1 - k2 / 3) * (1 + q + 2 * q * q) * np.exp(-q) / k2
+                # divide out the two Gaussian windows, exp(-eta k^2/8xi^2) each
+                scale = m * np.exp(self.params.eta * q)
+            else:
+                kmax = self.params.k_max
+                inside = k2 <= kmax * kmax
+                m = 6 * np.pi * (1 - k2 / 3) * (1 + q + 2 * q * q) * np.exp(-q) / k2
+                # normalised 1D transforms (1 at k = 0), one per axis, computed
+                # once for this axis' grid wave numbers; squared because spreading
+                # and interpolation both apply the window
+                hat = [es_fourier(kk, 0.5 * P * h, self.beta) / es_fourier(np.zeros(1), 0.5 * P * h, self.beta)[0]
+                       for kk, P, h in zip((kx, ky, kz), self.PP, self.h)]
+                deconv = (hat[0] * hat[1] * hat[2]) ** 2
+                # modes beyond k_max are dropped: there the transform is small and
+                # dividing by it would amplify aliasing; the truncation error of
+                # dropping them is est_recip
+                scale = np.where(inside, m / np.where(inside, deconv, 1.0), 0.0)
             scale[k2 == 0] = 0.0          # k = 0 excluded: zero mean fluid velocity
             inv_k = np.where(k2 > 0, 1.0 / np.sqrt(k2), 0.0)
         self.scale = np.ascontiguousarray(scale)
@@ -374,19 +480,27 @@ class ReciprocalEwald:
 
         `set_positions` must have been called for the current configuration.
         """
+        hook = self._stage_hook
+        t = hook("start", 0.0) if hook else 0.0
         f = np.ascontiguousarray(np.asarray(f_local, dtype=np.float64)[self._order])
         x, st = self._x, self._st
         ext = np.zeros((self._n_ext, self.M[1], self.M[2], 3))
         if x.shape[0]:
-            _spread(x, st, f, self.h, self.M, self.PP, self.alpha, self.gnorm, self._ext_start, ext)
+            _spread(x, st, f, self.h, self.M, self.PP, self.kind, self.shape, self.beta, self.wnorm,
+                    self._ext_start, ext)
+        t = hook("spread", t) if hook else t
         self._fold(ext, self._plan)
+        del ext
+        t = hook("fold", t) if hook else t
         for c in range(3):
             if self._serial:
                 self._fwd[c]()                       # input_array -> output_array (= _spec[c])
             else:
                 self.fft.forward(self._real[c], self._spec[c], normalize=False)
+        t = hook("fft", t) if hook else t
         H0, H1, H2 = self._spec_v
         _project_scale(H0, H1, H2, self.khat[0], self.khat[1], self.khat[2], self.scale)
+        t = hook("scale", t) if hook else t
         for c in range(3):
             if self._serial:
                 b = self._bwd[c]
@@ -394,13 +508,17 @@ class ReciprocalEwald:
                 self._real_v[c][...] = b(normalize=True)
             else:
                 self.fft.backward(self._spec[c], self._real[c], normalize=True)
+        t = hook("ifft", t) if hook else t
         ext = self._unfold(self._plan, self._n_ext)
+        t = hook("unfold", t) if hook else t
         u_sorted = np.zeros((x.shape[0], 3))
         if x.shape[0]:
-            _gather(x, st, ext, self.h, self.M, self.PP, self.alpha,
-                    self.gnorm * float(np.prod(self.h)), self._ext_start, u_sorted)
+            _gather(x, st, ext, self.h, self.M, self.PP, self.kind, self.shape, self.beta,
+                    self.wnorm * float(np.prod(self.h)), self._ext_start, u_sorted)
         u = np.empty_like(u_sorted)
         u[self._order] = u_sorted
+        if hook:
+            hook("gather", t)
         return u
 
     def destroy(self):

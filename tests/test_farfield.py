@@ -151,9 +151,14 @@ def test_parameters_from_one_tolerance_and_by_hand():
     assert coarse.grid == (32, 4, 96) and coarse.support == 6 and coarse.real_cutoff == 3.0
     assert set(coarse.by_hand) == {"xi", "grid", "support", "real_cutoff"}
     assert coarse.est_real > 1e-6          # the report shows the hand-set cut-off is too short
-    # an inconsistent hand-set combination is refused with the reason
+    # an inconsistent hand-set combination is refused with the reason (the
+    # Gaussian window's width parameter eta must stay below 1) ...
     with pytest.raises(fb.InputError, match="eta"):
-        fb.choose_parameters(L, 50, 1e-6, xi=0.5, grid=(8, 4, 16), support=4)
+        fb.choose_parameters(L, 50, 1e-6, xi=0.5, grid=(8, 4, 16), support=4, window="gaussian")
+    # ... the ES window has no such limit: a too coarse hand-set grid and
+    # support are reported through the estimates, like a short cut-off
+    es = fb.choose_parameters(L, 50, 1e-6, xi=0.5, grid=(8, 4, 16), support=4)
+    assert es.window == "es" and es.est_window + es.est_recip > 1e-6
 
 
 # -- bad input: clear errors naming the field, on every rank, no hang ---------------
@@ -210,3 +215,103 @@ def test_fast_matches_direct_dense_small_box(tol):
         ref = (ewald_mobility_matrix(x, Box((L, L, L))) @ F.reshape(-1)).reshape(-1, 3)
         U = fb.apply_mobility(x, L, F, tol=tol, method="fast")
         assert rel_err(U, ref) <= tol
+
+
+# -- spreading windows: ES (default) and Gaussian ------------------------------------
+
+def _fast_apply(x, L, F, params, comm):
+    from fluidbed_mpi.distribution import ParticleLayout
+    from fluidbed_mpi.farfield import FarFieldMobility
+    lay = ParticleLayout.from_positions(comm, x, L)
+    op = FarFieldMobility(lay, x, Box(L), params)
+    try:
+        return op.apply_global(F)
+    finally:
+        op.destroy()
+
+
+def test_es_fourier_transform_against_adaptive_quadrature():
+    from scipy.integrate import quad
+    from fluidbed_mpi.windows import es_fourier, es_kernel
+    for w, beta in [(0.5, 6.0), (3.5, 16.0), (7.0, 30.0)]:
+        k = np.array([0.0, 0.3, 1.0 / w, 2.5 / w, 8.0 / w, 40.0 / w])
+        got = es_fourier(k, w, beta)
+        # independent: adaptive quadrature of the kernel itself in x (not the
+        # theta-substituted form the implementation uses)
+        ref = [2 * quad(lambda s: es_kernel(s / w, beta) * np.cos(kk * s), 0.0, w,
+                        limit=400, epsabs=1e-14, epsrel=1e-13)[0] for kk in k]
+        # quad resolves the square-root edge (where the kernel is exp(-beta))
+        # to ~1e-13 of psi_hat(0); 1e-10 leaves room for both rules' round-off
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10 * got[0])
+
+
+def test_es_fourier_transform_large_beta_asymptotics():
+    from fluidbed_mpi.windows import es_fourier
+    # Laplace's method: exp(beta (sqrt(1 - z^2) - 1)) ~ exp(-beta z^2/2) (1 - beta z^4/8 ...),
+    # so psi_hat(0) / (w sqrt(2 pi / beta)) = 1 - 3/(8 beta) - (15/128)/beta^2 + O(beta^-3);
+    # the bound 1/beta^3 covers the next term (the remainder measured at beta = 20 is -0.0055/beta^2 ~ -0.11/beta^3)
+    for beta in (20.0, 50.0, 200.0):
+        r = es_fourier(np.zeros(1), 2.0, beta)[0] / (2.0 * np.sqrt(2 * np.pi / beta))
+        assert abs(r - (1 - 3 / (8 * beta) - 15 / 128 / beta**2)) < 1.0 / beta**3
+
+
+def test_window_is_a_reported_knob():
+    L = (34.0, 2.0, 100.0)
+    es = fb.choose_parameters(L, 50, 1e-6)
+    ga = fb.choose_parameters(L, 50, 1e-6, window="gaussian")
+    assert es.window == "es" and ga.window == "gaussian"
+    assert "window=es" in es.describe() and "window=gaussian" in ga.describe()
+    assert es.to_dict()["window"] == "es" and ga.to_dict()["window"] == "gaussian"
+    assert es.beta > 0 and es.upsampling > 1 and ga.beta == 0.0
+    # ES: P points on every axis (tensor product); the Gaussian widens finer axes
+    assert es.support_axes == (es.support,) * 3
+    with pytest.raises(fb.InputError, match="window"):
+        fb.choose_parameters(L, 50, 1e-6, window="bspline")
+    # a hand-set ES support is kept; sigma and grid are still chosen for tol
+    p = fb.choose_parameters(L, 50, 1e-6, support=12)
+    assert p.support == 12 and "support" in p.by_hand and p.est_window <= 1e-6 / 5
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("window", ["es", "gaussian"])
+@pytest.mark.parametrize("name", ["cube", "thesis_cell"])
+@pytest.mark.parametrize("tol", [1e-2, 1e-4, 1e-6, 1e-8])
+def test_fast_matches_direct_both_windows(window, name, tol):
+    x, box = config(name, n=40, seed=8)
+    rng = np.random.default_rng(4)
+    M = ewald_mobility_matrix(x, box)
+    params = fb.choose_parameters(box.lengths, x.shape[0], tol, window=window)
+    assert params.window == window
+    for F in (rng.standard_normal(x.shape), np.tile([0.0, 0.0, -1.0], (x.shape[0], 1))):
+        ref = (M @ F.reshape(-1)).reshape(-1, 3)
+        U = _fast_apply(x, box.lengths, F, params, PETSc.COMM_WORLD)
+        # the requested tolerance is a relative 2-norm bound on the velocities
+        assert rel_err(U, ref) <= tol
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("window", ["es", "gaussian"])
+def test_both_windows_same_result_on_one_and_all_ranks(window):
+    x, box = config("thesis_cell", n=60, seed=9)
+    F = np.random.default_rng(1).standard_normal(x.shape)
+    params = fb.choose_parameters(box.lengths, x.shape[0], 1e-6, window=window)
+    U_all = _fast_apply(x, box.lengths, F, params, PETSc.COMM_WORLD)
+    U_one = _fast_apply(x, box.lengths, F, params, PETSc.COMM_SELF)
+    # same parameters; only the summation order (ghost folding, FFT plan) differs
+    assert rel_err(U_all, U_one) < 1e-12
+
+
+@pytest.mark.parametrize("window", ["es", "gaussian"])
+def test_both_windows_small_dense_box(window):
+    # the phi 0.3, N = 60 cube (grid ~15^3) where the Gaussian calibration once
+    # missed by 6 %: both windows' estimates must hold there too
+    N = 60
+    L = (N * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    F = np.random.default_rng(3).standard_normal((N, 3))
+    for tol in (1e-3, 1e-5, 1e-7):
+        params = fb.choose_parameters((L, L, L), N, tol, window=window)
+        for seed in (2, 14):
+            x = fb.random_hard_spheres(N, L, seed=seed)
+            ref = (ewald_mobility_matrix(x, Box((L, L, L))) @ F.reshape(-1)).reshape(-1, 3)
+            U = _fast_apply(x, (L, L, L), F, params, PETSc.COMM_SELF)
+            assert rel_err(U, ref) <= tol
