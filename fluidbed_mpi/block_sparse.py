@@ -89,18 +89,24 @@ def pair_row_starts(prow_local: np.ndarray, n_rows: int) -> np.ndarray:
 
 
 def build_block_csr(layout, pair_i, pair_j, rvec, a_off, b_off=None, a_diag=None,
-                    b_diag=None, diag_shift: float = 0.0):
-    """Local rows as block CSR (indptr, indices, values (nnzb, 3, 3)); see `assemble_block_matrix`."""
-    n_rows = layout.n_local
+                    b_diag=None, diag_shift: float = 0.0, rows: tuple | None = None):
+    """Local rows as block CSR (indptr, indices, values (nnzb, 3, 3)); see `assemble_block_matrix`.
+
+    ``rows = (a, b)`` builds only local rows a..b-1 (the pairs must then all
+    belong to them); indptr then has b - a + 1 entries.
+    """
+    a, b = (0, layout.n_local) if rows is None else (int(rows[0]), int(rows[1]))
+    n_rows = b - a
     P = pair_i.size
-    z = np.zeros(P)
+    z = np.zeros(P) if (b_off is None or a_diag is None or b_diag is None) else None
     b_off = z if b_off is None else b_off
     a_diag = z if a_diag is None else a_diag
     b_diag = z if b_diag is None else b_diag
-    prow = layout.iperm[pair_i] - layout.start
+    prow = layout.iperm[pair_i] - (layout.start + a)
     row_start = pair_row_starts(prow, n_rows)
+    del prow
     pcol = layout.iperm[pair_j]
-    diag_col = layout.iperm[layout.owned]
+    diag_col = layout.iperm[layout.owned[a:b]]
     return _block_csr(
         n_rows, row_start, np.ascontiguousarray(pcol), np.ascontiguousarray(rvec),
         np.ascontiguousarray(a_off, dtype=float), np.ascontiguousarray(b_off, dtype=float),
@@ -138,3 +144,33 @@ def assemble_block_matrix(layout, pair_i, pair_j, rvec, a_off, b_off=None, a_dia
     """
     csr = build_block_csr(layout, pair_i, pair_j, rvec, a_off, b_off, a_diag, b_diag, diag_shift)
     return petsc_block_matrix(layout, csr, prefix)
+
+
+def preallocated_block_matrix(layout, d_nnz: np.ndarray, o_nnz: np.ndarray, prefix: str | None = None):
+    """Empty MATMPIBAIJ (bs 3) with room for d_nnz / o_nnz blocks per local block row.
+
+    d_nnz counts blocks in columns this rank owns (including the diagonal),
+    o_nnz the others; upper bounds are fine (clipped to the row lengths).
+    Filled with `insert_block_rows`, then ``assemble()``; caller destroys it.
+    """
+    n = 3 * layout.n_global
+    nl = 3 * layout.n_local
+    d = np.minimum(np.asarray(d_nnz), layout.n_local).astype(PETSc.IntType)
+    o = np.minimum(np.asarray(o_nnz), layout.n_global - layout.n_local).astype(PETSc.IntType)
+    A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3, nnz=(d, o), comm=layout.comm)
+    if prefix:
+        A.setOptionsPrefix(prefix)
+    return A
+
+
+def insert_block_rows(A, layout, rows: tuple, csr):
+    """Insert the block CSR of local rows a..b-1 (from ``build_block_csr(..., rows=(a, b))``) into A.
+
+    Lets a matrix be filled chunk by chunk, so that neither the full pair list
+    nor a full copy of the values exists next to PETSc's own storage.
+    """
+    indptr, indices, values = csr
+    a, b = rows
+    rowmap = (layout.start + np.arange(a, b)).astype(PETSc.IntType)
+    A.setValuesBlockedIJV(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType),
+                          values.reshape(-1), addv=PETSc.InsertMode.INSERT_VALUES, rowmap=rowmap)

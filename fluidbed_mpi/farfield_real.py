@@ -7,8 +7,8 @@
 The self term of the Ewald split is included here, so that
 ``M_inf = M_real + M_recip`` with M_recip the k != 0 reciprocal sum
 (`farfield_reciprocal`).  Each rank assembles the rows of the spheres it owns
-(image-pair cell-list search, compiled assembly) into a MATMPIBAIJ of block
-size 3; nothing is communicated during assembly.
+(image-pair cell-list search, compiled assembly, in chunks of rows) into a
+MATMPIBAIJ of block size 3; nothing is communicated during assembly.
 
 Units: lengths in a; mobility scaled by 6 pi mu a.
 """
@@ -19,9 +19,9 @@ import math
 import numba
 import numpy as np
 
-from .block_sparse import build_block_csr, petsc_block_matrix
+from .block_sparse import build_block_csr, insert_block_rows, preallocated_block_matrix
 from .ewald_parameters import EwaldParameters, self_term
-from .geometry import Box, image_pairs
+from .geometry import Box, image_pair_counts, image_pairs
 
 
 @numba.njit(cache=True)
@@ -50,6 +50,11 @@ def real_space_FG_pairs(d, xi):
     return F, G
 
 
+#: pairs per assembly chunk: the chunk's pair list, F, G and block CSR take
+#: ~150 bytes a pair, so 2e6 pairs keep the temporaries near 300 MB whatever N
+CHUNK_PAIRS = 2_000_000
+
+
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
                         prefix: str = "fb_mreal_"):
     """Assemble M_real (including the Ewald self term) for the owned rows.
@@ -64,10 +69,46 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     Returns
     -------
     PETSc Mat (MATMPIBAIJ, bs 3, global size 3N x 3N, symmetric), assembled.
+
+    Memory: one counting pass of the pair search preallocates the matrix,
+    then the owned rows are filled in chunks of about CHUNK_PAIRS pairs.  The
+    peak is PETSc's storage (76 bytes a block) plus one chunk, instead of the
+    full pair list and a full block CSR copy next to PETSc's (at N = 1e5 on
+    one rank 2.7 GB before, docs/farfield_benchmarks.md).
     """
-    pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
-    F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
-    csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi))
-    # the pair list is as large as the matrix: free it before PETSc copies the CSR
-    del pi, pj, r, F, G
-    return petsc_block_matrix(layout, csr, prefix=prefix)
+    rc = float(params.real_cutoff)
+    owned = layout.owned
+    is_local = np.zeros(layout.n_global, np.int64)
+    is_local[owned] = 1
+    counts = image_pair_counts(positions, box, rc, owned, is_local)      # (n_local, 2)
+    if counts.shape[1] == 1:                                             # no partner owned elsewhere
+        counts = np.concatenate([counts, np.zeros_like(counts)], axis=1)
+    # +1: the diagonal block is always stored (the self term lives there)
+    A = preallocated_block_matrix(layout, 1 + counts[:, 1], counts[:, 0], prefix=prefix)
+    per_row = counts.sum(axis=1)
+    bounds = _chunk_bounds(per_row, CHUNK_PAIRS)
+    shift = self_term(params.xi)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        pi, pj, r = image_pairs(positions, box, rc, rows=owned[a:b])
+        F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
+        csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=shift, rows=(a, b))
+        del pi, pj, r, F, G
+        insert_block_rows(A, layout, (a, b), csr)
+        del csr
+    A.assemble()
+    return A
+
+
+def _chunk_bounds(per_row: np.ndarray, max_pairs: int) -> list:
+    """Row boundaries [0, ..., n] of consecutive chunks holding <= max_pairs pairs (>= 1 row each)."""
+    n = per_row.size
+    if n == 0:
+        return [0, 0]
+    cum = np.cumsum(per_row)
+    bounds = [0]
+    while bounds[-1] < n:
+        a = bounds[-1]
+        base = cum[a - 1] if a > 0 else 0
+        b = int(np.searchsorted(cum, base + max_pairs, side="right"))
+        bounds.append(max(b, a + 1) if b < n else n)
+    return bounds

@@ -11,7 +11,7 @@ evaluated by the spectral Ewald method (Lindbo & Tornberg 2010):
    "exponential of semicircle" (ES) tensor product psi_0(x) psi_1(y) psi_2(z),
    psi_i(s) = exp(beta (sqrt(1 - (s/w_i)^2) - 1)), w_i = P h_i / 2
    (Fourier transform by quadrature, per axis);
-2. FFT (FFTW through mpi4py-fft, grid distributed in slabs along x);
+2. FFT (FFTW; real grid distributed in slabs along x, `slab_fft`);
 3. multiply by m(k) divided by the two windows' transforms ("deconvolution")
    and project with (I - kk/k^2); drop k = 0.  Gaussian: the factor is
    m(k) exp(+eta k^2 / 4 xi^2) on every grid mode.  ES: the factor is
@@ -34,9 +34,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 from mpi4py import MPI
-from mpi4py_fft import PFFT, fftw, newDistArray
 
 from .ewald_parameters import EwaldParameters
+from .slab_fft import make_fft
 from .windows import es_fourier
 
 #: window kinds as passed to the compiled kernels
@@ -317,43 +317,20 @@ class ReciprocalEwald:
             self.shape = np.full(3, 2.0 * xi * xi / eta)
             self.wnorm = (2.0 * xi * xi / (np.pi * eta)) ** 1.5
         self._stage_hook = None     # bench/profile_reciprocal.py times the stages through it
-        # FFTW_ESTIMATE: a deterministic plan.  FFTW_MEASURE times candidate
-        # plans and may pick a different one in each process, which changes
-        # the last bits of the result and breaks bit-identical restarts.
-        self.fft = PFFT(self.mpi, tuple(int(m) for m in self.M), axes=(0, 1, 2), dtype=np.float64,
-                        grid=(-1, 1, 1), backend="fftw", planner_effort="FFTW_ESTIMATE")
-        rs = self.fft.local_slice(False)
-        self.plane_start, self.plane_end = rs[0].start, rs[0].stop
+        self.fft = make_fft(self.mpi, self.M)
+        self.plane_start, self.plane_end = self.fft.real_planes
         # who owns each x-plane of the real-space grid
         ranges = self.mpi.allgather((self.plane_start, self.plane_end))
         self.plane_owner = np.empty(self.M[0], dtype=np.int64)
         for r, (a, b) in enumerate(ranges):
             self.plane_owner[a:b] = r
-        self._serial = self.mpi.Get_size() == 1
-        if not self._serial:
-            self._real = [newDistArray(self.fft, False) for _ in range(3)]
-            self._spec = [newDistArray(self.fft, True) for _ in range(3)]
-        else:
-            # one rank: plain FFTW 3-D plans (one call each) instead of PFFT's
-            # sequence of 1-D transforms and transposes: ~2x faster on small grids
-            shape = tuple(int(m) for m in self.M)
-            flags = (fftw.FFTW_ESTIMATE,)      # deterministic plan (see above)
-            self._fwd, self._bwd = [], []
-            for c in range(3):
-                f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=flags)
-                b = fftw.irfftn(f.output_array.copy(), s=shape, axes=(0, 1, 2), flags=flags)
-                self._fwd.append(f)
-                self._bwd.append(b)
-            self._real = [f.input_array for f in self._fwd]
-            self._spec = [f.output_array for f in self._fwd]
-        # plain ndarray views for indexing (DistArray indexing is restricted)
-        self._real_v = [np.asarray(a) for a in self._real]
-        self._spec_v = [np.asarray(a) for a in self._spec]
+        self._real_v = self.fft.real
+        self._spec_v = self.fft.spec
         self._build_multiplier()
 
     def _axis_wavenumbers(self):
         """Local spectral slab's wave numbers (1/a) per axis, broadcastable to its shape."""
-        ks = self.fft.local_slice(True)
+        ks = self.fft.spec_slices
         kx = 2 * np.pi * np.fft.fftfreq(self.M[0], d=1.0 / self.M[0]) / self.L[0]
         ky = 2 * np.pi * np.fft.fftfreq(self.M[1], d=1.0 / self.M[1]) / self.L[1]
         kz = 2 * np.pi * np.arange(self.M[2] // 2 + 1) / self.L[2]
@@ -416,7 +393,7 @@ class ReciprocalEwald:
                     sent_to_self=sent_to_self, recv_from_other=recv_src != rank)
 
     def _fold(self, ext, plan):
-        """Sum the extended buffer (n_ext, M1, M2, 3) onto the owned planes (self._real).
+        """Sum the extended buffer (n_ext, M1, M2, 3) onto the owned planes (self._real_v).
 
         Planes this rank owns are added in place (compiled loop); only planes
         owned by other ranks travel, with one Alltoallv.
@@ -492,22 +469,12 @@ class ReciprocalEwald:
         self._fold(ext, self._plan)
         del ext
         t = hook("fold", t) if hook else t
-        for c in range(3):
-            if self._serial:
-                self._fwd[c]()                       # input_array -> output_array (= _spec[c])
-            else:
-                self.fft.forward(self._real[c], self._spec[c], normalize=False)
+        self.fft.forward()
         t = hook("fft", t) if hook else t
         H0, H1, H2 = self._spec_v
         _project_scale(H0, H1, H2, self.khat[0], self.khat[1], self.khat[2], self.scale)
         t = hook("scale", t) if hook else t
-        for c in range(3):
-            if self._serial:
-                b = self._bwd[c]
-                b.input_array[...] = self._spec_v[c]   # c2r transforms overwrite their input
-                self._real_v[c][...] = b(normalize=True)
-            else:
-                self.fft.backward(self._spec[c], self._real[c], normalize=True)
+        self.fft.backward()
         t = hook("ifft", t) if hook else t
         ext = self._unfold(self._plan, self._n_ext)
         t = hook("unfold", t) if hook else t
@@ -523,4 +490,4 @@ class ReciprocalEwald:
 
     def destroy(self):
         self.fft.destroy()
-        self._real = self._spec = None
+        self._real_v = self._spec_v = None

@@ -224,6 +224,57 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
     return npair
 
 
+@numba.njit(cache=True)
+def _pair_row_counts(x, L, nc, D, cutoff, rows, head, nxt, cell_of, group, out):
+    """out[k, group[j]] += 1 for every image pair (rows[k], j) within cutoff (same visit as _pair_search)."""
+    rc2 = cutoff * cutoff
+    for kk in range(rows.shape[0]):
+        i = rows[kk]
+        xi0 = x[i, 0]
+        xi1 = x[i, 1]
+        xi2 = x[i, 2]
+        for d0 in range(-D[0], D[0] + 1):
+            t0 = cell_of[i, 0] + d0
+            c0 = t0 % nc[0]
+            s0 = (t0 - c0) // nc[0]
+            for d1 in range(-D[1], D[1] + 1):
+                t1 = cell_of[i, 1] + d1
+                c1 = t1 % nc[1]
+                s1 = (t1 - c1) // nc[1]
+                for d2 in range(-D[2], D[2] + 1):
+                    t2 = cell_of[i, 2] + d2
+                    c2 = t2 % nc[2]
+                    s2 = (t2 - c2) // nc[2]
+                    j = head[(c0 * nc[1] + c1) * nc[2] + c2]
+                    while j >= 0:
+                        if not (j == i and s0 == 0 and s1 == 0 and s2 == 0):
+                            r0 = (x[j, 0] - xi0) + s0 * L[0]
+                            r1 = (x[j, 1] - xi1) + s1 * L[1]
+                            r2 = (x[j, 2] - xi2) + s2 * L[2]
+                            if r0 * r0 + r1 * r1 + r2 * r2 < rc2:
+                                out[kk, group[j]] += 1
+                        j = nxt[j]
+
+
+def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, group) -> np.ndarray:
+    """Per row, the number of image pairs within ``cutoff``, split by the partner's group.
+
+    Parameters as `image_pairs`; group : (N,) int64 in 0..G-1 for every sphere.
+    Returns (len(rows), G) int64: counts[k, g] pairs (rows[k], j) with group[j] == g
+    (images of the same j counted separately).  Used to preallocate a sparse
+    matrix before filling it chunk by chunk, without storing the pair list.
+    """
+    x = np.ascontiguousarray(positions, dtype=np.float64)
+    L = box.L
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    group = np.ascontiguousarray(group, dtype=np.int64)
+    nc, D = _cell_geometry(L, float(cutoff))
+    head, nxt, cell_of = _build_cells(x, L, nc)
+    out = np.zeros((rows.size, int(group.max()) + 1 if group.size else 1), np.int64)
+    _pair_row_counts(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, group, out)
+    return out
+
+
 def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
     """All periodic image pairs closer than ``cutoff``.
 

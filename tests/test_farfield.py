@@ -315,3 +315,54 @@ def test_both_windows_small_dense_box(window):
             ref = (ewald_mobility_matrix(x, Box((L, L, L))) @ F.reshape(-1)).reshape(-1, 3)
             U = _fast_apply(x, (L, L, L), F, params, PETSc.COMM_SELF)
             assert rel_err(U, ref) <= tol
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("kind", ["auto", "pencil"])
+def test_distributed_fft_matches_numpy(kind):
+    from fluidbed_mpi.slab_fft import PencilFFT, make_fft
+    mpi = MPI.COMM_WORLD
+    M = (7, 5, 6)           # odd sizes: uneven slabs on 2 ranks
+    data = np.random.default_rng(0).standard_normal((3,) + M)
+    fft = make_fft(mpi, M) if kind == "auto" else PencilFFT(mpi, M)
+    try:
+        x0, x1 = fft.real_planes
+        for c in range(3):
+            fft.real[c][...] = data[c, x0:x1]
+        fft.forward()
+        ref = np.fft.rfftn(data, axes=(1, 2, 3))
+        err_f = max(np.max(np.abs(fft.spec[c] - ref[c][fft.spec_slices])) for c in range(3))
+        fft.backward()
+        err_b = max(np.max(np.abs(fft.real[c] - data[c, x0:x1])) for c in range(3))
+    finally:
+        fft.destroy()
+    # O(1) data, 210 points: round-off of a few 1e-15 per value
+    assert mpi.allreduce(err_f, op=MPI.MAX) < 1e-12
+    assert mpi.allreduce(err_b, op=MPI.MAX) < 1e-12
+
+
+@pytest.mark.mpi
+def test_real_space_assembly_in_chunks_matches_one_chunk(monkeypatch):
+    from fluidbed_mpi import farfield_real
+    from fluidbed_mpi.distribution import ParticleLayout
+    x, box = config("slab", n=40, seed=4)
+    params = fb.choose_parameters(box.lengths, 40, 1e-6)
+    lay = ParticleLayout.from_positions(PETSc.COMM_WORLD, x, box.lengths)
+    A = farfield_real.assemble_real_space(lay, x, box, params)
+    monkeypatch.setattr(farfield_real, "CHUNK_PAIRS", 7)       # many chunks, some of one row
+    B = farfield_real.assemble_real_space(lay, x, box, params)
+    try:
+        v = lay.create_vec()
+        v.setArray(np.random.default_rng(0).standard_normal(3 * lay.n_local))
+        ya, yb = lay.create_vec(), lay.create_vec()
+        A.mult(v, ya)
+        B.mult(v, yb)
+        # same blocks, same order of summation within each block: identical
+        assert MPI.COMM_WORLD.allreduce(float(np.max(np.abs(ya.getArray() - yb.getArray()))
+                                              if lay.n_local else 0.0), op=MPI.MAX) == 0.0
+        assert A.getInfo()["nz_used"] == B.getInfo()["nz_used"]
+        for w in (v, ya, yb):
+            w.destroy()
+    finally:
+        A.destroy()
+        B.destroy()

@@ -1,0 +1,203 @@
+"""Distributed real-to-complex 3-D FFTs of three grid components, on x-slabs.
+
+The reciprocal Ewald operator transforms three real fields (the force
+components) forward and three back per apply.  Three implementations share
+one interface (``real``, ``spec``: lists of the three local arrays;
+``real_planes``: the owned x-planes; ``spec_slices``: the local spectral block;
+``forward()``, ``backward()``, ``destroy()``):
+
+* `SerialFFT`, one rank: one FFTW 3-D plan per component and direction.
+* `SlabFFT`, several ranks: real space in x-slabs, spectral space in y-slabs.
+  Forward = batched 2-D r2c FFT over (y, z) of the owned x-planes, one global
+  transpose (a single Alltoallv carrying all three components), batched 1-D
+  FFT along x; backward in reverse.  Against mpi4py-fft's PFFT (1-D
+  transforms and one transpose per component and direction) this halves the
+  number of passes over memory and the number of collectives: measured at
+  168^3 on 2 ranks it was the reason the reciprocal part did not speed up
+  (docs/farfield_benchmarks.md).
+* `PencilFFT`, fallback through mpi4py-fft when a slab split is impossible
+  (fewer x- or y-planes than ranks).
+
+All plans use FFTW_ESTIMATE: FFTW_MEASURE times candidate plans and may pick a
+different one in each process, which changes the last bits of the result and
+breaks bit-identical restarts.  The backward transform is normalised by
+1/(M0 M1 M2).
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from mpi4py_fft import PFFT, fftw, newDistArray
+
+_FLAGS = (fftw.FFTW_ESTIMATE,)
+
+
+def split_range(n: int, parts: int) -> np.ndarray:
+    """Boundaries (parts + 1,) of a split of range(n) into near-equal consecutive blocks."""
+    base, extra = divmod(n, parts)
+    sizes = np.full(parts, base, dtype=np.int64)
+    sizes[:extra] += 1
+    return np.concatenate([[0], np.cumsum(sizes)])
+
+
+class SerialFFT:
+    """One rank: FFTW 3-D plans, grid shape M (3,)."""
+
+    def __init__(self, M):
+        shape = tuple(int(m) for m in M)
+        self.real_planes = (0, shape[0])
+        self.spec_slices = (slice(0, shape[0]), slice(0, shape[1]), slice(0, shape[2] // 2 + 1))
+        self._fwd, self._bwd = [], []
+        for _ in range(3):
+            f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=_FLAGS)
+            b = fftw.irfftn(f.output_array.copy(), s=shape, axes=(0, 1, 2), flags=_FLAGS)
+            self._fwd.append(f)
+            self._bwd.append(b)
+        self.real = [f.input_array for f in self._fwd]
+        self.spec = [f.output_array for f in self._fwd]
+
+    def forward(self):
+        for f in self._fwd:
+            f()
+
+    def backward(self):
+        for b, s, r in zip(self._bwd, self.spec, self.real):
+            b.input_array[...] = s                # c2r transforms overwrite their input
+            r[...] = b(normalize=True)
+
+    def destroy(self):
+        self._fwd = self._bwd = self.real = self.spec = None
+
+
+class SlabFFT:
+    """Several ranks: real x-slabs, spectral y-slabs, one transpose per direction.
+
+    Parameters
+    ----------
+    mpi : mpi4py communicator
+    M : (3,) grid points per axis; needs M0 >= ranks and M1 >= ranks
+    """
+
+    def __init__(self, mpi, M):
+        self.mpi = mpi
+        size, rank = mpi.Get_size(), mpi.Get_rank()
+        M0, M1, M2 = (int(m) for m in M)
+        Mh = M2 // 2 + 1
+        self.xb = split_range(M0, size)             # x-planes of each rank (real space)
+        self.yb = split_range(M1, size)             # y-planes of each rank (spectral space)
+        x0, x1 = int(self.xb[rank]), int(self.xb[rank + 1])
+        y0, y1 = int(self.yb[rank]), int(self.yb[rank + 1])
+        self.real_planes = (x0, x1)
+        self.spec_slices = (slice(0, M0), slice(y0, y1), slice(0, Mh))
+        nx, ny = x1 - x0, y1 - y0
+        self._shape = (M0, M1, M2, Mh, nx, ny)
+        self._r2c, self._c2r, self._fx, self._bx = [], [], [], []
+        for _ in range(3):
+            f = fftw.rfftn(fftw.aligned((nx, M1, M2), dtype=np.float64), axes=(1, 2), flags=_FLAGS)
+            b = fftw.irfftn(fftw.aligned((nx, M1, Mh), dtype=np.complex128), s=(M1, M2), axes=(1, 2),
+                            flags=_FLAGS)
+            fx = fftw.fftn(fftw.aligned((M0, ny, Mh), dtype=np.complex128), axes=(0,), flags=_FLAGS)
+            bx = fftw.ifftn(fftw.aligned((M0, ny, Mh), dtype=np.complex128), axes=(0,), flags=_FLAGS)
+            self._r2c.append(f)
+            self._c2r.append(b)
+            self._fx.append(fx)
+            self._bx.append(bx)
+        self.real = [f.input_array for f in self._r2c]
+        self.spec = [fx.output_array for fx in self._fx]
+        # counts (complex values) of the transposes: this rank's block for rank r is
+        # (nx, ny_r, Mh) per component; rank r's block for this rank (nx_r, ny, Mh)
+        ny_r = np.diff(self.yb)
+        nx_r = np.diff(self.xb)
+        self._xy_counts = 3 * nx * ny_r * Mh           # sent forward (received backward)
+        self._yx_counts = 3 * nx_r * ny * Mh           # received forward (sent backward)
+        self._xy_displ = np.concatenate([[0], np.cumsum(self._xy_counts)[:-1]])
+        self._yx_displ = np.concatenate([[0], np.cumsum(self._yx_counts)[:-1]])
+        self._buf_xy = np.empty(int(self._xy_counts.sum()), dtype=np.complex128)
+        self._buf_yx = np.empty(int(self._yx_counts.sum()), dtype=np.complex128)
+
+    def forward(self):
+        """real (owned x-planes) -> spec (all x, owned y), unnormalised."""
+        M0, M1, M2, Mh, nx, ny = self._shape
+        for c in range(3):
+            self._r2c[c]()
+        # pack by destination rank, components inside: (rank, comp, x, y_rank, z)
+        for r in range(len(self.yb) - 1):
+            y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
+            block = self._buf_xy[self._xy_displ[r]:self._xy_displ[r] + self._xy_counts[r]]
+            block = block.reshape(3, nx, y1 - y0, Mh)
+            for c in range(3):
+                block[c] = self._r2c[c].output_array[:, y0:y1, :]
+        self.mpi.Alltoallv([self._buf_xy, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX],
+                           [self._buf_yx, self._yx_counts, self._yx_displ, MPI.C_DOUBLE_COMPLEX])
+        for s in range(len(self.xb) - 1):
+            x0, x1 = int(self.xb[s]), int(self.xb[s + 1])
+            block = self._buf_yx[self._yx_displ[s]:self._yx_displ[s] + self._yx_counts[s]]
+            block = block.reshape(3, x1 - x0, ny, Mh)
+            for c in range(3):
+                self._fx[c].input_array[x0:x1] = block[c]
+        for c in range(3):
+            self._fx[c]()
+
+    def backward(self):
+        """spec -> real, normalised by 1/(M0 M1 M2)."""
+        M0, M1, M2, Mh, nx, ny = self._shape
+        for c in range(3):
+            self._bx[c].input_array[...] = self.spec[c]
+            self._bx[c](normalize=True)
+        for s in range(len(self.xb) - 1):
+            x0, x1 = int(self.xb[s]), int(self.xb[s + 1])
+            block = self._buf_yx[self._yx_displ[s]:self._yx_displ[s] + self._yx_counts[s]]
+            block = block.reshape(3, x1 - x0, ny, Mh)
+            for c in range(3):
+                block[c] = self._bx[c].output_array[x0:x1]
+        self.mpi.Alltoallv([self._buf_yx, self._yx_counts, self._yx_displ, MPI.C_DOUBLE_COMPLEX],
+                           [self._buf_xy, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX])
+        for r in range(len(self.yb) - 1):
+            y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
+            block = self._buf_xy[self._xy_displ[r]:self._xy_displ[r] + self._xy_counts[r]]
+            block = block.reshape(3, nx, y1 - y0, Mh)
+            for c in range(3):
+                self._c2r[c].input_array[:, y0:y1, :] = block[c]
+        for c in range(3):
+            self.real[c][...] = self._c2r[c](normalize=True)
+
+    def destroy(self):
+        self._r2c = self._c2r = self._fx = self._bx = self.real = self.spec = None
+
+
+class PencilFFT:
+    """Fallback through mpi4py-fft's PFFT (x-slabs in real space)."""
+
+    def __init__(self, mpi, M):
+        self.fft = PFFT(mpi, tuple(int(m) for m in M), axes=(0, 1, 2), dtype=np.float64,
+                        grid=(-1, 1, 1), backend="fftw", planner_effort="FFTW_ESTIMATE")
+        rs = self.fft.local_slice(False)
+        self.real_planes = (rs[0].start, rs[0].stop)
+        self.spec_slices = tuple(self.fft.local_slice(True))
+        self._real = [newDistArray(self.fft, False) for _ in range(3)]
+        self._spec = [newDistArray(self.fft, True) for _ in range(3)]
+        # plain ndarray views for indexing (DistArray indexing is restricted)
+        self.real = [np.asarray(a) for a in self._real]
+        self.spec = [np.asarray(a) for a in self._spec]
+
+    def forward(self):
+        for r, s in zip(self._real, self._spec):
+            self.fft.forward(r, s, normalize=False)
+
+    def backward(self):
+        for r, s in zip(self._real, self._spec):
+            self.fft.backward(s, r, normalize=True)
+
+    def destroy(self):
+        self.fft.destroy()
+        self._real = self._spec = self.real = self.spec = None
+
+
+def make_fft(mpi, M):
+    """The fastest applicable implementation for communicator ``mpi`` and grid M (3,)."""
+    size = mpi.Get_size()
+    if size == 1:
+        return SerialFFT(M)
+    if int(M[0]) >= size and int(M[1]) >= size:
+        return SlabFFT(mpi, M)
+    return PencilFFT(mpi, M)
