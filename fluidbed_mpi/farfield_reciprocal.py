@@ -225,6 +225,11 @@ def _gather(x, st, grid, h, M, PP, kind, shape, beta, norm, ext_start, u):
 
 
 @numba.njit(cache=True)
+def _zero(a):
+    a[...] = 0.0
+
+
+@numba.njit(cache=True)
 def _zero3(R0, R1, R2):
     R0[...] = 0.0
     R1[...] = 0.0
@@ -368,35 +373,35 @@ class ReciprocalEwald:
 
     # -- ghost-plane exchange ----------------------------------------------------
     def _plan_exchange(self, ext_start: int, n_ext: int):
-        """For each extended plane, its wrapped index and owner; send lists per rank."""
+        """Who owns each plane of the extended buffer; what travels to and from each rank.
+
+        Only planes owned by other ranks (the ghost planes, P - 1 or so per
+        side) are sent; planes this rank owns are added / copied in place.
+        """
         g = (ext_start + np.arange(n_ext)) % self.M[0]
         owner = self.plane_owner[g]
         size = self.mpi.Get_size()
-        order = np.argsort(owner, kind="stable")
-        counts = np.bincount(owner, minlength=size)
-        send_planes = g[order]                       # wrapped plane ids, grouped by owner
-        recv_counts = np.array(self.mpi.alltoall(list(counts)), dtype=np.int64)
-        rdispl = np.concatenate([[0], np.cumsum(recv_counts)[:-1]])
-        sdispl = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        recv_planes = np.empty(int(recv_counts.sum()), dtype=np.int64)
-        self.mpi.Alltoallv([send_planes, counts, sdispl, MPI.INT64_T],
-                           [recv_planes, recv_counts, rdispl, MPI.INT64_T])
         rank = self.mpi.Get_rank()
         mine = owner == rank
-        # planes that stay on this rank are handled in place, not sent
-        sent_to_self = owner[order] == rank
-        recv_src = np.repeat(np.arange(size), recv_counts)
-        remote = bool(self.mpi.allreduce(int((~mine).sum()), op=MPI.SUM) > 0)
+        ghost = np.flatnonzero(~mine)
+        order = ghost[np.argsort(owner[ghost], kind="stable")]   # ghost planes grouped by owner
+        counts = np.bincount(owner[ghost], minlength=size).astype(np.int64)
+        recv_counts = np.array(self.mpi.alltoall([int(c) for c in counts]), dtype=np.int64)
+        sdispl = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rdispl = np.concatenate([[0], np.cumsum(recv_counts)[:-1]])
+        recv_planes = np.empty(int(recv_counts.sum()), dtype=np.int64)
+        self.mpi.Alltoallv([np.ascontiguousarray(g[order]), counts, sdispl, MPI.INT64_T],
+                           [recv_planes, recv_counts, rdispl, MPI.INT64_T])
+        remote = bool(self.mpi.allreduce(int(ghost.size), op=MPI.SUM) > 0)
         return dict(order=order, counts=counts, sdispl=sdispl, recv_counts=recv_counts,
-                    rdispl=rdispl, recv_planes=recv_planes, remote=remote,
-                    self_ext=np.flatnonzero(mine), self_loc=g[mine] - self.plane_start,
-                    sent_to_self=sent_to_self, recv_from_other=recv_src != rank)
+                    rdispl=rdispl, recv_loc=recv_planes - self.plane_start, remote=remote,
+                    self_ext=np.flatnonzero(mine), self_loc=g[mine] - self.plane_start)
 
     def _fold(self, ext, plan):
         """Sum the extended buffer (n_ext, M1, M2, 3) onto the owned planes (self._real_v).
 
-        Planes this rank owns are added in place (compiled loop); only planes
-        owned by other ranks travel, with one Alltoallv.
+        Planes this rank owns are added in place (compiled loop); only the
+        ghost planes travel, with one Alltoallv.
         """
         R0, R1, R2 = self._real_v
         _zero3(R0, R1, R2)
@@ -404,30 +409,24 @@ class ReciprocalEwald:
         if plan["remote"]:
             per = 3 * int(self.M[1] * self.M[2])
             sendbuf = np.ascontiguousarray(ext[plan["order"]])
-            recvbuf = np.empty((plan["recv_planes"].size, self.M[1], self.M[2], 3))
+            recvbuf = np.empty((plan["recv_loc"].size, self.M[1], self.M[2], 3))
             self.mpi.Alltoallv([sendbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE],
                                [recvbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE])
-            keep = plan["recv_from_other"]
-            _add_planes(recvbuf, np.flatnonzero(keep), plan["recv_planes"][keep] - self.plane_start,
-                        R0, R1, R2)
+            _add_planes(recvbuf, np.arange(plan["recv_loc"].size), plan["recv_loc"], R0, R1, R2)
 
-    def _unfold(self, plan, n_ext):
-        """Copy owned planes of the result back into an extended buffer (n_ext, M1, M2, 3)."""
+    def _unfold(self, plan, ext):
+        """Copy the owned planes of the result and the ghost planes from their owners into ext."""
         R0, R1, R2 = self._real_v
-        ext = np.empty((n_ext, self.M[1], self.M[2], 3))
         _copy_planes(R0, R1, R2, plan["self_loc"], ext, plan["self_ext"])
         if plan["remote"]:
             per = 3 * int(self.M[1] * self.M[2])
-            keep = plan["recv_from_other"]
-            loc = plan["recv_planes"] - self.plane_start
-            sendbuf = np.zeros((loc.size, self.M[1], self.M[2], 3))
-            _copy_planes(R0, R1, R2, loc[keep], sendbuf, np.flatnonzero(keep))
-            recvbuf = np.empty((n_ext, self.M[1], self.M[2], 3))
+            n_send = plan["recv_loc"].size
+            sendbuf = np.empty((n_send, self.M[1], self.M[2], 3))
+            _copy_planes(R0, R1, R2, plan["recv_loc"], sendbuf, np.arange(n_send))
+            recvbuf = np.empty((plan["order"].size, self.M[1], self.M[2], 3))
             self.mpi.Alltoallv([sendbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE],
                                [recvbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE])
-            other = plan["order"][~plan["sent_to_self"]]
-            ext[other] = recvbuf[~plan["sent_to_self"]]
-        return ext
+            ext[plan["order"]] = recvbuf
 
     # -- the operator ---------------------------------------------------------------
     def set_positions(self, x_local: np.ndarray):
@@ -451,6 +450,9 @@ class ReciprocalEwald:
             self._x, self._st = x, st
             self._ext_start, self._n_ext = 0, 0
         self._plan = self._plan_exchange(self._ext_start, self._n_ext)
+        # one extended buffer per configuration, reused by spreading and
+        # interpolation: a fresh 100+ MB array per apply costs its page faults
+        self._ext = np.empty((self._n_ext, self.M[1], self.M[2], 3))
 
     def apply(self, f_local: np.ndarray) -> np.ndarray:
         """Reciprocal-space velocities (n_local, 3) of the owned spheres (collective).
@@ -461,13 +463,13 @@ class ReciprocalEwald:
         t = hook("start", 0.0) if hook else 0.0
         f = np.ascontiguousarray(np.asarray(f_local, dtype=np.float64)[self._order])
         x, st = self._x, self._st
-        ext = np.zeros((self._n_ext, self.M[1], self.M[2], 3))
+        ext = self._ext
+        _zero(ext)
         if x.shape[0]:
             _spread(x, st, f, self.h, self.M, self.PP, self.kind, self.shape, self.beta, self.wnorm,
                     self._ext_start, ext)
         t = hook("spread", t) if hook else t
         self._fold(ext, self._plan)
-        del ext
         t = hook("fold", t) if hook else t
         self.fft.forward()
         t = hook("fft", t) if hook else t
@@ -476,7 +478,7 @@ class ReciprocalEwald:
         t = hook("scale", t) if hook else t
         self.fft.backward()
         t = hook("ifft", t) if hook else t
-        ext = self._unfold(self._plan, self._n_ext)
+        self._unfold(self._plan, ext)
         t = hook("unfold", t) if hook else t
         u_sorted = np.zeros((x.shape[0], 3))
         if x.shape[0]:
@@ -490,4 +492,4 @@ class ReciprocalEwald:
 
     def destroy(self):
         self.fft.destroy()
-        self._real_v = self._spec_v = None
+        self._real_v = self._spec_v = self._ext = None
