@@ -14,9 +14,13 @@ grid silently gives nonsense, so all of them are derived here together:
   (sedimentation), n = N/V the number density;
 * reciprocal truncation error::
 
-      e_recip^2 = n/(8 pi^3) int_kmax^inf 4 pi k^2 (2/3) m(k)^2 dk
+      e_recip^2 = C_k^2 [n/(8 pi^3) int_kmax^inf 4 pi k^2 (2/3) m(k)^2 dk
+                         + (1/(8 pi^3) int_kmax^inf 4 pi k^2 (2/3) m(k) dk)^2]
 
-  with m(k) the scalar part of Mrecip; the grid M_i >= k_max L_i / pi per
+  with m(k) the scalar part of Mrecip (the second term: each sphere's own
+  periodic images, coherent over k), C_k = RECIP_PREFACTOR calibrated against
+  the direct sum (with the ES window the modes beyond k_max are dropped
+  exactly, so this estimate is what the grid is built on); the grid M_i >= k_max L_i / pi per
   axis (Nyquist), so any box shape is covered;
 * window error, for the window chosen (``window=``, `windows.WINDOWS`):
 
@@ -64,12 +68,20 @@ WINDOW_PREFACTOR = 10.0  # prefactor of the window error estimates, calibrated: 
                          # grid 15^3 the measured window error was 5x the estimate with 4.0 (then
                          # 1.06 tol); with 10 it is 0.75-0.87 tol there (tested), 20 cost +35 % at 1e5
 
+RECIP_PREFACTOR = 3.0    # C_k: with the ES window's sharp cut-off the measured truncation error was up to
+                         # 2.2x the bare estimate (N = 40..400 test boxes, tol 1e-2..1e-8); 3 keeps it below tol/5
+
 #: window used when choose_parameters is not told (see module docstring)
 DEFAULT_WINDOW = "es"
-ES_PREFACTOR = 1.5       # C_ES, calibrated: measured window error / estimate with C = 1 was <= 0.60 over the
-                         # test boxes (N = 40, 60, 400; tol 1e-2..1e-8, random and equal forces); 1.5 keeps 2.5x margin
-ES_UPSAMPLING = (1.2, 1.3, 1.4, 1.5, 1.65, 1.8, 2.0)   # sigma values scanned
+ES_PREFACTOR = 2.5       # C_ES, calibrated: measured window error / estimate with C = 1 was <= 1.26 over the
+                         # test boxes (N = 40, 60, 400; tol 1e-2..1e-8, random and equal forces; median 0.22):
+                         # 2.5 keeps a factor 2 margin (bench/calibrate_es_window.py)
+ES_UPSAMPLING = (1.1, 1.15, 1.2, 1.3, 1.4, 1.5, 1.65, 1.8, 2.0)   # sigma values scanned
 ES_SUPPORTS = tuple(range(3, 17))                      # P values scanned
+# beta = f * es_beta(P, sigma) for these f: FINUFFT's beta minimises the largest
+# aliasing error at the grid's edge k_max; the velocity error is dominated by
+# the low modes (m(k) ~ 1/k^2), where a larger beta is more accurate
+ES_BETA_FACTORS = (1.0, 1.1, 1.2)
 
 # Cost model constants (seconds, one core), measured with bench/profile_reciprocal.py and
 # bench/bench_farfield.py at N = 1e5 (1 rank, docs/farfield_benchmarks.md); only their ratios
@@ -79,6 +91,9 @@ COST_FFT = 0.5e-9       # per grid point per log2(points) per scalar transform (
 COST_GRID = 1.5e-8      # per grid point: zeroing, ghost folding, scaling/projection, unfolding
 COST_SPREAD = 2.3e-9    # per particle per window point (3 components), spread or gather
 COST_SPREAD_PARTICLE = 3e-7   # per particle, spread or gather (window weights, set-up of its rows)
+
+
+COST_TIE = 0.03         # relative cost difference treated as a tie (the model is not better than that)
 
 
 def apply_cost(n_blocks: float, grid_points: float, n_particles: int, window_points: float) -> float:
@@ -221,7 +236,10 @@ def recip_error_curve(xi: float, density: float):
     k = np.linspace(1e-3, 14.0 * xi + 4.0, 4000)
     m = reciprocal_scalar(k * k, xi)
     inc = _tail(4 * np.pi * k**2 * (2.0 / 3.0) * m**2, k)
-    return k, np.sqrt(density * inc / (8 * np.pi**3))
+    # the sphere's own image (b = a) adds coherently over k: its dropped modes
+    # shift every velocity by (1/V) sum_{|k| > kmax} (2/3) m(k), whatever the density
+    own = _tail(4 * np.pi * k**2 * (2.0 / 3.0) * m, k) / (8 * np.pi**3)
+    return k, RECIP_PREFACTOR * np.sqrt(density * inc / (8 * np.pi**3) + own**2)
 
 
 def _first_below(x, e, target):
@@ -277,14 +295,13 @@ def choose_parameters(box_lengths, n_particles: int, tol: float = 1e-6, *, xi=No
                           float(tol), xi, real_cutoff, g, support, w)
 
 
-def es_window_error(P: int, sigma: float, kmax: float, hmax: float, xi: float, density: float) -> float:
+def es_window_error(P: int, beta: float, kmax: float, hmax: float, xi: float, density: float) -> float:
     """Estimated relative velocity error of the ES window (see the module docstring).
 
-    P points, shape beta = es_beta(P, sigma), modes |k| <= kmax (1/a) kept on a
-    grid of largest spacing hmax (a); random forces at number density
-    ``density`` (1/a^3).
+    P points, shape beta, modes |k| <= kmax (1/a) kept on a grid of largest
+    spacing hmax (a); random forces at number density ``density`` (1/a^3).
     """
-    u, _, e2_mean = es_alias_table(int(P), float(es_beta(P, sigma)))
+    u, _, e2_mean = es_alias_table(int(P), float(beta))
     k = np.linspace(kmax / 400.0, kmax, 400)
     m = reciprocal_scalar(k * k, xi)
     kh = np.minimum(k * hmax, u[-1])
@@ -422,11 +439,13 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
             ek = float(np.interp(kmax, k, e)) if kmax < k[-1] else 0.0
             Mtot = float(np.prod(M))
             for P in ([int(support)] if support else ES_SUPPORTS):
-                ew = es_window_error(P, sigma, kmax, hmax, x, n)
+                # the most accurate of the scanned shapes for this P
+                ew, beta = min((es_window_error(P, f * es_beta(P, sigma), kmax, hmax, x, n),
+                                float(f * es_beta(P, sigma))) for f in ES_BETA_FACTORS)
                 cost = apply_cost(nblock, Mtot, N_eff, float(P) ** 3)
                 options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
                                     k_max=kmax, est_real=er, est_recip=ek, est_window=ew, eta=0.0,
-                                    cost=cost, support=P, shape=0.0, beta=float(es_beta(P, sigma)),
+                                    cost=cost, support=P, shape=0.0, beta=beta,
                                     upsampling=float(np.pi / (hmax * kmax))))
                 if ew <= target:
                     break          # larger P only costs more at this sigma
@@ -448,7 +467,15 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
         designs = [d for d in (design(x) for x in cands) if d is not None]
         if window == "gaussian":
             designs = [d for d in designs if d["eta"] <= 1.0 + 1e-12] or designs
-        best = min(designs, key=lambda d: d["cost"])
+        cheapest = min(d["cost"] for d in designs)
+        # near-ties in modelled time (within COST_TIE) go to the shortest cut-off:
+        # fewer real-space blocks, less memory (76 bytes a block), and the sparse
+        # part is the one that scales best over ranks
+        # (ES only: the Gaussian's calibration, WINDOW_PREFACTOR, was made with the
+        # plain cheapest choice and has little margin at other xi)
+        tie = COST_TIE if window == "es" else 0.0
+        close = [d for d in designs if d["cost"] <= (1.0 + tie) * cheapest]
+        best = min(close, key=lambda d: (d["real_cutoff"], d["cost"]))
     if window == "gaussian" and best["eta"] > 1.0 + 1e-12:
         raise InputError(
             f"grid = {best['grid']} with support = {best['support']} and xi = {best['xi']:.4g} gives a Gaussian "

@@ -267,17 +267,27 @@ def _copy_planes(R0, R1, R2, src_idx, dst, dst_idx):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _project_scale(H0, H1, H2, k0, k1, k2, scale):
-    """H <- scale (I - khat khat) H, in place, on the local spectral slab."""
+def _project_scale(H0, H1, H2, kx, ky, kz, scale):
+    """H <- scale (I - kk/k^2) H, in place, on the local spectral slab.
+
+    kx, ky, kz: the slab's wave numbers per axis (1D); the unit vectors are
+    formed on the fly instead of being stored as three more slab-sized arrays.
+    Where scale is 0 (k = 0; ES: |k| > k_max) H is just zeroed.
+    """
     n0, n1, n2 = H0.shape
     for i in range(n0):
+        a = kx[i]
         for j in range(n1):
+            b = ky[j]
             for k in range(n2):
-                a = k0[i, j, k]
-                b = k1[i, j, k]
-                c = k2[i, j, k]
-                d = a * H0[i, j, k] + b * H1[i, j, k] + c * H2[i, j, k]
                 s = scale[i, j, k]
+                if s == 0.0:
+                    H0[i, j, k] = 0.0
+                    H1[i, j, k] = 0.0
+                    H2[i, j, k] = 0.0
+                    continue
+                c = kz[k]
+                d = (a * H0[i, j, k] + b * H1[i, j, k] + c * H2[i, j, k]) / (a * a + b * b + c * c)
                 H0[i, j, k] = s * (H0[i, j, k] - a * d)
                 H1[i, j, k] = s * (H1[i, j, k] - b * d)
                 H2[i, j, k] = s * (H2[i, j, k] - c * d)
@@ -342,7 +352,7 @@ class ReciprocalEwald:
         return kx[ks[0]][:, None, None], ky[ks[1]][None, :, None], kz[ks[2]][None, None, :]
 
     def _build_multiplier(self):
-        """scale(k): m(k) divided by both windows' transforms; khat = k/|k| (local slab)."""
+        """scale(k): m(k) divided by both windows' transforms (local slab); k_axes: its wave numbers."""
         xi = self.params.xi
         kx, ky, kz = self._axis_wavenumbers()
         k2 = kx * kx + ky * ky + kz * kz
@@ -367,9 +377,8 @@ class ReciprocalEwald:
                 # dropping them is est_recip
                 scale = np.where(inside, m / np.where(inside, deconv, 1.0), 0.0)
             scale[k2 == 0] = 0.0          # k = 0 excluded: zero mean fluid velocity
-            inv_k = np.where(k2 > 0, 1.0 / np.sqrt(k2), 0.0)
         self.scale = np.ascontiguousarray(scale)
-        self.khat = [np.ascontiguousarray(np.broadcast_to(kk * inv_k, k2.shape)) for kk in (kx, ky, kz)]
+        self.k_axes = [np.ascontiguousarray(kk.reshape(-1)) for kk in (kx, ky, kz)]
 
     # -- ghost-plane exchange ----------------------------------------------------
     def _plan_exchange(self, ext_start: int, n_ext: int):
@@ -474,7 +483,7 @@ class ReciprocalEwald:
         self.fft.forward()
         t = hook("fft", t) if hook else t
         H0, H1, H2 = self._spec_v
-        _project_scale(H0, H1, H2, self.khat[0], self.khat[1], self.khat[2], self.scale)
+        _project_scale(H0, H1, H2, self.k_axes[0], self.k_axes[1], self.k_axes[2], self.scale)
         t = hook("scale", t) if hook else t
         self.fft.backward()
         t = hook("ifft", t) if hook else t

@@ -50,7 +50,10 @@ class SerialFFT:
         self._fwd, self._bwd = [], []
         for _ in range(3):
             f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=_FLAGS)
-            b = fftw.irfftn(f.output_array.copy(), s=shape, axes=(0, 1, 2), flags=_FLAGS)
+            # the backward plan works on the same two arrays: c2r destroys its input,
+            # but the spectrum is recomputed by every forward transform anyway
+            b = fftw.irfftn(f.output_array, s=shape, axes=(0, 1, 2), flags=_FLAGS,
+                            output_array=f.input_array)
             self._fwd.append(f)
             self._bwd.append(b)
         self.real = [f.input_array for f in self._fwd]
@@ -61,9 +64,9 @@ class SerialFFT:
             f()
 
     def backward(self):
-        for b, s, r in zip(self._bwd, self.spec, self.real):
-            b.input_array[...] = s                # c2r transforms overwrite their input
-            r[...] = b(normalize=True)
+        """spec -> real (normalised); destroys spec."""
+        for b in self._bwd:
+            b(normalize=True)
 
     def destroy(self):
         self._fwd = self._bwd = self.real = self.spec = None
@@ -92,12 +95,14 @@ class SlabFFT:
         nx, ny = x1 - x0, y1 - y0
         self._shape = (M0, M1, M2, Mh, nx, ny)
         self._r2c, self._c2r, self._fx, self._bx = [], [], [], []
+        # four arrays per component: the backward plans reuse the forward plans'
+        # arrays (out -> in), since each intermediate is recomputed every apply
         for _ in range(3):
             f = fftw.rfftn(fftw.aligned((nx, M1, M2), dtype=np.float64), axes=(1, 2), flags=_FLAGS)
-            b = fftw.irfftn(fftw.aligned((nx, M1, Mh), dtype=np.complex128), s=(M1, M2), axes=(1, 2),
-                            flags=_FLAGS)
+            b = fftw.irfftn(f.output_array, s=(M1, M2), axes=(1, 2), flags=_FLAGS,
+                            output_array=f.input_array)
             fx = fftw.fftn(fftw.aligned((M0, ny, Mh), dtype=np.complex128), axes=(0,), flags=_FLAGS)
-            bx = fftw.ifftn(fftw.aligned((M0, ny, Mh), dtype=np.complex128), axes=(0,), flags=_FLAGS)
+            bx = fftw.ifftn(fx.output_array, axes=(0,), flags=_FLAGS, output_array=fx.input_array)
             self._r2c.append(f)
             self._c2r.append(b)
             self._fx.append(fx)
@@ -139,11 +144,10 @@ class SlabFFT:
             self._fx[c]()
 
     def backward(self):
-        """spec -> real, normalised by 1/(M0 M1 M2)."""
+        """spec -> real, normalised by 1/(M0 M1 M2); destroys spec."""
         M0, M1, M2, Mh, nx, ny = self._shape
         for c in range(3):
-            self._bx[c].input_array[...] = self.spec[c]
-            self._bx[c](normalize=True)
+            self._bx[c](normalize=True)               # spec -> fx.input_array
         for s in range(len(self.xb) - 1):
             x0, x1 = int(self.xb[s]), int(self.xb[s + 1])
             block = self._buf_yx[self._yx_displ[s]:self._yx_displ[s] + self._yx_counts[s]]
@@ -159,7 +163,7 @@ class SlabFFT:
             for c in range(3):
                 self._c2r[c].input_array[:, y0:y1, :] = block[c]
         for c in range(3):
-            self.real[c][...] = self._c2r[c](normalize=True)
+            self._c2r[c](normalize=True)              # -> real (destroys the r2c output)
 
     def destroy(self):
         self._r2c = self._c2r = self._fx = self._bx = self.real = self.spec = None
