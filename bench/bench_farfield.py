@@ -11,7 +11,8 @@ the error measured against the dense direct Ewald sum (the oracle).
 Run on 1 and 2 ranks:
     mpirun -n 1 .venv/bin/python bench/bench_farfield.py
     mpirun -n 2 .venv/bin/python bench/bench_farfield.py
-Options: --sizes 1000 10000 100000  --error-n 400  --repeat 3
+Options: --sizes 1000 10000 100000  --error-n 400  --repeat 3  --window es|gaussian
+(default: choose_parameters' default window)
 """
 from __future__ import annotations
 
@@ -69,13 +70,17 @@ def main():
     ap.add_argument("--error-n", type=int, default=400)
     ap.add_argument("--tols", type=float, nargs="+", default=[1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--window", default=None, help="spreading window (default: choose_parameters')")
     args = ap.parse_args()
     comm = PETSc.COMM_WORLD
     mpi = comm.tompi4py()
     size = comm.getSize()
     say = print if comm.getRank() == 0 else (lambda *a, **k: None)
+    win = {} if args.window is None else {"window": args.window}
 
-    say(f"## Far-field apply versus N (phi = {args.phi}, tol = {args.tol:g}, cubic box, {size} rank(s))")
+    wname = getattr(fb.choose_parameters((10.0, 10.0, 10.0), 10, args.tol, **win), "window", "gaussian")
+    say(f"## Far-field apply versus N (phi = {args.phi}, tol = {args.tol:g}, cubic box, {size} rank(s), "
+        f"window {wname})")
     say("| N | ranks | setup s | apply s | real s | recip s | blocks/row | grid | P | xi | rc | peak MB (all ranks) |")
     say("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for N in args.sizes:
@@ -85,7 +90,7 @@ def main():
         F = np.random.default_rng(0).standard_normal((N, 3))
         mpi.Barrier()
         t0 = time.perf_counter()
-        params = fb.choose_parameters(box.L, N, args.tol)
+        params = fb.choose_parameters(box.L, N, args.tol, **win)
         layout = ParticleLayout.from_positions(comm, x, box.L)
         op = FarFieldMobility(layout, x, box, params)
         mpi.Barrier()
@@ -112,7 +117,7 @@ def main():
     say("| tol | rel. 2-norm error | max error / max U | setup s | apply s | grid | P | xi | rc |")
     say("|---|---|---|---|---|---|---|---|---|")
     for tol in args.tols:
-        params = fb.choose_parameters(box.L, N, tol)
+        params = fb.choose_parameters(box.L, N, tol, **win)
         layout = ParticleLayout.from_positions(comm, x, box.L)
         t0 = time.perf_counter()
         op = FarFieldMobility(layout, x, box, params)

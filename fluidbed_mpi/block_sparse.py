@@ -157,7 +157,10 @@ def preallocated_block_matrix(layout, d_nnz: np.ndarray, o_nnz: np.ndarray, pref
     nl = 3 * layout.n_local
     d = np.minimum(np.asarray(d_nnz), layout.n_local).astype(PETSc.IntType)
     o = np.minimum(np.asarray(o_nnz), layout.n_global - layout.n_local).astype(PETSc.IntType)
-    A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3, nnz=(d, o), comm=layout.comm)
+    # a rank without rows passes scalars: petsc4py's per-row arrays of length 0
+    # are not accepted there, and the other ranks would then wait in assembly
+    nnz = (d, o) if layout.n_local else (0, 0)
+    A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3, nnz=nnz, comm=layout.comm)
     if prefix:
         A.setOptionsPrefix(prefix)
     return A

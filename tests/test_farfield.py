@@ -366,3 +366,14 @@ def test_real_space_assembly_in_chunks_matches_one_chunk(monkeypatch):
     finally:
         A.destroy()
         B.destroy()
+
+
+@pytest.mark.mpi
+def test_fast_path_with_a_rank_owning_no_sphere():
+    # one sphere on all ranks: the others own nothing (regression: a collective
+    # preallocation with empty per-row arrays once left the owner waiting)
+    L = 12.0
+    U = fb.apply_mobility(np.array([[3.0, 4.0, 5.0]]), L, np.array([[0.0, 0.0, -1.0]]),
+                          tol=1e-6, method="fast", comm=PETSc.COMM_WORLD)
+    expect = 1.0 - HASIMOTO / L + (4 * np.pi / 3) / L**3
+    assert abs(-U[0, 2] - expect) <= 1e-6 * expect
