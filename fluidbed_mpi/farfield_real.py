@@ -51,8 +51,8 @@ def real_space_FG_pairs(d, xi):
 
 
 #: pairs per assembly chunk: the chunk's pair list, F, G and block CSR take
-#: ~150 bytes a pair, so 2e6 pairs keep the temporaries near 300 MB whatever N
-CHUNK_PAIRS = 2_000_000
+#: ~160 bytes a pair, so 5e5 pairs keep the temporaries near 80 MB a rank whatever N
+CHUNK_PAIRS = 500_000
 
 
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,

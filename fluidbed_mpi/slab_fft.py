@@ -8,13 +8,12 @@ one interface (``real``, ``spec``: lists of the three local arrays;
 
 * `SerialFFT`, one rank: one FFTW 3-D plan per component and direction.
 * `SlabFFT`, several ranks: real space in x-slabs, spectral space in y-slabs.
-  Forward = batched 2-D r2c FFT over (y, z) of the owned x-planes, one global
-  transpose (a single Alltoallv carrying all three components), batched 1-D
-  FFT along x; backward in reverse.  Against mpi4py-fft's PFFT (1-D
-  transforms and one transpose per component and direction) this halves the
-  number of passes over memory and the number of collectives: measured at
-  168^3 on 2 ranks it was the reason the reciprocal part did not speed up
-  (docs/farfield_benchmarks.md).
+  Forward = batched 2-D r2c FFT over (y, z) of the owned x-planes, a global
+  transpose (one Alltoallv per component, received straight into the
+  spectral array), batched in-place 1-D FFT along x; backward in reverse.
+  Against mpi4py-fft's PFFT (1-D transforms, transposes through derived
+  datatypes) this was 25-30 % faster at 168^3 on 2 ranks and needs three
+  arrays per component instead of about six (docs/farfield_benchmarks.md).
 * `PencilFFT`, fallback through mpi4py-fft when a slab split is impossible
   (fewer x- or y-planes than ranks).
 
@@ -95,74 +94,62 @@ class SlabFFT:
         nx, ny = x1 - x0, y1 - y0
         self._shape = (M0, M1, M2, Mh, nx, ny)
         self._r2c, self._c2r, self._fx, self._bx = [], [], [], []
-        # four arrays per component: the backward plans reuse the forward plans'
-        # arrays (out -> in), since each intermediate is recomputed every apply
+        # three arrays per component: the backward plans reuse the forward plans'
+        # arrays (each intermediate is recomputed every apply) and the x-transforms
+        # are in place
         for _ in range(3):
             f = fftw.rfftn(fftw.aligned((nx, M1, M2), dtype=np.float64), axes=(1, 2), flags=_FLAGS)
             b = fftw.irfftn(f.output_array, s=(M1, M2), axes=(1, 2), flags=_FLAGS,
                             output_array=f.input_array)
-            fx = fftw.fftn(fftw.aligned((M0, ny, Mh), dtype=np.complex128), axes=(0,), flags=_FLAGS)
-            bx = fftw.ifftn(fx.output_array, axes=(0,), flags=_FLAGS, output_array=fx.input_array)
+            spec = fftw.aligned((M0, ny, Mh), dtype=np.complex128)
+            fx = fftw.fftn(spec, axes=(0,), flags=_FLAGS, output_array=spec)
+            bx = fftw.ifftn(spec, axes=(0,), flags=_FLAGS, output_array=spec)
             self._r2c.append(f)
             self._c2r.append(b)
             self._fx.append(fx)
             self._bx.append(bx)
         self.real = [f.input_array for f in self._r2c]
         self.spec = [fx.output_array for fx in self._fx]
-        # counts (complex values) of the transposes: this rank's block for rank r is
-        # (nx, ny_r, Mh) per component; rank r's block for this rank (nx_r, ny, Mh)
+        # transposes, one component at a time (complex values): this rank's block
+        # for rank r is (nx, ny_r, Mh); rank r's block for this rank (nx_r, ny, Mh),
+        # which lands contiguously in spec at planes x0_r..x1_r
         ny_r = np.diff(self.yb)
         nx_r = np.diff(self.xb)
-        self._xy_counts = 3 * nx * ny_r * Mh           # sent forward (received backward)
-        self._yx_counts = 3 * nx_r * ny * Mh           # received forward (sent backward)
+        self._xy_counts = nx * ny_r * Mh
+        self._yx_counts = nx_r * ny * Mh
         self._xy_displ = np.concatenate([[0], np.cumsum(self._xy_counts)[:-1]])
         self._yx_displ = np.concatenate([[0], np.cumsum(self._yx_counts)[:-1]])
-        self._buf_xy = np.empty(int(self._xy_counts.sum()), dtype=np.complex128)
-        self._buf_yx = np.empty(int(self._yx_counts.sum()), dtype=np.complex128)
+        self._buf = np.empty(nx * M1 * Mh, dtype=np.complex128)      # one component, packed by y-block
 
     def forward(self):
         """real (owned x-planes) -> spec (all x, owned y), unnormalised."""
         M0, M1, M2, Mh, nx, ny = self._shape
         for c in range(3):
             self._r2c[c]()
-        # pack by destination rank, components inside: (rank, comp, x, y_rank, z)
-        for r in range(len(self.yb) - 1):
-            y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
-            block = self._buf_xy[self._xy_displ[r]:self._xy_displ[r] + self._xy_counts[r]]
-            block = block.reshape(3, nx, y1 - y0, Mh)
-            for c in range(3):
-                block[c] = self._r2c[c].output_array[:, y0:y1, :]
-        self.mpi.Alltoallv([self._buf_xy, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX],
-                           [self._buf_yx, self._yx_counts, self._yx_displ, MPI.C_DOUBLE_COMPLEX])
-        for s in range(len(self.xb) - 1):
-            x0, x1 = int(self.xb[s]), int(self.xb[s + 1])
-            block = self._buf_yx[self._yx_displ[s]:self._yx_displ[s] + self._yx_counts[s]]
-            block = block.reshape(3, x1 - x0, ny, Mh)
-            for c in range(3):
-                self._fx[c].input_array[x0:x1] = block[c]
-        for c in range(3):
+            out = self._r2c[c].output_array
+            for r in range(len(self.yb) - 1):
+                y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
+                d = self._xy_displ[r]
+                self._buf[d:d + self._xy_counts[r]].reshape(nx, y1 - y0, Mh)[...] = out[:, y0:y1, :]
+            self.mpi.Alltoallv([self._buf, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX],
+                               [self.spec[c].reshape(-1), self._yx_counts, self._yx_displ,
+                                MPI.C_DOUBLE_COMPLEX])
             self._fx[c]()
 
     def backward(self):
         """spec -> real, normalised by 1/(M0 M1 M2); destroys spec."""
         M0, M1, M2, Mh, nx, ny = self._shape
         for c in range(3):
-            self._bx[c](normalize=True)               # spec -> fx.input_array
-        for s in range(len(self.xb) - 1):
-            x0, x1 = int(self.xb[s]), int(self.xb[s + 1])
-            block = self._buf_yx[self._yx_displ[s]:self._yx_displ[s] + self._yx_counts[s]]
-            block = block.reshape(3, x1 - x0, ny, Mh)
-            for c in range(3):
-                block[c] = self._bx[c].output_array[x0:x1]
-        self.mpi.Alltoallv([self._buf_yx, self._yx_counts, self._yx_displ, MPI.C_DOUBLE_COMPLEX],
-                           [self._buf_xy, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX])
-        for r in range(len(self.yb) - 1):
-            y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
-            block = self._buf_xy[self._xy_displ[r]:self._xy_displ[r] + self._xy_counts[r]]
-            block = block.reshape(3, nx, y1 - y0, Mh)
-            for c in range(3):
-                self._c2r[c].input_array[:, y0:y1, :] = block[c]
-        for c in range(3):
+            self._bx[c](normalize=True)               # in place on spec
+            # spec's planes x0_r..x1_r are rank r's block: sent without packing
+            self.mpi.Alltoallv([self.spec[c].reshape(-1), self._yx_counts, self._yx_displ,
+                                MPI.C_DOUBLE_COMPLEX],
+                               [self._buf, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX])
+            inp = self._c2r[c].input_array
+            for r in range(len(self.yb) - 1):
+                y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
+                d = self._xy_displ[r]
+                inp[:, y0:y1, :] = self._buf[d:d + self._xy_counts[r]].reshape(nx, y1 - y0, Mh)
             self._c2r[c](normalize=True)              # -> real (destroys the r2c output)
 
     def destroy(self):
