@@ -97,6 +97,8 @@ def main():
         setup = time.perf_counter() - t0
         t_all, t_real, t_rec = timed_applies(op, layout.local_from_global(F), args.repeat, mpi)
         nnzb = op.m_real.getInfo()["nz_used"] / 9.0     # global sum over ranks
+        if "sbaij" in op.m_real.getType():
+            nnzb = 2 * nnzb - N                          # blocks of the full matrix (upper triangle stored)
         mem = peak_memory_mb(mpi)
         g = "x".join(map(str, params.grid))
         say(f"| {N} | {size} | {setup:.2f} | {t_all:.3f} | {t_real:.3f} | {t_rec:.3f} | "

@@ -146,11 +146,15 @@ def assemble_block_matrix(layout, pair_i, pair_j, rvec, a_off, b_off=None, a_dia
     return petsc_block_matrix(layout, csr, prefix)
 
 
-def preallocated_block_matrix(layout, d_nnz: np.ndarray, o_nnz: np.ndarray, prefix: str | None = None):
+def preallocated_block_matrix(layout, d_nnz: np.ndarray, o_nnz: np.ndarray, prefix: str | None = None,
+                              symmetric: bool = False):
     """Empty MATMPIBAIJ (bs 3) with room for d_nnz / o_nnz blocks per local block row.
 
     d_nnz counts blocks in columns this rank owns (including the diagonal),
     o_nnz the others; upper bounds are fine (clipped to the row lengths).
+    symmetric: a MATMPISBAIJ storing only the upper block triangle (half the
+    memory of a symmetric operator; counts then of the upper part only, and
+    inserted lower-triangle blocks are ignored).
     Filled with `insert_block_rows`, then ``assemble()``; caller destroys it.
     """
     n = 3 * layout.n_global
@@ -160,7 +164,11 @@ def preallocated_block_matrix(layout, d_nnz: np.ndarray, o_nnz: np.ndarray, pref
     # a rank without rows passes scalars: petsc4py's per-row arrays of length 0
     # are not accepted there, and the other ranks would then wait in assembly
     nnz = (d, o) if layout.n_local else (0, 0)
-    A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3, nnz=nnz, comm=layout.comm)
+    if symmetric:
+        A = PETSc.Mat().createSBAIJ(((nl, n), (nl, n)), 3, nnz=nnz, comm=layout.comm)
+        A.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
+    else:
+        A = PETSc.Mat().createBAIJ(((nl, n), (nl, n)), 3, nnz=nnz, comm=layout.comm)
     if prefix:
         A.setOptionsPrefix(prefix)
     return A

@@ -1,6 +1,6 @@
 """The periodic far-field mobility M_inf as one distributed PETSc operator.
 
-    M_inf = M_real (sparse MATMPIBAIJ, with the Ewald self term)
+    M_inf = M_real (sparse MATMPISBAIJ, symmetric storage, with the Ewald self term)
           + M_recip (matrix-free spectral Ewald, FFT)
 
 `FarFieldMobility` owns both pieces for one configuration and exposes them as
@@ -67,7 +67,7 @@ class FarFieldMobility:
     Attributes
     ----------
     mat : PETSc Mat (python) of global size 3N x 3N, block size 3
-    m_real : PETSc Mat (MATMPIBAIJ), real-space part with the self term
+    m_real : PETSc Mat (MATMPISBAIJ: upper block triangle), real-space part with the self term
     recip : ReciprocalEwald
     setup_time : float, seconds spent assembling (real space) and planning FFTs
     """

@@ -8,7 +8,8 @@ The self term of the Ewald split is included here, so that
 ``M_inf = M_real + M_recip`` with M_recip the k != 0 reciprocal sum
 (`farfield_reciprocal`).  Each rank assembles the rows of the spheres it owns
 (image-pair cell-list search, compiled assembly, in chunks of rows) into a
-MATMPIBAIJ of block size 3; nothing is communicated during assembly.
+MATMPISBAIJ of block size 3 (upper block triangle: the matrix is symmetric);
+nothing is communicated during assembly.
 
 Units: lengths in a; mobility scaled by 6 pi mu a.
 """
@@ -68,9 +69,10 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
 
     Returns
     -------
-    PETSc Mat (MATMPIBAIJ, bs 3, global size 3N x 3N, symmetric), assembled.
+    PETSc Mat (MATMPISBAIJ, bs 3, global size 3N x 3N: the upper block
+    triangle of the symmetric matrix), assembled.
 
-    Memory: one counting pass of the pair search preallocates the matrix,
+    Memory: the symmetric storage halves the matrix; counting passes of the pair search preallocates the matrix,
     then the owned rows are filled in chunks of about CHUNK_PAIRS pairs.  The
     peak is PETSc's storage (76 bytes a block) plus one chunk, instead of the
     full pair list and a full block CSR copy next to PETSc's (at N = 1e5 on
@@ -80,12 +82,17 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     owned = layout.owned
     is_local = np.zeros(layout.n_global, np.int64)
     is_local[owned] = 1
-    counts = image_pair_counts(positions, box, rc, owned, is_local)      # (n_local, 2)
-    if counts.shape[1] == 1:                                             # no partner owned elsewhere
-        counts = np.concatenate([counts, np.zeros_like(counts)], axis=1)
-    # +1: the diagonal block is always stored (the self term lives there)
-    A = preallocated_block_matrix(layout, 1 + counts[:, 1], counts[:, 0], prefix=prefix)
+    # only the upper block triangle is stored (M_real is symmetric): count the
+    # partners whose PETSc index is not below the row's, by owner; all pairs
+    # of a row set the chunk sizes.  Group 1 = partner owned here (always, for
+    # a rank that owns spheres), so counts has 4 columns: lower remote/local,
+    # upper remote/local.
+    counts = image_pair_counts(positions, box, rc, owned, is_local, upper_by=layout.iperm)
+    if counts.shape[1] == 2:                                             # this rank owns nothing
+        counts = np.zeros((0, 4), np.int64)
     per_row = counts.sum(axis=1)
+    # +1: the diagonal block is always stored (the self term lives there)
+    A = preallocated_block_matrix(layout, 1 + counts[:, 3], counts[:, 2], prefix=prefix, symmetric=True)
     bounds = _chunk_bounds(per_row, CHUNK_PAIRS)
     shift = self_term(params.xi)
     for a, b in zip(bounds[:-1], bounds[1:]):

@@ -225,8 +225,14 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
 
 
 @numba.njit(cache=True)
-def _pair_row_counts(x, L, nc, D, cutoff, rows, head, nxt, cell_of, group, out):
-    """out[k, group[j]] += 1 for every image pair (rows[k], j) within cutoff (same visit as _pair_search)."""
+def _pair_row_counts(x, L, nc, D, cutoff, rows, head, nxt, cell_of, group, rank_of, out):
+    """out[k, group[j]] += 1 for every image pair (rows[k], j) within cutoff (same visit as _pair_search).
+
+    With rank_of (N,) non-empty, partners with rank_of[j] >= rank_of[rows[k]]
+    count in column group[j] + G (G = out.shape[1] // 2), the others in group[j].
+    """
+    upper = rank_of.shape[0] > 0
+    G = out.shape[1] // 2
     rc2 = cutoff * cutoff
     for kk in range(rows.shape[0]):
         i = rows[kk]
@@ -252,17 +258,25 @@ def _pair_row_counts(x, L, nc, D, cutoff, rows, head, nxt, cell_of, group, out):
                             r1 = (x[j, 1] - xi1) + s1 * L[1]
                             r2 = (x[j, 2] - xi2) + s2 * L[2]
                             if r0 * r0 + r1 * r1 + r2 * r2 < rc2:
-                                out[kk, group[j]] += 1
+                                if upper and rank_of[j] >= rank_of[i]:
+                                    out[kk, group[j] + G] += 1
+                                else:
+                                    out[kk, group[j]] += 1
                         j = nxt[j]
 
 
-def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, group) -> np.ndarray:
+def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, group,
+                      upper_by=None) -> np.ndarray:
     """Per row, the number of image pairs within ``cutoff``, split by the partner's group.
 
     Parameters as `image_pairs`; group : (N,) int64 in 0..G-1 for every sphere.
     Returns (len(rows), G) int64: counts[k, g] pairs (rows[k], j) with group[j] == g
     (images of the same j counted separately).  Used to preallocate a sparse
     matrix before filling it chunk by chunk, without storing the pair list.
+    upper_by : optional (N,) int64 order (e.g. the matrix index of each sphere):
+    then (len(rows), 2 G): columns G + g count the partners j with
+    upper_by[j] >= upper_by[i] (the upper triangle a symmetric matrix
+    stores), columns g the others.
     """
     x = np.ascontiguousarray(positions, dtype=np.float64)
     L = box.L
@@ -270,8 +284,10 @@ def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, grou
     group = np.ascontiguousarray(group, dtype=np.int64)
     nc, D = _cell_geometry(L, float(cutoff))
     head, nxt, cell_of = _build_cells(x, L, nc)
-    out = np.zeros((rows.size, int(group.max()) + 1 if group.size else 1), np.int64)
-    _pair_row_counts(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, group, out)
+    n_groups = int(group.max()) + 1 if group.size else 1
+    out = np.zeros((rows.size, n_groups * (1 if upper_by is None else 2)), np.int64)
+    rank_of = np.zeros(0, np.int64) if upper_by is None else np.ascontiguousarray(upper_by, dtype=np.int64)
+    _pair_row_counts(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, group, rank_of, out)
     return out
 
 
