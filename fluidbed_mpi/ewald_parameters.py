@@ -73,9 +73,10 @@ RECIP_PREFACTOR = 3.0    # C_k: with the ES window's sharp cut-off the measured 
 
 #: window used when choose_parameters is not told (see module docstring)
 DEFAULT_WINDOW = "es"
-ES_PREFACTOR = 2.5       # C_ES, calibrated: measured window error / estimate with C = 1 was <= 1.26 over the
-                         # test boxes (N = 40, 60, 400; tol 1e-2..1e-8, random and equal forces; median 0.22):
-                         # 2.5 keeps a factor 2 margin (bench/calibrate_es_window.py)
+ES_PREFACTOR = 2.5       # C_ES, calibrated (bench/calibrate_es_window.py, docs/farfield_benchmarks.md §4):
+                         # measured window error / estimate with C = 1 over the test boxes (N = 40, 60, 400;
+                         # tol 1e-2..1e-8, random and equal forces) was <= 0.64 for the final choices and
+                         # <= 1.35 for an earlier choice set; 2.5 keeps a factor ~2 over the worst
 ES_UPSAMPLING = (1.1, 1.15, 1.2, 1.3, 1.4, 1.5, 1.65, 1.8, 2.0)   # sigma values scanned
 ES_SUPPORTS = tuple(range(3, 17))                      # P values scanned
 # beta = f * es_beta(P, sigma) for these f: FINUFFT's beta minimises the largest
