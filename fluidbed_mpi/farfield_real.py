@@ -7,8 +7,9 @@
 The self term of the Ewald split is included here, so that
 ``M_inf = M_real + M_recip`` with M_recip the k != 0 reciprocal sum
 (`farfield_reciprocal`).  Each rank assembles the rows of the spheres it owns
-(image-pair cell-list search, compiled assembly) into a MATMPIBAIJ of block
-size 3; nothing is communicated during assembly.
+(image-pair cell-list search, compiled assembly, in chunks of rows) into a
+MATMPISBAIJ of block size 3 (upper block triangle: the matrix is symmetric);
+nothing is communicated during assembly.
 
 Units: lengths in a; mobility scaled by 6 pi mu a.
 """
@@ -19,9 +20,10 @@ import math
 import numba
 import numpy as np
 
-from .block_sparse import build_block_csr, petsc_block_matrix
+from .block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
+                           preallocated_block_matrix)
 from .ewald_parameters import EwaldParameters, self_term
-from .geometry import Box, image_pairs, pairs_within
+from .geometry import Box, image_pair_counts, image_pairs, pairs_within
 
 
 @numba.njit(cache=True)
@@ -50,6 +52,11 @@ def real_space_FG_pairs(d, xi):
     return F, G
 
 
+#: pairs per assembly chunk: the chunk's pair list, F, G and block CSR take
+#: ~160 bytes a pair, so 5e5 pairs keep the temporaries near 80 MB a rank whatever N
+CHUNK_PAIRS = 500_000
+
+
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
                         prefix: str = "fb_mreal_", pairs=None):
     """Assemble M_real (including the Ewald self term) for the owned rows.
@@ -65,15 +72,63 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
 
     Returns
     -------
-    PETSc Mat (MATMPIBAIJ, bs 3, global size 3N x 3N, symmetric), assembled.
+    PETSc Mat (MATMPISBAIJ, bs 3, global size 3N x 3N: the upper block
+    triangle of the symmetric matrix), assembled; with ``pairs`` given, the full
+    rows as MATMPIBAIJ (built in one pass from the shared list).
+
+    Memory: the symmetric storage halves the matrix; counting passes of the pair search preallocates the matrix,
+    then the owned rows are filled in chunks of about CHUNK_PAIRS pairs.  The
+    peak is PETSc's storage (76 bytes a block) plus one chunk, instead of the
+    full pair list and a full block CSR copy next to PETSc's (at N = 1e5 on
+    one rank 2.7 GB before, docs/farfield_benchmarks.md).
     """
-    if pairs is None:
-        pi, pj, r = image_pairs(positions, box, params.real_cutoff, rows=layout.owned)
-    else:
+    if pairs is not None:
+        # a pair list shared with the lubrication assembly (small systems, where the list
+        # is small): one pass, full block rows (MATMPIBAIJ)
         pi, pj, r = pairs_within(pairs, params.real_cutoff)
         pairs = None
-    F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
-    csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi))
-    # the pair list is as large as the matrix: free it before PETSc copies the CSR
-    del pi, pj, r, F, G
-    return petsc_block_matrix(layout, csr, prefix=prefix)
+        F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
+        csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=self_term(params.xi))
+        del pi, pj, r, F, G
+        return petsc_block_matrix(layout, csr, prefix=prefix)
+    rc = float(params.real_cutoff)
+    owned = layout.owned
+    is_local = np.zeros(layout.n_global, np.int64)
+    is_local[owned] = 1
+    # only the upper block triangle is stored (M_real is symmetric): count the
+    # partners whose PETSc index is not below the row's, by owner; all pairs
+    # of a row set the chunk sizes.  Group 1 = partner owned here (always, for
+    # a rank that owns spheres), so counts has 4 columns: lower remote/local,
+    # upper remote/local.
+    counts = image_pair_counts(positions, box, rc, owned, is_local, upper_by=layout.iperm)
+    if counts.shape[1] == 2:                                             # this rank owns nothing
+        counts = np.zeros((0, 4), np.int64)
+    per_row = counts.sum(axis=1)
+    # +1: the diagonal block is always stored (the self term lives there)
+    A = preallocated_block_matrix(layout, 1 + counts[:, 3], counts[:, 2], prefix=prefix, symmetric=True)
+    bounds = _chunk_bounds(per_row, CHUNK_PAIRS)
+    shift = self_term(params.xi)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        pi, pj, r = image_pairs(positions, box, rc, rows=owned[a:b])
+        F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
+        csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=shift, rows=(a, b))
+        del pi, pj, r, F, G
+        insert_block_rows(A, layout, (a, b), csr)
+        del csr
+    A.assemble()
+    return A
+
+
+def _chunk_bounds(per_row: np.ndarray, max_pairs: int) -> list:
+    """Row boundaries [0, ..., n] of consecutive chunks holding <= max_pairs pairs (>= 1 row each)."""
+    n = per_row.size
+    if n == 0:
+        return [0, 0]
+    cum = np.cumsum(per_row)
+    bounds = [0]
+    while bounds[-1] < n:
+        a = bounds[-1]
+        base = cum[a - 1] if a > 0 else 0
+        b = int(np.searchsorted(cum, base + max_pairs, side="right"))
+        bounds.append(max(b, a + 1) if b < n else n)
+    return bounds
