@@ -4,7 +4,7 @@
 # u_inf = 0.3; scene fluidbed_mpi/scenes/thesis_cell.toml), settled first by the model
 # itself, then fluidized.  Output in out/: thesis_cell.h5 (trajectory), .ckpt.h5
 # (checkpoint; `fluidbed resume out/thesis_cell.h5` continues), .xdmf (ParaView), PNGs.
-# T_END (default 150 a/U0: the bed rises as a plug over a growing void, ~5 min here) sets the
+# T_END (default 150 a/U0: the bed rises as a plug over a growing void, ~4 min here) sets the
 # duration (the first collapse comes at t ~ 170, oscillations follow); extra arguments go to
 # `fluidbed run` (e.g. --set physics.u_inf=0.2, or PETSc options like -fb_ksp_monitor).
 set -euo pipefail
