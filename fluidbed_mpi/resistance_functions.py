@@ -780,6 +780,14 @@ def _far_series(coef, t, out):
         out[f] = acc
 
 
+@numba.njit(cache=True, inline="always")
+def _rpy_pair_mobility(s):
+    """RPY pair mobility along (x = 3/(2s) - 1/s^3) and across (y = 3/(4s) + 1/(2s^3)) e."""
+    inv = 1.0 / s
+    inv3 = inv * inv * inv
+    return 1.5 * inv - inv3, 0.75 * inv + 0.5 * inv3
+
+
 @numba.njit(cache=True)
 def _lubrication_kernel(s, cheb, h, lub):
     """(X11, X12, Y11, Y12) of the lubrication correction, each (n,), for s > 2."""
@@ -802,10 +810,7 @@ def _lubrication_kernel(s, cheb, h, lub):
             x12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + R[1])
             y11 = -G2Y * lnu + 1.0 + R[2]
             y12 = -(G2Y * L + R[3])
-            inv = 1.0 / sp
-            inv3 = inv * inv * inv
-            x = 1.5 * inv - inv3
-            y = 0.75 * inv + 0.5 * inv3
+            x, y = _rpy_pair_mobility(sp)
             dx = 1.0 / (1.0 - x * x)
             dy = 1.0 / (1.0 - y * y)
             X11[p] = x11 - dx
@@ -840,10 +845,7 @@ def _lubrication_pair_sum_kernel(s, cheb, h, lub):
             xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
                   + (1.0 - G1X) + R[0])
             ys = -2.0 * G2Y * l1t + 1.0 + R[1]
-            inv = 1.0 / sp
-            inv3 = inv * inv * inv
-            x = 1.5 * inv - inv3
-            y = 0.75 * inv + 0.5 * inv3
+            x, y = _rpy_pair_mobility(sp)
             Xs[p] = xs - 1.0 / (1.0 + x)
             Ys[p] = ys - 1.0 / (1.0 + y)
         else:
