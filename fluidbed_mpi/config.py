@@ -454,6 +454,9 @@ class AccuracyConfig(_Section):
             Default ``(0, 0, 0)``.
         support: window support points per axis; 0 = automatic, else ``3 <= support <= 32``.
             Default 0.
+        window: far-field spreading window, ``"es"`` (exponential of semicircle) or
+            ``"gaussian"``; default ``"es"`` (1.5-2x faster at equal measured error,
+            docs/farfield_benchmarks.md).
         lub_cutoff: centre distance in a below which lubrication is added; 0 = automatic, else
             > 2. Default 0.
         solver_tol: relative KSP tolerance; 0 = derived from ``tol``, else
@@ -471,10 +474,25 @@ class AccuracyConfig(_Section):
                                        rule=_Range(lo=4, auto_zero=True))
     support: int = _spec(0, "window support points per axis",
                          rule=_Range(lo=3, hi=32, auto_zero=True))
+    window: str = _spec("es", "far-field spreading window", choices=("es", "gaussian"))
     lub_cutoff: float = _spec(0.0, "centre distance below which lubrication is added, a",
                               rule=_Range(lo=2.0, lo_open=True, auto_zero=True))
     solver_tol: float = _spec(0.0, "relative KSP tolerance; 0 = derived from accuracy.tol",
                               rule=_Range(lo=1e-14, hi=1.0, hi_open=True, auto_zero=True))
+
+    def ewald_overrides(self) -> dict:
+        """The far-field knobs set by hand here (0 = derived from tol), as keyword arguments
+        of `ewald_parameters.choose_parameters`."""
+        out: dict = {"window": self.window}
+        if self.ewald_xi:
+            out["xi"] = float(self.ewald_xi)
+        if self.real_cutoff:
+            out["real_cutoff"] = float(self.real_cutoff)
+        if any(self.grid):
+            out["grid"] = tuple(int(g) for g in self.grid)
+        if self.support:
+            out["support"] = int(self.support)
+        return out
 
 
 @dataclass(frozen=True)

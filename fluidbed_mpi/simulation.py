@@ -286,7 +286,7 @@ class Simulation:
                                        lub_cutoff=lub_cutoff, tol=acc.tol,
                                        solver_tol=acc.solver_tol or None,
                                        max_iterations=sc.solver.max_iterations,
-                                       recip=self._recip)
+                                       ewald_overrides=acc.ewald_overrides(), recip=self._recip)
             if self._recip is None:
                 # the FFT plans depend on the box and the tolerance only: keep them for the run
                 self._recip = s.take_reciprocal()

@@ -521,3 +521,17 @@ def test_bad_scenes_and_states(tmp_path):
     with pytest.raises(InputError, match=r"n_steps"):
         Simulation(base, state=State(0, 0.0, x, np.zeros((12, 3)), np.zeros((12, 3)),
                                      fixed)).run(-1)
+
+
+def test_scene_ewald_knobs_reach_the_solver():
+    """accuracy.ewald_xi / real_cutoff / window set in a scene are the parameters the run's
+    far field uses (they were once ignored by the Simulation)."""
+    scene = make_scene(**SMALL_CELL, accuracy={"ewald_xi": 0.7, "real_cutoff": 5.0,
+                                                "window": "gaussian"})
+    sim = Simulation(scene, log_steps=False)
+    p = sim._recip.params
+    assert (p.xi, p.real_cutoff, p.window) == (0.7, 5.0, "gaussian")
+    assert {"xi", "real_cutoff"} <= set(p.by_hand)
+    sim.close()
+    with pytest.raises(ConfigError, match=r"accuracy\.window"):
+        make_scene(**SMALL_CELL, accuracy={"window": "kaiser"})
