@@ -5,7 +5,7 @@
     mpirun -n 2 .venv/bin/python bench/bench_thesis_step.py
 
 Scene thesis_cell (256 mobile + 10 fixed, (34, 2, 100), quasi-2D, St 10, u_inf 0.3, dt 0.1,
-tol 1e-4, lub_cutoff 10, max_displacement 0.25, scheme exp2 unless --set changes it) with
+tol 1e-4, lub_cutoff 10, max_displacement 0.25, scheme exp2ab unless --set changes it) with
 ``particles.init = random`` (skips the ~1 min settling), run untimed for ``--spin-up`` time units
 so that the spheres have fallen onto the distributor and collide (the first steps from rest are
 cheaper: smooth motion, good warm starts), then ``--steps`` timed steps.  "1000 t.u." projects
