@@ -277,13 +277,12 @@ def _solver_info(scene: Any, petsc_args: list[str], comm: Any) -> dict:
     # the values the solver derives from the scene (so the file says what was used)
     from .ewald_parameters import choose_parameters
     from .lubrication import DEFAULT_LUB_CUTOFF
-    from .resistance_solve import FAR_TOL_FACTOR, SOLVER_TOL_FACTOR
+    from .resistance_solve import derived_tolerances
     acc = scene.accuracy
-    info["krylov_rtol"] = acc.solver_tol or SOLVER_TOL_FACTOR * acc.tol
+    far_tol, info["krylov_rtol"] = derived_tolerances(acc.tol, acc.solver_tol)
     info["ksp_defaults"] = ("gmres, restart 200, right-preconditioned; PC asm overlap 2, sub ILU(0) "
                             "on K = (I + R_lub) P_m - P_f (prefix fb_; PETSc options override)")
     if scene.physics.hydrodynamics != "stokes_drag" and scene.solver.method != "direct":
-        far_tol = max(1e-12, FAR_TOL_FACTOR * acc.tol)
         info["far_field_tol"] = far_tol
         info["ewald_parameters"] = choose_parameters(scene.box.size, scene.n_total, far_tol,
                                                      **acc.ewald_overrides()).to_dict()

@@ -131,6 +131,12 @@ class FarFieldMobility:
             M[:, col] = self.apply_global(f).reshape(-1)
         return M
 
+    def release_recip(self) -> ReciprocalEwald:
+        """Hand the reciprocal operator (FFT plans) to the caller, who destroys it; `destroy`
+        then leaves it alone."""
+        self._own_recip = False
+        return self.recip
+
     def destroy(self):
         self.mat.destroy()
         self.m_real.destroy()

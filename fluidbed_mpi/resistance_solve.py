@@ -53,6 +53,13 @@ AUTO_DIRECT_MAX_N = 0
 #: measured in the comments where they are used)
 FAR_TOL_FACTOR = 0.1
 SOLVER_TOL_FACTOR = 0.1
+
+
+def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[float, float]:
+    """(far-field tolerance, Krylov relative tolerance) that a solve at ``tol`` uses;
+    ``solver_tol`` (if > 0) replaces the derived Krylov tolerance."""
+    far = max(1e-12, FAR_TOL_FACTOR * float(tol))
+    return far, (float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol))
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
 HYDRODYNAMICS = ("full", "farfield", "stokes_drag")
@@ -150,7 +157,7 @@ class TerminalVelocitySolver:
         # at a residual target of tol/10: <= 0.35; against a tol 1e-8 solve of the
         # thesis cell (random and settled, u_inf 0 and 0.3): <= 0.46.  tol/100 cut
         # that error by only ~2x at 15-40 % more iterations.
-        self.solver_tol = float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol)
+        self.far_tol, self.solver_tol = derived_tolerances(tol, solver_tol)
         self.layout = ParticleLayout.from_positions(comm, positions, box.L)
         lay = self.layout
         self.params = None
@@ -166,7 +173,6 @@ class TerminalVelocitySolver:
             return
         # far-field errors are amplified by the lubrication stiffness in V:
         # ask the far field for tol/10 (measured: tests/test_resistance_solve.py)
-        self.far_tol = max(1e-12, FAR_TOL_FACTOR * self.tol)
         self.params = choose_parameters(box.L, N, self.far_tol, **(ewald_overrides or {}))
         pairs = None
         if self.lubrication:
@@ -367,10 +373,7 @@ class TerminalVelocitySolver:
     def take_reciprocal(self):
         """Hand the reciprocal-space operator (FFT plans) to the caller, who destroys it, for
         reuse by the next solver (``recip=``); None if this solver has no far field."""
-        if self.far is None:
-            return None
-        self.far._own_recip = False
-        return self.far.recip
+        return None if self.far is None else self.far.release_recip()
 
     def destroy(self):
         for obj in [self.ksp, self.inner, getattr(self, "op", None), getattr(self, "pcmat", None),

@@ -63,12 +63,11 @@ class State:
         F of the fixed spheres), the Krylov initial guess of the next solve (part of the
         state so that a restart continues bit-identically)
     solver_guess_prev : (N, 3) float64 or None -- the unknown vector at the start of the
-        previous (sub)step, ``solver_guess_h`` (a/U0) before ``solver_guess``: the two are
-        extrapolated linearly in time to the first solve of the next (sub)step
-    solver_guess_h : float -- the (sub)step length between the two guesses (0: none)
+        previous (sub)step, ``prev_h`` before ``solver_guess``: the two are extrapolated
+        linearly in time to the first solve of the next (sub)step
     V_prev : (N_mobile, 3) float64 or None -- the terminal velocities at the start of the
-        previous (sub)step, ``V_prev_h`` before ``V`` (the history of the multistep "exp2ab")
-    V_prev_h : float -- that (sub)step's length (0: none)
+        previous (sub)step, ``prev_h`` before ``V`` (the history of the multistep "exp2ab")
+    prev_h : float -- the length (a/U0) of the previous (sub)step (0: no history)
     """
 
     step: int
@@ -79,9 +78,8 @@ class State:
     fixed: np.ndarray
     solver_guess: np.ndarray | None = None
     solver_guess_prev: np.ndarray | None = None
-    solver_guess_h: float = 0.0
     V_prev: np.ndarray | None = None
-    V_prev_h: float = 0.0
+    prev_h: float = 0.0
 
     @property
     def n_mobile(self) -> int:
@@ -95,9 +93,8 @@ class State:
                      None if self.solver_guess is None else np.array(self.solver_guess, np.float64),
                      None if self.solver_guess_prev is None
                      else np.array(self.solver_guess_prev, np.float64),
-                     float(self.solver_guess_h),
                      None if self.V_prev is None else np.array(self.V_prev, np.float64),
-                     float(self.V_prev_h))
+                     float(self.prev_h))
 
 
 @dataclass
@@ -196,10 +193,9 @@ class Simulation:
         self._guess = None if g is None else np.array(g, np.float64)
         g = self.state.solver_guess_prev
         self._guess_prev = None if g is None else np.array(g, np.float64)
-        self._guess_h = float(self.state.solver_guess_h)
         g = self.state.V_prev
         self._V_prev = None if g is None else np.array(g, np.float64)
-        self._V_prev_h = float(self.state.V_prev_h)
+        self._prev_h = float(self.state.prev_h)
         if self.state.V is None:
             self.state.V = self._solve(self.state.positions[self.mobile])
         if self.stokes == 0.0:
@@ -253,10 +249,8 @@ class Simulation:
             if g is not None and (g.shape != (n, 3) or not np.all(np.isfinite(g))):
                 raise InputError(f"state.{name}: expected finite shape ({n}, 3) or None, got "
                                  f"{g.shape}")
-        for name in ("solver_guess_h", "V_prev_h"):
-            v = getattr(s, name)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise InputError(f"state.{name} = {v}: must be finite and >= 0 (a/U0)")
+        if not (math.isfinite(s.prev_h) and s.prev_h >= 0.0):
+            raise InputError(f"state.prev_h = {s.prev_h}: must be finite and >= 0 (a/U0)")
         return s
 
     # -- terminal velocity ----------------------------------------------------------------
@@ -315,9 +309,9 @@ class Simulation:
         guess beyond the solver tolerance; the history is part of `State`, so restarts stay
         bit-identical.
         """
-        if z0 is None or self._guess_prev is None or not self._guess_h > 0.0:
+        if z0 is None or self._guess_prev is None or not self._prev_h > 0.0:
             return z0
-        c = (0.5 if scheme == "rk4" else 1.0) * h / self._guess_h
+        c = (0.5 if scheme == "rk4" else 1.0) * h / self._prev_h
         return z0 + c * (z0 - self._guess_prev)
 
     def _collide(self, x0: np.ndarray, dx: np.ndarray, h: float, carried=None):
@@ -355,7 +349,7 @@ class Simulation:
             self._guess = self._extrapolated_guess(z0, h, tm.scheme)
             x1, U1, _solves = integrator.step(tm.scheme, x, U, h, self.stokes,
                                               self._velocity_field(x), V0=V,
-                                              V_prev=self._V_prev, h_prev=self._V_prev_h)
+                                              V_prev=self._V_prev, h_prev=self._prev_h)
             V_start = V
             if self.collisions:
                 res = self._collide(x, x1 - x, h, carried=None if self.stokes == 0.0 else U1)
@@ -372,15 +366,13 @@ class Simulation:
                 x[:, 1] = self.y0
             V = self._solve(x)
             U = V.copy() if self.stokes == 0.0 else U1
-            if z0 is not None:
-                self._guess_prev, self._guess_h = z0, h
-            self._V_prev, self._V_prev_h = V_start, h
+            # the history of both the warm start and exp2ab: this sub-step's start values
+            self._guess_prev, self._V_prev, self._prev_h = z0, V_start, h
         positions = self._full(x)
         # t from the step count: accumulating t + dt drifts (4.999999999999998 after 50 steps)
         self.state = State(st.step + 1, (st.step + 1) * tm.dt, positions, U, V, self.fixed,
                            solver_guess=self._guess, solver_guess_prev=self._guess_prev,
-                           solver_guess_h=self._guess_h, V_prev=self._V_prev,
-                           V_prev_h=self._V_prev_h)
+                           V_prev=self._V_prev, prev_h=self._prev_h)
         stats = StepStats(
             step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),
             iterations=self._its, residual=self._res, solves=self.total_solves - solves0,

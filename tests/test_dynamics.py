@@ -369,14 +369,14 @@ def test_restart_is_bit_identical():
 @pytest.mark.mpi
 def test_restart_from_checkpoint_file_is_bit_identical(tmp_path):
     """Through the HDF5 checkpoint (not an in-memory copy): the solver's warm-start history
-    (solver_guess, solver_guess_prev, solver_guess_h) is part of the State, so a run resumed
+    (solver_guess, solver_guess_prev, prev_h) is part of the State, so a run resumed
     from the file repeats the uninterrupted one bit for bit."""
     from fluidbed_mpi.output import TrajectoryWriter, read_checkpoint
     scene = make_scene(**SMALL_CELL)
     ref = Simulation(scene, log_steps=False).run(6)
     first = Simulation(scene, log_steps=False)
     mid = first.run(3)
-    assert mid.solver_guess_prev is not None and mid.solver_guess_h > 0.0
+    assert mid.solver_guess_prev is not None and mid.prev_h > 0.0
     path = MPI.COMM_WORLD.bcast(str(tmp_path / "ck.h5"), root=0)
     with TrajectoryWriter(path, scene, MPI.COMM_WORLD, overwrite=True) as w:
         w.write_checkpoint(mid)
@@ -393,7 +393,7 @@ def test_extrapolated_solver_guess():
     exact for unknowns linear in time; falls back to z0 without history."""
     sim = Simulation(make_scene(**SMALL_CELL), log_steps=False)
     z0, zp = np.full((15, 3), 2.0), np.full((15, 3), 1.0)
-    sim._guess_prev, sim._guess_h = zp, 0.1
+    sim._guess_prev, sim._prev_h = zp, 0.1
     assert np.array_equal(sim._extrapolated_guess(z0, 0.05, "exp2"), np.full((15, 3), 2.5))
     assert np.array_equal(sim._extrapolated_guess(z0, 0.1, "rk4"), np.full((15, 3), 2.5))
     sim._guess_prev = None
