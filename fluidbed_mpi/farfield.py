@@ -24,6 +24,7 @@ from .ewald_parameters import EwaldParameters, choose_parameters
 from .farfield_direct import ewald_mobility_matrix
 from .farfield_real import assemble_real_space
 from .farfield_reciprocal import ReciprocalEwald
+from .farfield_reciprocal_planar import PlanarReciprocalEwald, common_plane
 from .geometry import Box, as_box, validate_positions, validate_vectors
 
 #: up to this many spheres `method="auto"` uses the dense direct Ewald sum.
@@ -33,6 +34,34 @@ from .geometry import Box, as_box, validate_positions, validate_vectors
 AUTO_DIRECT_MAX_N = 40
 
 METHODS = ("ewald", "fast", "auto")
+PLANAR_CHOICES = ("auto", "off")
+
+
+def reciprocal_operator(comm, box: Box, params: EwaldParameters, positions: np.ndarray,
+                        planar: str = "auto"):
+    """The reciprocal-space operator for these global positions (N, 3) (collective).
+
+    `PlanarReciprocalEwald` (2-D FFTs, exact along y) when every centre lies in one plane
+    y = const and ``planar == "auto"``; the 3-D `ReciprocalEwald` otherwise.
+    """
+    if planar not in PLANAR_CHOICES:
+        raise InputError(f"planar = {planar!r}: allowed values are {PLANAR_CHOICES}")
+    y0 = common_plane(positions[:, 1], box.L[1]) if planar == "auto" else None
+    if y0 is not None:
+        return PlanarReciprocalEwald(comm, box.L, params, y0)
+    return ReciprocalEwald(comm, box.L, params)
+
+
+def reciprocal_fits(recip, params: EwaldParameters, positions: np.ndarray, box: Box,
+                    planar: str = "auto") -> bool:
+    """Whether an existing reciprocal operator serves these positions: same parameters, and
+    planar exactly when `reciprocal_operator` would choose planar (same plane)."""
+    if recip is None or recip.params != params:
+        return False
+    y0 = common_plane(positions[:, 1], box.L[1]) if planar == "auto" else None
+    if getattr(recip, "planar", False):
+        return y0 is not None and abs(y0 - recip.y0) <= 1e-13 * max(1.0, box.L[1])
+    return y0 is None
 
 
 class _MobilityShell:
@@ -64,6 +93,10 @@ class FarFieldMobility:
     params : EwaldParameters
     prefix : PETSc options prefix of the operator
     pairs : optional owned-row `image_pairs` result with cut-off >= params.real_cutoff
+    recip : optional reciprocal operator of an earlier configuration (FFT plans), used if it
+        fits (`reciprocal_fits`), else a new one is made (and owned by this object)
+    planar : "auto" (a monolayer y = const uses `PlanarReciprocalEwald`) or "off" (always
+        3-D); the PETSc option ``-<prefix>planar 0|1`` overrides it
 
     Attributes
     ----------
@@ -75,7 +108,7 @@ class FarFieldMobility:
 
     def __init__(self, layout: ParticleLayout, positions: np.ndarray, box: Box,
                  params: EwaldParameters, prefix: str = "fb_minf_", recip: ReciprocalEwald | None = None,
-                 pairs=None):
+                 pairs=None, planar: str = "auto"):
         t0 = time.perf_counter()
         self.layout = layout
         self.box = box
@@ -84,8 +117,15 @@ class FarFieldMobility:
         self.x_local = layout.local_from_global(positions)
         self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_",
                                           pairs=pairs)
+        opt = PETSc.Options(prefix)
+        if opt.hasName("planar"):
+            planar = "auto" if opt.getBool("planar") else "off"
+        self.planar = planar
+        if not reciprocal_fits(recip, params, positions, box, planar):
+            recip = None
         self._own_recip = recip is None
-        self.recip = recip if recip is not None else ReciprocalEwald(layout.comm, box.L, params)
+        self.recip = recip if recip is not None else reciprocal_operator(layout.comm, box, params,
+                                                                          positions, planar)
         self.recip.set_positions(self.x_local)
         self.n_applies = 0
         n = 3 * layout.n_global

@@ -179,8 +179,7 @@ class TerminalVelocitySolver:
             # one neighbour search serves both short-ranged operators
             pairs = image_pairs(positions, box, max(self.lub_cutoff, self.params.real_cutoff),
                                 rows=lay.owned)
-        if recip is not None and recip.params != self.params:
-            recip = None                      # another tolerance or N: plan afresh
+        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
         self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
                                     pairs=pairs, recip=recip)
         self.minf = self.far.mat

@@ -281,8 +281,11 @@ class Simulation:
                                        solver_tol=acc.solver_tol or None,
                                        max_iterations=sc.solver.max_iterations,
                                        ewald_overrides=acc.ewald_overrides(), recip=self._recip)
-            if self._recip is None:
-                # the FFT plans depend on the box and the tolerance only: keep them for the run
+            if s.far is not None and s.far.recip is not self._recip:
+                # the FFT plans depend on the box, the tolerance and whether the spheres form one
+                # plane: keep them for the run, replaced only when the solver had to make new ones
+                if self._recip is not None:
+                    self._recip.destroy()
                 self._recip = s.take_reciprocal()
             try:
                 # the previous solution is a good initial guess: positions move little per step
