@@ -32,15 +32,20 @@ sim.run(max(1, int(round(args.spin_up / sc.time.dt))))
 rec = []
 comm.Barrier()
 t0 = time.perf_counter()
+c0 = time.process_time()
 sim.run(args.steps, callback=lambda s, x: rec.append(x))
 wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+# CPU seconds of this process: on a loaded machine a better measure of the work than the wall
+# time (1 rank; with several ranks MPI's busy waiting counts as CPU time too)
+cpu = comm.allreduce(time.process_time() - c0, op=MPI.MAX)
 sim.close()
 solves = sum(x.solves for x in rec)
 its = sum(x.iterations for x in rec)
 per_step = wall / args.steps
 if comm.rank == 0:
     print(f"thesis_cell {sc.time.scheme}, {comm.size} rank(s), steps {args.steps} after "
-          f"t = {args.spin_up}, collisions {sum(x.collisions for x in rec)}")
+          f"t = {args.spin_up}, collisions {sum(x.collisions for x in rec)}, "
+          f"CPU s/step (max over ranks) {cpu / args.steps:.3f}")
     print("| ranks | scheme | s/step | solves/step | GMRES its/solve | s/solve | 1000 t.u. (s) |")
     print("|---|---|---|---|---|---|---|")
     print(f"| {comm.size} | {sc.time.scheme} | {per_step:.3f} | {solves / args.steps:.2f} | "
