@@ -280,8 +280,11 @@ def _solver_info(scene: Any, petsc_args: list[str], comm: Any) -> dict:
     from .resistance_solve import derived_tolerances
     acc = scene.accuracy
     far_tol, info["krylov_rtol"] = derived_tolerances(acc.tol, acc.solver_tol)
+    from .resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE
     info["ksp_defaults"] = ("gmres, restart 200, right-preconditioned; PC asm overlap 2, sub ILU(0) "
-                            "on K = (I + R_lub) P_m - P_f (prefix fb_; PETSc options override)")
+                            f"on K = (I + c R_lub) P_m - c_f P_f, c = {PC_MOBILITY_SCALE}, "
+                            f"c_f = {PC_FIXED_SCALE} (prefix fb_; PETSc options override, "
+                            "-fb_pc_mobility_scale / -fb_pc_fixed_scale for c / c_f)")
     if scene.physics.hydrodynamics != "stokes_drag" and scene.solver.method != "direct":
         info["far_field_tol"] = far_tol
         info["ewald_parameters"] = choose_parameters(scene.box.size, scene.n_total, far_tol,

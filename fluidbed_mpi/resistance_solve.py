@@ -14,9 +14,13 @@ R (V - U) = F gives R V = F + R U.  Fast path: the mobility form
 where z holds V_m in the mobile slots and F_f in the fixed slots of one
 vector (PETSc layout of `ParticleLayout`), P_m / P_f are the masks.  It is
 solved with right-preconditioned GMRES (prefix ``fb_``); the near-field
-preconditioner is the sparse matrix that A becomes with M_inf ~ I,
+preconditioner is the sparse matrix that A becomes with M_inf ~ c I in the
+lubrication term,
 
-    K = (I + R_lub) P_m - P_f,
+    K = (I + c R_lub) P_m - c_f P_f,   c = 0.1, c_f = 0.3 (-fb_pc_mobility_scale, -fb_pc_fixed_scale),
+
+(c is about the relative mobility M_inf gives near-contact pairs in a crowd;
+c = c_f = 1 needed up to 2x the iterations and let them grow with N, see PC_MOBILITY_SCALE)
 
 factored incompletely (additive Schwarz, overlap 2, ILU(0) per subdomain by
 default: `-fb_pc_type`, `-fb_pc_asm_overlap`, `-fb_sub_pc_factor_levels` change it).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
@@ -48,6 +52,26 @@ from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrica
 #: N=2: 0.023/0.004, N=10: 0.044/0.008, N=40: 0.178/0.024, N=80: 0.58/0.045 --
 #: the fast path wins at every N, so "auto" always takes it.
 AUTO_DIRECT_MAX_N = 0
+#: The mobility-form preconditioner is A with M_inf ~ c I in the lubrication term and
+#: c_f I on the fixed spheres' forces, K = (I + c R_lub) P_m - c_f P_f.  The stiff modes of A
+#: are relative motions of near-contact pairs, on which M_inf acts as the pair's relative
+#: mobility (RPY at contact: 0.375 along the line of centres, 0.56 across) and less in a crowd;
+#: c = 1 (M ~ I, the self mobility) overstates it.  Measured GMRES iterations at tol 1e-4
+#: (-fb_pc_mobility_scale c, -fb_pc_fixed_scale c_f; "-": not measured):
+#:   (c, c_f)                        (1,1) (0.3,1) (0.1,1) (0.05,1) (0.03,1) (0.1,0.3) (0.05,0.2)
+#:   N=1e3 phi 0.3, 1 rank             45     35      29      -       30       -        -
+#:   N=1e4 phi 0.3, 1 rank             76      -      37      -       31       -        -
+#:   N=1e4, 2 ranks                    76      -       -     32        -       -        -
+#:   thesis cell, colliding (in-run) 35.6     -     21.4    21.1     21.7     22.4     22.7
+#:   thesis cell, bed at rest          42     -     33.9    30.3      -        -        -
+#:   min gap 1e-8, N=1e3 (1e-4 tol)    25    18      16      -        -        -        -
+#:   every 10th sphere fixed, N=150    36    32       -      55       -       28       31
+#:   every 10th sphere fixed, N=400    35    34       -      58       -       29       32
+#: (the mobile-only rows do not depend on c_f).  Small c alone slows problems with many fixed
+#: spheres (55 vs 36); c_f = 0.3 restores them.  c = 0.1, c_f = 0.3 is never worse than c = 1
+#: and removes most of the growth of the iteration count with N (76 -> 37 at 1e4).
+PC_MOBILITY_SCALE = 0.1
+PC_FIXED_SCALE = 0.3
 #: the far field is asked for FAR_TOL_FACTOR * tol, GMRES for a relative residual
 #: SOLVER_TOL_FACTOR * tol (both errors are amplified in V by the lubrication stiffness;
 #: measured in the comments where they are used)
@@ -146,6 +170,7 @@ class TerminalVelocitySolver:
         self.hydrodynamics = hydrodynamics
         self.lubrication = bool(lubrication) and hydrodynamics == "full"
         self.formulation = formulation
+        self.ksp_prefix = prefix
         if formulation == "nested" and self.fixed.any():
             raise InputError("formulation = 'nested' supports mobile spheres only (fixed = None); "
                              "use formulation = 'mobility' with fixed spheres")
@@ -243,10 +268,25 @@ class TerminalVelocitySolver:
         self.setup_time = time.perf_counter() - t0
 
     def _near_field_preconditioner_matrix(self):
-        """K = (I + R_lub) P_m - P_f (mobility form) or I + R_lub (nested), sparse."""
+        """K = (I + c R_lub) P_m - c_f P_f (mobility form) or I + R_lub (nested), sparse.
+
+        c = PC_MOBILITY_SCALE (``-fb_pc_mobility_scale``), c_f = PC_FIXED_SCALE
+        (``-fb_pc_fixed_scale``): K is A with M_inf replaced by c I on the lubrication forces
+        and by c_f I on the fixed spheres' forces (see PC_MOBILITY_SCALE).
+        """
         lay = self.layout
+        opts = PETSc.Options(self.ksp_prefix)
+        c_m, c_f = 1.0, 1.0
+        if self.formulation == "mobility":
+            c_m = opts.getReal("pc_mobility_scale", PC_MOBILITY_SCALE)
+            c_f = opts.getReal("pc_fixed_scale", PC_FIXED_SCALE)
+            if not (np.isfinite(c_m) and c_m > 0 and np.isfinite(c_f) and c_f > 0):
+                raise InputError(f"-{self.ksp_prefix}pc_mobility_scale = {c_m}, -{self.ksp_prefix}pc_fixed_scale = "
+                                 f"{c_f}: both must be > 0")
+        self.pc_scales = (c_m, c_f)
         if self.rlub is not None:
             K = self.rlub.copy()
+            K.scale(c_m)
         else:
             from .block_sparse import assemble_block_matrix
             e = np.zeros(0)
@@ -256,7 +296,7 @@ class TerminalVelocitySolver:
         if self.formulation == "mobility":
             K.diagonalScale(None, self.mask_m)
             d = self.mask_f.copy()
-            d.scale(-1.0)
+            d.scale(-c_f)
             K.setDiagonal(d, addv=PETSc.InsertMode.ADD_VALUES)
             d.destroy()
         return K
@@ -280,7 +320,9 @@ class TerminalVelocitySolver:
         info = dict(hydrodynamics=self.hydrodynamics, lubrication=self.lubrication,
                     lub_cutoff=self.lub_cutoff if self.lubrication else None,
                     tol=self.tol, solver_tol=self.solver_tol, formulation=self.formulation,
-                    parameters=None if self.params is None else self.params.to_dict())
+                    parameters=None if self.params is None else self.params.to_dict(),
+                    pc_mobility_scale=getattr(self, "pc_scales", (None, None))[0],
+                    pc_fixed_scale=getattr(self, "pc_scales", (None, None))[1])
         if self.hydrodynamics == "stokes_drag":
             # R = I: every sphere on its own (free draining)
             W = F.copy()

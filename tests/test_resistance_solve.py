@@ -287,3 +287,69 @@ def test_initial_guess_with_huge_residual_near_contact():
         assert np.isfinite(info["residual"]) and np.array_equal(V, Vt)
     finally:
         s.destroy()
+
+
+def _clustered(n, phi, seed):
+    """phi, with a third of the spheres pulled to gaps 1e-6..1e-2 of a neighbour (lubrication-stiff)."""
+    L = (n * 4 * np.pi / 3 / phi) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=seed)
+    rng = np.random.default_rng(seed)
+    for i in range(0, n - 1, 3):
+        d = x[i + 1] - x[i]
+        d -= L * np.round(d / L)
+        e = d / np.linalg.norm(d)
+        trial = x.copy()
+        trial[i + 1] = np.mod(x[i] + (2.0 + 10 ** rng.uniform(-6, -2)) * e, L)
+        dd = trial[:, None, :] - trial[None, :, :]
+        dd -= L * np.round(dd / L)
+        r = np.sqrt((dd ** 2).sum(-1)) + 3 * np.eye(n)
+        if r.min() > 2.0:
+            x = trial
+    return x, L
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("with_fixed", [False, True])
+def test_preconditioner_scale_changes_iterations_not_the_answer(with_fixed):
+    # K = (I + c R_lub) P_m - c_f P_f: c, c_f only change the preconditioner, so V (and the
+    # fixed forces) agree with the dense solve for every choice; the defaults need fewer
+    # iterations than c = c_f = 1 in a lubrication-stiff suspension (measured 1.2-2x fewer)
+    from fluidbed_mpi.resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE
+    x, L = _clustered(150, 0.3, 4)
+    fixed = None
+    if with_fixed:
+        fixed = np.zeros(x.shape[0], bool)
+        fixed[::10] = True
+    u = (0.0, 0.0, 0.3)
+    Vd, infd = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="direct", return_info=True)
+    its = {}
+    opts = PETSc.Options()
+    for c, cf in ((1.0, 1.0), (0.3, 2.0), (None, None)):
+        if c is not None:
+            opts["fb_pc_mobility_scale"] = c
+            opts["fb_pc_fixed_scale"] = cf
+        try:
+            V, info = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="fast", tol=1e-6,
+                                        return_info=True)
+        finally:
+            opts.delValue("fb_pc_mobility_scale")
+            opts.delValue("fb_pc_fixed_scale")
+        assert info["pc_mobility_scale"] == (PC_MOBILITY_SCALE if c is None else c)
+        assert info["pc_fixed_scale"] == (PC_FIXED_SCALE if c is None else cf)
+        assert info["reason"].startswith("CONVERGED")
+        assert rel_err(V, Vd) <= 1e-6
+        if with_fixed:
+            assert rel_err(info["fixed_forces"], infd["fixed_forces"]) <= 1e-6
+        its[c] = info["iterations"]
+    assert its[None] < its[1.0]
+
+
+def test_preconditioner_scale_must_be_positive():
+    x = fb.random_hard_spheres(10, 10.0, seed=1)
+    opts = PETSc.Options()
+    opts["fb_pc_mobility_scale"] = -0.5
+    try:
+        with pytest.raises(fb.InputError, match="pc_mobility_scale"):
+            terminal_velocity(x, 10.0, method="fast")
+    finally:
+        opts.delValue("fb_pc_mobility_scale")
