@@ -17,18 +17,82 @@ one interface (``real``, ``spec``: lists of the three local arrays;
 * `PencilFFT`, fallback through mpi4py-fft when a slab split is impossible
   (fewer x- or y-planes than ranks).
 
-All plans use FFTW_ESTIMATE: FFTW_MEASURE times candidate plans and may pick a
-different one in each process, which changes the last bits of the result and
-breaks bit-identical restarts.  The backward transform is normalised by
-1/(M0 M1 M2).
+Planner: FFTW_MEASURE (1.3-2x faster transforms than FFTW_ESTIMATE at the
+N = 1e5 grids, docs/farfield_benchmarks.md), made reproducible with an FFTW
+*wisdom file*.  MEASURE times candidate algorithms and may pick a different
+one in each process, which changes the last bits of the result; so every
+process imports the wisdom file before planning, plans (problems found in the
+file get exactly the recorded algorithm, new ones are measured) and writes the
+merged wisdom back, all under an exclusive lock on the file (`planning`).  The
+first run on a machine measures; every later process, e.g. a restart, rebuilds
+bit-identical plans from the file.  The file is ``$FLUIDBED_FFTW_WISDOM`` or
+``$XDG_CACHE_HOME/fluidbed_mpi/fftw_wisdom_<host>.txt`` (default cache
+``~/.cache``); ``FLUIDBED_FFTW_PLANNER=estimate`` (or a wisdom path that cannot
+be written) falls back to FFTW_ESTIMATE, deterministic without any file.
+The backward transform is normalised by 1/(M0 M1 M2).
 """
 from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import socket
+import tempfile
 
 import numpy as np
 from mpi4py import MPI
 from mpi4py_fft import PFFT, fftw, newDistArray
+from mpi4py_fft.fftw import fftw_xfftn as _fftw_double
 
-_FLAGS = (fftw.FFTW_ESTIMATE,)
+_ESTIMATE = (fftw.FFTW_ESTIMATE,)
+_PLANNERS = {"estimate": fftw.FFTW_ESTIMATE, "measure": fftw.FFTW_MEASURE, "patient": fftw.FFTW_PATIENT}
+
+
+def wisdom_path():
+    """Path of the FFTW wisdom file (see the module docstring); None: no file (ESTIMATE plans)."""
+    p = os.environ.get("FLUIDBED_FFTW_WISDOM")
+    if p is not None:
+        return p or None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "fluidbed_mpi", f"fftw_wisdom_{socket.gethostname()}.txt")
+
+
+@contextlib.contextmanager
+def planning():
+    """Context for creating FFTW plans reproducibly; yields the planner flags to use.
+
+    With a usable wisdom file: lock it (exclusive, so concurrent processes
+    never measure the same problem twice with different outcomes), import it,
+    yield (FFTW_MEASURE,) (or $FLUIDBED_FFTW_PLANNER's), then export the merged
+    wisdom atomically (temporary file + rename) and unlock.  Otherwise yield
+    (FFTW_ESTIMATE,).  Not collective: every rank plans its own local transforms.
+    """
+    planner = os.environ.get("FLUIDBED_FFTW_PLANNER", "measure").lower()
+    path = wisdom_path()
+    if planner not in _PLANNERS or planner == "estimate" or path is None:
+        yield _ESTIMATE
+        return
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        lock = open(path + ".lock", "a")
+    except OSError:
+        yield _ESTIMATE
+        return
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if os.path.exists(path) and not _fftw_double.import_wisdom(bytearray(path, "utf-8")):
+                # unreadable file: plan as on a fresh machine (it is rewritten below)
+                _fftw_double.forget_wisdom()
+            yield (_PLANNERS[planner],)
+            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".wisdom")
+            os.close(fd)
+            if _fftw_double.export_wisdom(bytearray(tmp, "utf-8")):
+                os.replace(tmp, path)
+            else:
+                os.unlink(tmp)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def split_range(n: int, parts: int) -> np.ndarray:
@@ -47,14 +111,15 @@ class SerialFFT:
         self.real_planes = (0, shape[0])
         self.spec_slices = (slice(0, shape[0]), slice(0, shape[1]), slice(0, shape[2] // 2 + 1))
         self._fwd, self._bwd = [], []
-        for _ in range(3):
-            f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=_FLAGS)
-            # the backward plan works on the same two arrays: c2r destroys its input,
-            # but the spectrum is recomputed by every forward transform anyway
-            b = fftw.irfftn(f.output_array, s=shape, axes=(0, 1, 2), flags=_FLAGS,
-                            output_array=f.input_array)
-            self._fwd.append(f)
-            self._bwd.append(b)
+        with planning() as flags:
+            for _ in range(3):
+                f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=flags)
+                # the backward plan works on the same two arrays: c2r destroys its input,
+                # but the spectrum is recomputed by every forward transform anyway
+                b = fftw.irfftn(f.output_array, s=shape, axes=(0, 1, 2), flags=flags,
+                                output_array=f.input_array)
+                self._fwd.append(f)
+                self._bwd.append(b)
         self.real = [f.input_array for f in self._fwd]
         self.spec = [f.output_array for f in self._fwd]
 
@@ -97,17 +162,18 @@ class SlabFFT:
         # three arrays per component: the backward plans reuse the forward plans'
         # arrays (each intermediate is recomputed every apply) and the x-transforms
         # are in place
-        for _ in range(3):
-            f = fftw.rfftn(fftw.aligned((nx, M1, M2), dtype=np.float64), axes=(1, 2), flags=_FLAGS)
-            b = fftw.irfftn(f.output_array, s=(M1, M2), axes=(1, 2), flags=_FLAGS,
-                            output_array=f.input_array)
-            spec = fftw.aligned((M0, ny, Mh), dtype=np.complex128)
-            fx = fftw.fftn(spec, axes=(0,), flags=_FLAGS, output_array=spec)
-            bx = fftw.ifftn(spec, axes=(0,), flags=_FLAGS, output_array=spec)
-            self._r2c.append(f)
-            self._c2r.append(b)
-            self._fx.append(fx)
-            self._bx.append(bx)
+        with planning() as flags:
+            for _ in range(3):
+                f = fftw.rfftn(fftw.aligned((nx, M1, M2), dtype=np.float64), axes=(1, 2), flags=flags)
+                b = fftw.irfftn(f.output_array, s=(M1, M2), axes=(1, 2), flags=flags,
+                                output_array=f.input_array)
+                spec = fftw.aligned((M0, ny, Mh), dtype=np.complex128)
+                fx = fftw.fftn(spec, axes=(0,), flags=flags, output_array=spec)
+                bx = fftw.ifftn(spec, axes=(0,), flags=flags, output_array=spec)
+                self._r2c.append(f)
+                self._c2r.append(b)
+                self._fx.append(fx)
+                self._bx.append(bx)
         self.real = [f.input_array for f in self._r2c]
         self.spec = [fx.output_array for fx in self._fx]
         # transposes, one component at a time (complex values): this rank's block
