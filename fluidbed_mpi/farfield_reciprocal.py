@@ -73,6 +73,23 @@ def _window_1d(x, s, h, P, kind, shape, beta, w):
             w[q] = np.exp(beta * (np.sqrt(t) - 1.0)) if t > 0.0 else 0.0
 
 
+@numba.njit(cache=True, fastmath=True)
+def _window_weights(x, st, h, PP, kind, shape, beta):
+    """Window weights of every sphere and axis, (n, 3, max P) (axis d uses [:PP[d]]).
+
+    Computed once per configuration (`ReciprocalEwald.set_positions`) and read
+    by both kernels, which then evaluate no exp / sqrt (at N = 1e5, P = 8:
+    19 MB, 10-15 % of the spreading time saved).
+    """
+    n = x.shape[0]
+    Pm = max(PP[0], max(PP[1], PP[2]))
+    W = np.zeros((n, 3, Pm))
+    for p in range(n):
+        for d in range(3):
+            _window_1d(x[p, d], st[p, d], h[d], PP[d], kind, shape[d], beta, W[p, d])
+    return W
+
+
 @numba.njit(cache=True)
 def _axis_points(w, s, P, M, idx, wt):
     """Grid indices and weights of one axis' window, folded onto the grid.
@@ -96,24 +113,22 @@ def _axis_points(w, s, P, M, idx, wt):
 
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
-def _spread(x, st, f, h, M, PP, kind, shape, beta, norm, ext_start, out):
+def _spread(st, W, f, M, PP, norm, ext_start, out):
     """out[i0 - ext_start, i1 mod M1, i2 mod M2, c] += norm f_c w0 w1 w2 for every sphere.
 
-    x (n, 3) sorted positions (a), st (n, 3) window starts, f (n, 3) forces,
+    st (n, 3) window starts of the sorted spheres, W (n, 3, P) their window
+    weights (`_window_weights`), f (n, 3) forces,
     out (n_ext, M1, M2, 3) extended grid buffer (summed into).  The innermost
     loop runs over the 3 P2 contiguous values (z, component) of one grid row,
     an axpy the compiler vectorises; a window that wraps around the z axis or
     is folded (P2 > M2) takes the indexed path.
     """
-    n = x.shape[0]
+    n = st.shape[0]
     M1 = M[1]
     M2 = M[2]
     P0 = PP[0]
     P1 = PP[1]
     P2 = PP[2]
-    w0 = np.empty(P0)
-    w1 = np.empty(P1)
-    w2 = np.empty(P2)
     i1 = np.empty(max(P1, M1), np.int64)
     i2 = np.empty(max(P2, M2), np.int64)
     v1 = np.empty(max(P1, M1))
@@ -124,11 +139,8 @@ def _spread(x, st, f, h, M, PP, kind, shape, beta, norm, ext_start, out):
         s0 = st[p, 0]
         s1 = st[p, 1]
         s2 = st[p, 2]
-        _window_1d(x[p, 0], s0, h[0], P0, kind, shape[0], beta, w0)
-        _window_1d(x[p, 1], s1, h[1], P1, kind, shape[1], beta, w1)
-        _window_1d(x[p, 2], s2, h[2], P2, kind, shape[2], beta, w2)
-        n1 = _axis_points(w1, s1, P1, M1, i1, v1)
-        n2 = _axis_points(w2, s2, P2, M2, i2, v2)
+        n1 = _axis_points(W[p, 1], s1, P1, M1, i1, v1)
+        n2 = _axis_points(W[p, 2], s2, P2, M2, i2, v2)
         f0 = norm * f[p, 0]
         f1 = norm * f[p, 1]
         f2 = norm * f[p, 2]
@@ -144,7 +156,7 @@ def _spread(x, st, f, h, M, PP, kind, shape, beta, norm, ext_start, out):
         for a in range(P0):
             ia = s0 + a - ext_start
             for b in range(n1):
-                wab = w0[a] * v1[b]
+                wab = W[p, 0, a] * v1[b]
                 row = flat[ia, i1[b]]
                 if contiguous:
                     # unsigned indices: no negative-index wrap-around test, so
@@ -160,22 +172,19 @@ def _spread(x, st, f, h, M, PP, kind, shape, beta, norm, ext_start, out):
 
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
-def _gather(x, st, grid, h, M, PP, kind, shape, beta, norm, ext_start, u):
+def _gather(st, W, grid, M, PP, norm, ext_start, u):
     """u[p, c] = norm * sum over the window of grid[..., c] w0 w1 w2.
 
     Arguments as `_spread`, grid (n_ext, M1, M2, 3) read only, u (n, 3)
     output.  The window's rows are accumulated into a 3 P2 vector first (a
     vectorised loop over contiguous memory), then weighted along z.
     """
-    n = x.shape[0]
+    n = st.shape[0]
     M1 = M[1]
     M2 = M[2]
     P0 = PP[0]
     P1 = PP[1]
     P2 = PP[2]
-    w0 = np.empty(P0)
-    w1 = np.empty(P1)
-    w2 = np.empty(P2)
     i1 = np.empty(max(P1, M1), np.int64)
     i2 = np.empty(max(P2, M2), np.int64)
     v1 = np.empty(max(P1, M1))
@@ -186,11 +195,8 @@ def _gather(x, st, grid, h, M, PP, kind, shape, beta, norm, ext_start, u):
         s0 = st[p, 0]
         s1 = st[p, 1]
         s2 = st[p, 2]
-        _window_1d(x[p, 0], s0, h[0], P0, kind, shape[0], beta, w0)
-        _window_1d(x[p, 1], s1, h[1], P1, kind, shape[1], beta, w1)
-        _window_1d(x[p, 2], s2, h[2], P2, kind, shape[2], beta, w2)
-        n1 = _axis_points(w1, s1, P1, M1, i1, v1)
-        n2 = _axis_points(w2, s2, P2, M2, i2, v2)
+        n1 = _axis_points(W[p, 1], s1, P1, M1, i1, v1)
+        n2 = _axis_points(W[p, 2], s2, P2, M2, i2, v2)
         base = 3 * i2[0]
         contiguous = P2 <= M2 and i2[0] + P2 <= M2
         m3 = 3 * n2
@@ -201,7 +207,7 @@ def _gather(x, st, grid, h, M, PP, kind, shape, beta, norm, ext_start, u):
         for a in range(P0):
             ia = s0 + a - ext_start
             for b in range(n1):
-                wab = w0[a] * v1[b]
+                wab = W[p, 0, a] * v1[b]
                 row = flat[ia, i1[b]]
                 if contiguous:
                     for q in range(um3):
@@ -443,21 +449,25 @@ class ReciprocalEwald:
 
         Sorts the spheres by grid location (so spreading walks memory in order:
         at N = 1e5 this is 5-10x faster than random order), computes every
-        window start and plans the ghost-plane exchange once per configuration.
+        window start and weight and plans the ghost-plane exchange once per configuration.
         """
         x = np.ascontiguousarray(x_local, dtype=np.float64)
         st = window_starts(x, self.h, self.PP)
         if x.shape[0]:
             key = (st[:, 0] * (self.M[1] + 64) + st[:, 1]) * (self.M[2] + 64) + st[:, 2]
             self._order = np.argsort(key, kind="stable")
-            self._x = np.ascontiguousarray(x[self._order])
+            x = np.ascontiguousarray(x[self._order])
             self._st = np.ascontiguousarray(st[self._order])
             self._ext_start = int(st[:, 0].min())
             self._n_ext = int(st[:, 0].max()) + int(self.PP[0]) - self._ext_start
         else:
             self._order = np.zeros(0, np.int64)
-            self._x, self._st = x, st
+            self._st = st
             self._ext_start, self._n_ext = 0, 0
+        self._n = x.shape[0]
+        # (n, 3, P) weights, 24 doubles a sphere at P = 8, instead of 24 exp and
+        # sqrt per sphere in each of spreading and interpolation
+        self._W = _window_weights(x, self._st, self.h, self.PP, self.kind, self.shape, self.beta)
         self._plan = self._plan_exchange(self._ext_start, self._n_ext)
         # one extended buffer per configuration, reused by spreading and
         # interpolation: a fresh 100+ MB array per apply costs its page faults
@@ -471,12 +481,11 @@ class ReciprocalEwald:
         hook = self._stage_hook
         t = hook("start", 0.0) if hook else 0.0
         f = np.ascontiguousarray(np.asarray(f_local, dtype=np.float64)[self._order])
-        x, st = self._x, self._st
+        n, st, W = self._n, self._st, self._W
         ext = self._ext
         _zero(ext)
-        if x.shape[0]:
-            _spread(x, st, f, self.h, self.M, self.PP, self.kind, self.shape, self.beta, self.wnorm,
-                    self._ext_start, ext)
+        if n:
+            _spread(st, W, f, self.M, self.PP, self.wnorm, self._ext_start, ext)
         t = hook("spread", t) if hook else t
         self._fold(ext, self._plan)
         t = hook("fold", t) if hook else t
@@ -489,10 +498,10 @@ class ReciprocalEwald:
         t = hook("ifft", t) if hook else t
         self._unfold(self._plan, ext)
         t = hook("unfold", t) if hook else t
-        u_sorted = np.zeros((x.shape[0], 3))
-        if x.shape[0]:
-            _gather(x, st, ext, self.h, self.M, self.PP, self.kind, self.shape, self.beta,
-                    self.wnorm * float(np.prod(self.h)), self._ext_start, u_sorted)
+        u_sorted = np.zeros((n, 3))
+        if n:
+            _gather(st, W, ext, self.M, self.PP, self.wnorm * float(np.prod(self.h)), self._ext_start,
+                    u_sorted)
         u = np.empty_like(u_sorted)
         u[self._order] = u_sorted
         if hook:
@@ -501,4 +510,4 @@ class ReciprocalEwald:
 
     def destroy(self):
         self.fft.destroy()
-        self._real_v = self._spec_v = self._ext = None
+        self._real_v = self._spec_v = self._ext = self._W = None
