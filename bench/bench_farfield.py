@@ -96,8 +96,11 @@ def main():
         mpi.Barrier()
         setup = time.perf_counter() - t0
         t_all, t_real, t_rec = timed_applies(op, layout.local_from_global(F), args.repeat, mpi)
-        nnzb = op.m_real.getInfo()["nz_used"] / 9.0     # global sum over ranks
-        if "sbaij" in op.m_real.getType():
+        A = op.m_real
+        if A.getType() == "python":                      # spatially ordered wrapper (farfield_real)
+            A = A.getPythonContext().inner
+        nnzb = A.getInfo()["nz_used"] / 9.0              # global sum over ranks
+        if "sbaij" in A.getType():
             nnzb = 2 * nnzb - N                          # blocks of the full matrix (upper triangle stored)
         mem = peak_memory_mb(mpi)
         g = "x".join(map(str, params.grid))

@@ -68,7 +68,9 @@ class FarFieldMobility:
     Attributes
     ----------
     mat : PETSc Mat (python) of global size 3N x 3N, block size 3
-    m_real : PETSc Mat (MATMPISBAIJ: upper block triangle), real-space part with the self term
+    m_real : PETSc Mat, real-space part with the self term (MATMPISBAIJ, upper block triangle,
+        assembled in spatial sphere order and applied through a python-type wrapper,
+        `farfield_real.PermutedMat`; MATMPIBAIJ in ``layout`` order when ``pairs`` are given)
     recip : ReciprocalEwald
     setup_time : float, seconds spent assembling (real space) and planning FFTs
     """
@@ -83,7 +85,7 @@ class FarFieldMobility:
         self.comm = layout.comm
         self.x_local = layout.local_from_global(positions)
         self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_",
-                                          pairs=pairs)
+                                          pairs=pairs, spatial_order=True)
         self._own_recip = recip is None
         self.recip = recip if recip is not None else ReciprocalEwald(layout.comm, box.L, params)
         self.recip.set_positions(self.x_local)
@@ -103,7 +105,8 @@ class FarFieldMobility:
         self.x_local = self.layout.local_from_global(positions)
         self.recip.set_positions(self.x_local)
         self.m_real = assemble_real_space(self.layout, positions, self.box, self.params,
-                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_")
+                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_",
+                                          spatial_order=True)
 
     def apply_local(self, f_local: np.ndarray) -> np.ndarray:
         """Velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""

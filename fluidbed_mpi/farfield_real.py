@@ -15,10 +15,12 @@ Units: lengths in a; mobility scaled by 6 pi mu a.
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import numba
 import numpy as np
+from petsc4py import PETSc
 
 from .block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
                            preallocated_block_matrix)
@@ -57,8 +59,94 @@ def real_space_FG_pairs(d, xi):
 CHUNK_PAIRS = 500_000
 
 
+#: cell side (a) of the spatial sort of `spatial_layout`: rows of neighbouring spheres then
+#: share most of their partners, so the SpMV and the assembly reuse cached vector entries
+SORT_CELL = 4.0
+
+
+def spatial_layout(layout, positions: np.ndarray, box: Box):
+    """Copy of ``layout`` with each rank's spheres in spatial order (same owners and offsets).
+
+    Order: cells of side ~SORT_CELL, lexicographic in (x, y) cells, then by z.
+    In the order of the caller's sphere numbering (random for
+    `random_hard_spheres`), the real-space SpMV at N = 1e5 took 1.7x and its
+    assembly 2.3x as long (docs/farfield_benchmarks.md).
+    """
+    L = np.asarray(box.L, dtype=float)
+    nc = np.maximum(np.floor(L / SORT_CELL), 1.0)
+    sl = copy.copy(layout)
+    perm = layout.perm.copy()
+    for r in range(layout.size):
+        a, b = int(layout.offsets[r]), int(layout.offsets[r + 1])
+        idx = perm[a:b]
+        x = positions[idx]
+        c = np.minimum(np.floor(x / (L / nc)), nc - 1).astype(np.int64)
+        perm[a:b] = idx[np.lexsort((x[:, 2], c[:, 1], c[:, 0]))]
+    sl.perm = perm
+    sl.owned = perm[sl.start:sl.end]
+    sl.iperm = np.empty_like(perm)
+    sl.iperm[perm] = np.arange(layout.n_global, dtype=np.int64)
+    return sl
+
+
+class PermutedMat:
+    """MatPython context: y = A x for a matrix A assembled in another (spatial) sphere numbering.
+
+    ``inner`` is numbered by `spatial_layout`; both layouts own the same spheres
+    on every rank, so the renumbering is a local gather / scatter of 3-blocks
+    (``loc[k]``: position in the caller's local block order of the sphere at
+    inner position k).  The inner matrix is kept (``inner``) and destroyed with
+    the wrapper's `destroy`.
+    """
+
+    def __init__(self, inner, loc: np.ndarray):
+        self.inner = inner
+        self.loc = np.ascontiguousarray(loc, dtype=np.int64)
+        self._xs, self._ys = inner.createVecs()
+
+    def mult(self, A, x, y):
+        xa = x.getArray(readonly=True).reshape(-1, 3)
+        with self._xs as xs:
+            xs.reshape(-1, 3)[...] = xa[self.loc]
+        self.inner.mult(self._xs, self._ys)
+        ys = self._ys.getArray(readonly=True).reshape(-1, 3)
+        with y as ya:
+            ya.reshape(-1, 3)[self.loc] = ys
+
+    def multTranspose(self, A, x, y):   # symmetric
+        self.mult(A, x, y)
+
+    def destroy(self, A):
+        if self.inner is not None:
+            self._xs.destroy()
+            self._ys.destroy()
+            self.inner.destroy()
+            self.inner = None
+
+
+def assemble_real_space_spatial(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
+                                prefix: str = "fb_mreal_"):
+    """M_real as `assemble_real_space`, assembled in `spatial_layout` order, applied in ``layout``'s.
+
+    Returns a PETSc Mat of type python (`PermutedMat`, the assembled
+    MATMPISBAIJ in ``getPythonContext().inner``), global size 3N x 3N in
+    ``layout``'s vector layout; same values, only the summation order of the
+    SpMV differs.
+    """
+    sl = spatial_layout(layout, positions, box)
+    inner = assemble_real_space(sl, positions, box, params, prefix=prefix)
+    loc = layout.iperm[sl.owned] - layout.start
+    n = 3 * layout.n_global
+    nl = 3 * layout.n_local
+    ctx = PermutedMat(inner, loc)
+    A = PETSc.Mat().createPython(((nl, n), (nl, n)), context=ctx, comm=layout.comm)
+    A.setBlockSize(3)
+    A.setUp()
+    return A
+
+
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
-                        prefix: str = "fb_mreal_", pairs=None):
+                        prefix: str = "fb_mreal_", pairs=None, spatial_order: bool = False):
     """Assemble M_real (including the Ewald self term) for the owned rows.
 
     Parameters
@@ -69,6 +157,8 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     params : EwaldParameters (uses ``xi`` and ``real_cutoff``)
     pairs : optional ``image_pairs(positions, box, c, rows=layout.owned)`` result for some
         cut-off ``c >= params.real_cutoff`` (one search shared with the lubrication assembly)
+    spatial_order : without ``pairs``, assemble in spatial sphere order and return the
+        python-type wrapper of `assemble_real_space_spatial` (faster SpMV and assembly)
 
     Returns
     -------
@@ -82,6 +172,8 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     full pair list and a full block CSR copy next to PETSc's (at N = 1e5 on
     one rank 2.7 GB before, docs/farfield_benchmarks.md).
     """
+    if spatial_order and pairs is None:
+        return assemble_real_space_spatial(layout, positions, box, params, prefix=prefix)
     if pairs is not None:
         # a pair list shared with the lubrication assembly (small systems, where the list
         # is small): one pass, full block rows (MATMPIBAIJ)
