@@ -44,11 +44,16 @@ grid silently gives nonsense, so all of them are derived here together:
   spacing h; C = WINDOW_PREFACTOR is calibrated against the direct sum
   (tests/test_farfield.py);
 
-each set to ``tol / 5`` (relative to the velocity of an isolated sphere,
-which is 1 in our units; the estimates are statistical).  Among all xi and
-supports P meeting the targets, the one with the smallest modelled cost per
-apply is taken.  Every knob may be forced by hand; the chosen values and the
-error estimates are reported by `describe`.
+each set to its share of ``tol`` (`SHARES`, relative to the velocity of an
+isolated sphere, which is 1 in our units; the estimates are statistical; the
+shares are calibrated so that the measured error stays below tol / 2,
+bench/accuracy_scan.py).  Among all xi and supports P meeting the targets,
+the one with the smallest modelled cost per apply (`apply_cost`: real-space
+blocks, FFT time per grid size, spreading) is taken; xi is scanned
+geometrically and refined around the cheapest value.  Grid sizes are the
+cheapest FFTW sizes at or above what accuracy requires (`fast_fft_size`).
+Every knob may be forced by hand; the chosen values and the error estimates
+are reported by `describe`.
 
 Units: lengths in sphere radii a, xi in 1/a, k in 1/a.
 """
@@ -87,19 +92,58 @@ ES_BETA_FACTORS = (1.0, 1.1, 1.2)
 # Cost model constants (seconds, one core), measured with bench/profile_reciprocal.py and
 # bench/bench_farfield.py at N = 1e5 (1 rank, docs/farfield_benchmarks.md); only their ratios
 # matter for the choice of xi, support and upsampling.
-COST_BLOCK = 2.8e-8     # one 3x3 block of the real-space SpMV (memory bound at large N)
-COST_FFT = 0.5e-9       # per grid point per log2(points) per scalar transform (FFTW)
+COST_BLOCK = 1.1e-8     # one 3x3 block of the full real-space matrix in the SpMV (SBAIJ in spatial order, 1 rank)
+COST_FFT = 0.2e-9       # per grid point per log2(points) per scalar transform (FFTW_MEASURE plans)
+                        # for a power-of-2 size; other sizes x fft_size_factor
 COST_GRID = 1.5e-8      # per grid point: zeroing, ghost folding, scaling/projection, unfolding
-COST_SPREAD = 2.3e-9    # per particle per window point (3 components), spread or gather
-COST_SPREAD_PARTICLE = 3e-7   # per particle, spread or gather (window weights, set-up of its rows)
+COST_SPREAD = 2.2e-9    # per particle per window point (3 components), spread or gather
+COST_SPREAD_PARTICLE = 1e-7   # per particle, spread or gather (set-up of its rows)
 
+
+#: share of tol given to each error estimate (real-space truncation, reciprocal truncation,
+#: window), per window, calibrated with bench/accuracy_scan.py (docs/farfield_benchmarks.md):
+#: the worst measured error over its boxes (N = 40..400, random and equal forces, tol
+#: 1e-2..1e-8) stays <= tol / 2.  ES: 0.2 each gave at worst 0.35 tol, 0.3 each 0.52 tol.
+#: Gaussian: with 0.2 each equal forces in the N = 60, phi 0.3 cube reached 1.33 tol (the
+#: window error is coherent there), with the window at 0.05 0.50 tol, at 0.04 0.504 tol (tol 1e-2).
+SHARES = {"es": (0.25, 0.25, 0.25), "gaussian": (0.2, 0.2, 0.03)}
+
+#: xi refinement around the cheapest scanned value, in powers of the scan step
+XI_REFINE = (-0.5, -0.25, 0.25, 0.5)
 
 COST_TIE = 0.03         # relative cost difference treated as a tie (the model is not better than that)
 
 
-def apply_cost(n_blocks: float, grid_points: float, n_particles: int, window_points: float) -> float:
-    """Modelled seconds of one far-field apply (real-space SpMV + reciprocal part)."""
-    fft = COST_FFT * 6 * grid_points * np.log2(max(grid_points, 2.0))
+def _factor_counts(n: int):
+    """Exponents (a, b, c, d) of n = 2^a 3^b 5^c 7^d, or None if n has another prime factor."""
+    e = []
+    for p in (2, 3, 5, 7):
+        k = 0
+        while n % p == 0:
+            n //= p
+            k += 1
+        e.append(k)
+    return tuple(e) if n == 1 else None
+
+
+def fft_size_factor(n: int) -> float:
+    """FFTW time per point and log2(points) of a size-n axis relative to a power of 2.
+
+    Fitted to FFTW_MEASURE 3-D r2c + c2r timings at 128..224 points per axis
+    (docs/farfield_benchmarks.md): each factor 3 costs +15 %, 5 +20 %, 7 +50 %
+    (175 = 5^2 7: 2.1x; 180 = 2^2 3^2 5: 1.5x; 192 = 2^6 3: 1.15x).  Sizes with
+    3^3 7 or 7^2 were 2-5x slower still and are not offered (`fast_fft_size`).
+    """
+    a, b, c, d = _factor_counts(int(n))
+    return 1.0 + 0.15 * b + 0.2 * c + 0.5 * d
+
+
+def apply_cost(n_blocks: float, grid, n_particles: int, window_points: float) -> float:
+    """Modelled seconds of one far-field apply (real-space SpMV + reciprocal part); grid (3,) sizes."""
+    grid = [int(g) for g in np.atleast_1d(grid)]
+    grid_points = float(np.prod(grid))
+    speed = float(np.mean([fft_size_factor(g) if _factor_counts(g) else 3.0 for g in grid]))
+    fft = COST_FFT * speed * 6 * grid_points * np.log2(max(grid_points, 2.0))
     spread = 2 * n_particles * (COST_SPREAD_PARTICLE + COST_SPREAD * window_points)
     return COST_BLOCK * n_blocks + fft + COST_GRID * grid_points + spread
 
@@ -270,6 +314,30 @@ def nice_fft_size(m: int) -> int:
     return int(_NICE[np.searchsorted(_NICE, m)])
 
 
+_FAST = None
+
+
+def fast_fft_size(m: int) -> int:
+    """Size n >= m (of the form 2^a 3^b 5^c 7^d) with the smallest modelled FFT time n * fft_size_factor(n).
+
+    Looks up to 25 % above m; sizes with 7^2 or 3^3 7 are skipped (slow in FFTW).
+    """
+    global _FAST
+    if _FAST is None:
+        ok = []
+        for v in range(1, 20001):
+            e = _factor_counts(v)
+            if e is not None and e[3] <= 1 and not (e[1] >= 3 and e[3] >= 1):
+                ok.append(v)
+        _FAST = np.array(ok)
+    m = max(int(m), 1)
+    cands = _FAST[(_FAST >= m) & (_FAST <= max(1.25 * m, m + 2))]
+    if cands.size == 0:
+        return nice_fft_size(m)
+    cost = [c * fft_size_factor(int(c)) for c in cands]
+    return int(cands[int(np.argmin(cost))])
+
+
 def support_for(tol: float) -> int:
     """Smallest window support P whose Gaussian truncation error is <= tol/5."""
     for P in range(3, 40):
@@ -352,9 +420,10 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
     else:
         grid = None
 
-    # each of the three error sources gets tol/5: the estimates are
+    # each error source gets its share of tol (SHARES): the estimates are
     # statistical, and measured totals reach ~2x the largest single estimate
-    target = tol / 5.0
+    sh = SHARES[window]
+    t_real, t_recip, t_window = sh[0] * tol, sh[1] * tol, sh[2] * tol
     if support:
         P_cands = [int(support)]
     else:
@@ -378,7 +447,7 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
             rc = float(real_cutoff)
             er = float(np.interp(rc, r, e)) if rc < r[-1] else 0.0
         else:
-            rc = float(_first_below(r, e, target))
+            rc = float(_first_below(r, e, t_real))
             er = float(np.interp(rc, r, e))
         k, e = recip_error_curve(x, n)
         N_eff = max(n_particles, 1)
@@ -391,26 +460,25 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
             if grid is not None:
                 M = np.array(grid)
             else:
-                kmax = float(_first_below(k, e, target))
+                kmax = float(_first_below(k, e, t_recip))
                 # largest u = h xi with aliasing below target (eta < 1 branch), by bisection
                 lo_u, hi_u = 1e-3, m / P          # eta = 1 at hi_u
-                if window_errors(P, lo_u)[1] > target:
+                if window_errors(P, lo_u)[1] > t_window:
                     continue
                 for _ in range(60):
                     mid = 0.5 * (lo_u + hi_u)
-                    if window_errors(P, mid)[1] <= target:
+                    if window_errors(P, mid)[1] <= t_window:
                         lo_u = mid
                     else:
                         hi_u = mid
                 hmax = min(lo_u / x, np.pi / kmax)
-                M = np.array([nice_fft_size(int(max(4, np.ceil(Li / hmax - 1e-9)))) for Li in L])
+                M = np.array([fast_fft_size(int(max(4, np.ceil(Li / hmax - 1e-9)))) for Li in L])
             h = L / M
             kmax_eff = float(np.min(np.pi * M / L))
             ek = float(np.interp(kmax_eff, k, e)) if kmax_eff < k[-1] else 0.0
             wt, wa, eta = window_errors(P, float(np.max(h)) * x)
             PP = np.ceil(P * np.max(h) / h - 1e-9)
-            Mtot = float(np.prod(M))
-            cost = apply_cost(nblock, Mtot, N_eff, float(np.prod(PP)))
+            cost = apply_cost(nblock, M, N_eff, float(np.prod(PP)))
             options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
                                 k_max=kmax_eff, est_real=er, est_recip=ek, est_window=wt + wa,
                                 eta=eta, cost=cost, support=P, shape=m))
@@ -425,7 +493,7 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
         most accurate one is returned, with its estimates, as for a hand-set
         cut-off.
         """
-        kmax_target = float(_first_below(k, e, target))
+        kmax_target = float(_first_below(k, e, t_recip))
         N_eff = max(n_particles, 1)
         options = []
         for sigma in ES_UPSAMPLING:
@@ -434,7 +502,7 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
                 kmax = min(kmax_target, float(np.min(np.pi * M / L)) / sigma)
             else:
                 kmax = kmax_target
-                M = np.array([nice_fft_size(int(max(4, np.ceil(sigma * kmax * Li / np.pi - 1e-9))))
+                M = np.array([fast_fft_size(int(max(4, np.ceil(sigma * kmax * Li / np.pi - 1e-9))))
                               for Li in L])
             hmax = float(np.max(L / M))
             ek = float(np.interp(kmax, k, e)) if kmax < k[-1] else 0.0
@@ -443,14 +511,14 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
                 # the most accurate of the scanned shapes for this P
                 ew, beta = min((es_window_error(P, f * es_beta(P, sigma), kmax, hmax, x, n),
                                 float(f * es_beta(P, sigma))) for f in ES_BETA_FACTORS)
-                cost = apply_cost(nblock, Mtot, N_eff, float(P) ** 3)
+                cost = apply_cost(nblock, M, N_eff, float(P) ** 3)
                 options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
                                     k_max=kmax, est_real=er, est_recip=ek, est_window=ew, eta=0.0,
                                     cost=cost, support=P, shape=0.0, beta=beta,
                                     upsampling=float(np.pi / (hmax * kmax))))
-                if ew <= target:
+                if ew <= t_window:
                     break          # larger P only costs more at this sigma
-        ok = [d for d in options if d["est_window"] <= target and d["est_recip"] <= target * (1 + 1e-9)]
+        ok = [d for d in options if d["est_window"] <= t_window and d["est_recip"] <= t_recip * (1 + 1e-9)]
         if ok:
             return min(ok, key=lambda d: d["cost"])
         if grid is not None or support:
@@ -466,6 +534,12 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
         lo = max(0.05, 1.0 / np.min(L) * 0.5) if n_particles > 0 else 0.05
         cands = np.geomspace(min(lo, 0.3), 3.0, 48)
         designs = [d for d in (design(x) for x in cands) if d is not None]
+        # the grid and support are discrete: refine around the cheapest xi with
+        # quarter steps of the scan (grid sizes jump by the fast FFT sizes)
+        if designs and XI_REFINE:
+            x0 = min(designs, key=lambda d: d["cost"])["xi"]
+            step = float(cands[1] / cands[0])
+            designs += [d for d in (design(x0 * step ** f) for f in XI_REFINE) if d is not None]
         if window == "gaussian":
             designs = [d for d in designs if d["eta"] <= 1.0 + 1e-12] or designs
         cheapest = min(d["cost"] for d in designs)
