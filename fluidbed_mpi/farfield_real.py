@@ -117,7 +117,9 @@ class PermutedMat:
         self.mult(A, x, y)
 
     def destroy(self, A):
-        if self.inner is not None:
+        # also called when the wrapper is garbage-collected at interpreter exit, possibly
+        # after PETSc was finalized: then there is nothing left to free
+        if self.inner is not None and not PETSc.Sys.isFinalized():
             self._xs.destroy()
             self._ys.destroy()
             self.inner.destroy()
