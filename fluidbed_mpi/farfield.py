@@ -22,7 +22,7 @@ from .distribution import ParticleLayout
 from .errors import InputError
 from .ewald_parameters import EwaldParameters, choose_parameters
 from .farfield_direct import ewald_mobility_matrix
-from .farfield_real import assemble_real_space
+from .farfield_real import assemble_real_operator as assemble_real_space   # spatially ordered SpMV
 from .farfield_reciprocal import ReciprocalEwald
 from .geometry import Box, as_box, validate_positions, validate_vectors
 
@@ -68,9 +68,7 @@ class FarFieldMobility:
     Attributes
     ----------
     mat : PETSc Mat (python) of global size 3N x 3N, block size 3
-    m_real : PETSc Mat, real-space part with the self term (MATMPISBAIJ, upper block triangle,
-        assembled in spatial sphere order and applied through a python-type wrapper,
-        `farfield_real.PermutedMat`; MATMPIBAIJ in ``layout`` order when ``pairs`` are given)
+    m_real : PETSc Mat, real-space part with the self term (`farfield_real.assemble_real_operator`)
     recip : ReciprocalEwald
     setup_time : float, seconds spent assembling (real space) and planning FFTs
     """
@@ -85,7 +83,7 @@ class FarFieldMobility:
         self.comm = layout.comm
         self.x_local = layout.local_from_global(positions)
         self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_",
-                                          pairs=pairs, spatial_order=True)
+                                          pairs=pairs)
         self._own_recip = recip is None
         self.recip = recip if recip is not None else ReciprocalEwald(layout.comm, box.L, params)
         self.recip.set_positions(self.x_local)
@@ -105,8 +103,7 @@ class FarFieldMobility:
         self.x_local = self.layout.local_from_global(positions)
         self.recip.set_positions(self.x_local)
         self.m_real = assemble_real_space(self.layout, positions, self.box, self.params,
-                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_",
-                                          spatial_order=True)
+                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_")
 
     def apply_local(self, f_local: np.ndarray) -> np.ndarray:
         """Velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""

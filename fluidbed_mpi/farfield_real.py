@@ -147,8 +147,18 @@ def assemble_real_space_spatial(layout, positions: np.ndarray, box: Box, params:
     return A
 
 
+def assemble_real_operator(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
+                           prefix: str = "fb_mreal_", pairs=None):
+    """M_real for `FarFieldMobility`: `assemble_real_space_spatial` (python-type wrapper of a
+    MATMPISBAIJ in spatial order), or with a shared ``pairs`` list the MATMPIBAIJ of
+    `assemble_real_space` (small systems)."""
+    if pairs is None:
+        return assemble_real_space_spatial(layout, positions, box, params, prefix=prefix)
+    return assemble_real_space(layout, positions, box, params, prefix=prefix, pairs=pairs)
+
+
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
-                        prefix: str = "fb_mreal_", pairs=None, spatial_order: bool = False):
+                        prefix: str = "fb_mreal_", pairs=None):
     """Assemble M_real (including the Ewald self term) for the owned rows.
 
     Parameters
@@ -159,8 +169,6 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     params : EwaldParameters (uses ``xi`` and ``real_cutoff``)
     pairs : optional ``image_pairs(positions, box, c, rows=layout.owned)`` result for some
         cut-off ``c >= params.real_cutoff`` (one search shared with the lubrication assembly)
-    spatial_order : without ``pairs``, assemble in spatial sphere order and return the
-        python-type wrapper of `assemble_real_space_spatial` (faster SpMV and assembly)
 
     Returns
     -------
@@ -174,8 +182,6 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     full pair list and a full block CSR copy next to PETSc's (at N = 1e5 on
     one rank 2.7 GB before, docs/farfield_benchmarks.md).
     """
-    if spatial_order and pairs is None:
-        return assemble_real_space_spatial(layout, positions, box, params, prefix=prefix)
     if pairs is not None:
         # a pair list shared with the lubrication assembly (small systems, where the list
         # is small): one pass, full block rows (MATMPIBAIJ)
