@@ -72,20 +72,33 @@ def planning():
     if planner not in _PLANNERS or planner == "estimate" or path is None:
         yield _ESTIMATE
         return
+    folder = os.path.dirname(os.path.abspath(path))
     try:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        os.makedirs(folder, exist_ok=True)
         lock = open(path + ".lock", "a")
     except OSError:
+        lock = None
+    if lock is None or not os.access(folder, os.W_OK):
+        # the measured plans could not be recorded for a restart: stay deterministic
+        if lock is not None:
+            lock.close()
         yield _ESTIMATE
         return
     with lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            if os.path.exists(path) and not _fftw_double.import_wisdom(bytearray(path, "utf-8")):
-                # unreadable file: plan as on a fresh machine (it is rewritten below)
-                _fftw_double.forget_wisdom()
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except OSError:             # e.g. a file system without locks
+            yield _ESTIMATE
+            return
+        try:
+            if os.path.exists(path):
+                # FFTW rejects wisdom (import returns 0) until its planner has been set up by a
+                # first plan in this process: make a trivial one first
+                fftw.rfftn(aligned_empty((4,), np.float64), axes=(0,), flags=_ESTIMATE)
+                # merged into this process's wisdom; an unreadable file is replaced below
+                _fftw_double.import_wisdom(bytearray(path, "utf-8"))
             yield (_PLANNERS[planner],)
-            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".wisdom")
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".wisdom")
             os.close(fd)
             if _fftw_double.export_wisdom(bytearray(tmp, "utf-8")):
                 os.replace(tmp, path)
@@ -93,6 +106,21 @@ def planning():
                 os.unlink(tmp)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+#: byte alignment of every FFT array: FFTW's plans (and with FFTW_MEASURE the algorithm chosen)
+#: depend on the arrays' alignment, and mpi4py-fft's allocator gives 32 or 64 bytes by chance,
+#: which made measured plans differ between processes; 64 suits every SIMD width
+ALIGN = 64
+
+
+def aligned_empty(shape, dtype) -> np.ndarray:
+    """Uninitialised C-contiguous array whose data start at a multiple of ALIGN bytes."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    raw = np.empty(nbytes + ALIGN, dtype=np.uint8)
+    off = (-raw.ctypes.data) % ALIGN
+    return raw[off:off + nbytes].view(dtype).reshape(shape)
 
 
 def split_range(n: int, parts: int) -> np.ndarray:
@@ -113,7 +141,9 @@ class SerialFFT:
         self._fwd, self._bwd = [], []
         with planning() as flags:
             for _ in range(3):
-                f = fftw.rfftn(fftw.aligned(shape, dtype=np.float64), axes=(0, 1, 2), flags=flags)
+                f = fftw.rfftn(aligned_empty(shape, np.float64), axes=(0, 1, 2), flags=flags,
+                               output_array=aligned_empty(shape[:2] + (shape[2] // 2 + 1,),
+                                                          np.complex128))
                 # the backward plan works on the same two arrays: c2r destroys its input,
                 # but the spectrum is recomputed by every forward transform anyway
                 b = fftw.irfftn(f.output_array, s=shape, axes=(0, 1, 2), flags=flags,
@@ -164,10 +194,11 @@ class SlabFFT:
         # are in place
         with planning() as flags:
             for _ in range(3):
-                f = fftw.rfftn(fftw.aligned((nx, M1, M2), dtype=np.float64), axes=(1, 2), flags=flags)
+                f = fftw.rfftn(aligned_empty((nx, M1, M2), np.float64), axes=(1, 2), flags=flags,
+                               output_array=aligned_empty((nx, M1, Mh), np.complex128))
                 b = fftw.irfftn(f.output_array, s=(M1, M2), axes=(1, 2), flags=flags,
                                 output_array=f.input_array)
-                spec = fftw.aligned((M0, ny, Mh), dtype=np.complex128)
+                spec = aligned_empty((M0, ny, Mh), np.complex128)
                 fx = fftw.fftn(spec, axes=(0,), flags=flags, output_array=spec)
                 bx = fftw.ifftn(spec, axes=(0,), flags=flags, output_array=spec)
                 self._r2c.append(f)
