@@ -106,6 +106,8 @@ COST_SPREAD_PARTICLE = 1e-7   # per particle, spread or gather (set-up of its ro
 #: 1e-2..1e-8) stays <= tol / 2.  ES: 0.2 each gave at worst 0.35 tol, 0.3 each 0.52 tol.
 #: Gaussian: with 0.2 each equal forces in the N = 60, phi 0.3 cube reached 1.33 tol (the
 #: window error is coherent there), with the window at 0.05 0.50 tol, at 0.04 0.504 tol (tol 1e-2).
+#: (Gaussian: the window share bounds the aliasing estimate, which sets the grid; the truncation
+#: part is held at tol/5 by the support candidates, `support_for`.)
 SHARES = {"es": (0.25, 0.25, 0.25), "gaussian": (0.2, 0.2, 0.03)}
 
 #: xi refinement around the cheapest scanned value, in powers of the scan step
