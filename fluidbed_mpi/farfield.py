@@ -22,7 +22,7 @@ from .distribution import ParticleLayout
 from .errors import InputError
 from .ewald_parameters import EwaldParameters, choose_parameters
 from .farfield_direct import ewald_mobility_matrix
-from .farfield_real import assemble_real_space
+from .farfield_real import assemble_real_operator as assemble_real_space   # spatially ordered SpMV
 from .farfield_reciprocal import ReciprocalEwald
 from .farfield_reciprocal_planar import PlanarReciprocalEwald, common_plane
 from .geometry import Box, as_box, validate_positions, validate_vectors
@@ -101,7 +101,7 @@ class FarFieldMobility:
     Attributes
     ----------
     mat : PETSc Mat (python) of global size 3N x 3N, block size 3
-    m_real : PETSc Mat (MATMPISBAIJ: upper block triangle), real-space part with the self term
+    m_real : PETSc Mat, real-space part with the self term (`farfield_real.assemble_real_operator`)
     recip : ReciprocalEwald
     setup_time : float, seconds spent assembling (real space) and planning FFTs
     """
