@@ -4,14 +4,14 @@
 # u_inf = 0.3; scene fluidbed_mpi/scenes/thesis_cell.toml), settled first by the model
 # itself, then fluidized.  Output in out/: thesis_cell.h5 (trajectory), .ckpt.h5
 # (checkpoint; `fluidbed resume out/thesis_cell.h5` continues), .xdmf (ParaView), PNGs.
-# T_END (default 150 a/U0: the bed rises as a plug over a growing void, ~4 min here) sets the
-# duration (the first collapse comes at t ~ 170, oscillations follow); extra arguments go to
+# T_END (default 400 a/U0, ~3.5 min here: the bed rises as a plug over a growing void, the
+# void bursts at t ~ 170, a second bubble rises at t ~ 250-300) sets the duration; extra arguments go to
 # `fluidbed run` (e.g. --set physics.u_inf=0.2, or PETSc options like -fb_ksp_monitor).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup_env.sh"
 NP="${NP:-2}"
-T_END="${T_END:-150}"
+T_END="${T_END:-400}"
 MPIFLAGS="--oversubscribe"
 [ "$(id -u)" = "0" ] && MPIFLAGS="$MPIFLAGS --allow-run-as-root"
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1
