@@ -181,7 +181,12 @@ class TerminalVelocitySolver:
         # phi 0.1-0.5, with and without fixed spheres and inflow, tol 1e-4 and 1e-6)
         # at a residual target of tol/10: <= 0.35; against a tol 1e-8 solve of the
         # thesis cell (random and settled, u_inf 0 and 0.3): <= 0.46.  tol/100 cut
-        # that error by only ~2x at 15-40 % more iterations.
+        # that error by only ~2x at 15-40 % more iterations.  Re-measured with the
+        # session-3 preconditioner (c = 0.1, c_f = 0.3; tol 1e-4, 1e-6): N = 40 phi
+        # 0.1-0.5 and N = 150 clustered, with and without fixed spheres and inflow:
+        # <= 0.15; thesis cell, colliding and at rest, u_inf 0 and 0.3, tol 1e-3 and
+        # 1e-4: <= 0.60.  A far-field share of 0.3 tol instead of 0.1 raised these to
+        # 0.48 and 0.71 (and 1 tol to 1.5 tol), so FAR_TOL_FACTOR stays 0.1.
         self.far_tol, self.solver_tol = derived_tolerances(tol, solver_tol)
         self.layout = ParticleLayout.from_positions(comm, positions, box.L)
         lay = self.layout
