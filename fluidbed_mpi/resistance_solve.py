@@ -17,7 +17,7 @@ solved with right-preconditioned GMRES (prefix ``fb_``); the near-field
 preconditioner is the sparse matrix that A becomes with M_inf ~ c I in the
 lubrication term,
 
-    K = (I + c R_lub) P_m - c_f P_f,   c = 0.1, c_f = 0.3 (-fb_pc_mobility_scale, -fb_pc_fixed_scale),
+    K = (I + c R_lub) P_m - c_f P_f,   c = 0.05, c_f = 0.2 (-fb_pc_mobility_scale, -fb_pc_fixed_scale),
 
 (c is about the relative mobility M_inf gives near-contact pairs in a crowd;
 c = c_f = 1 needed up to 2x the iterations and let them grow with N, see PC_MOBILITY_SCALE)
@@ -58,20 +58,23 @@ AUTO_DIRECT_MAX_N = 0
 #: mobility (RPY at contact: 0.375 along the line of centres, 0.56 across) and less in a crowd;
 #: c = 1 (M ~ I, the self mobility) overstates it.  Measured GMRES iterations at tol 1e-4
 #: (-fb_pc_mobility_scale c, -fb_pc_fixed_scale c_f; "-": not measured):
-#:   (c, c_f)                        (1,1) (0.3,1) (0.1,1) (0.05,1) (0.03,1) (0.1,0.3) (0.05,0.2)
-#:   N=1e3 phi 0.3, 1 rank             45     35      29      -       30       -        -
-#:   N=1e4 phi 0.3, 1 rank             76      -      37      -       31       -        -
-#:   N=1e4, 2 ranks                    76      -       -     32        -       -        -
-#:   thesis cell, colliding (in-run) 35.6     -     21.4    21.1     21.7     22.4     22.7
-#:   thesis cell, bed at rest          42     -     33.9    30.3      -        -        -
-#:   min gap 1e-8, N=1e3 (1e-4 tol)    25    18      16      -        -        -        -
-#:   every 10th sphere fixed, N=150    36    32       -      55       -       28       31
-#:   every 10th sphere fixed, N=400    35    34       -      58       -       29       32
+#:   (c, c_f)                        (1,1) (0.3,1) (0.1,1) (0.05,1) (0.03,1) (0.1,0.3) (0.05,0.2) (0.03,0.15)
+#:   N=1e3 phi 0.3, 1 rank             45     35      29      -       30       -        -          -
+#:   N=1e4 phi 0.3, 1 rank             76      -      37      -       31       -        -          -
+#:   N=1e4, 2 ranks                    76      -       -     32        -       -        -          -
+#:   N=1e5, 2 ranks                   141      -       -      -        -      61       51         46
+#:   thesis cell, colliding (in-run) 35.6     -     21.4    21.1     21.7     22.4     22.7         -
+#:   thesis cell, bed at rest          42     -     33.9    30.3      -        -        -          -
+#:   min gap 1e-8, N=1e3 (1e-4 tol)    25    18      16      -        -        -        -          -
+#:   every 10th sphere fixed, N=150    36    32       -      55       -       28       31         35
+#:   every 10th sphere fixed, N=400    35    34       -      58       -       29       32         36
 #: (the mobile-only rows do not depend on c_f).  Small c alone slows problems with many fixed
-#: spheres (55 vs 36); c_f = 0.3 restores them.  c = 0.1, c_f = 0.3 is never worse than c = 1
-#: and removes most of the growth of the iteration count with N (76 -> 37 at 1e4).
-PC_MOBILITY_SCALE = 0.1
-PC_FIXED_SCALE = 0.3
+#: spheres (55 vs 36); a smaller c_f restores them.  Smaller c keeps helping as N grows (1e5:
+#: 61 / 51 / 46 iterations at c = 0.1 / 0.05 / 0.03).  c = 0.05, c_f = 0.2 is a compromise: never
+#: worse than c = 1 here, within 1-3 iterations of the best in the thesis cell and with
+#: fixed spheres, and 2.8x fewer iterations than c = 1 at N = 1e5.
+PC_MOBILITY_SCALE = 0.05
+PC_FIXED_SCALE = 0.2
 #: the far field is asked for FAR_TOL_FACTOR * tol, GMRES for a relative residual
 #: SOLVER_TOL_FACTOR * tol (both errors are amplified in V by the lubrication stiffness;
 #: measured in the comments where they are used)
@@ -182,11 +185,12 @@ class TerminalVelocitySolver:
         # at a residual target of tol/10: <= 0.35; against a tol 1e-8 solve of the
         # thesis cell (random and settled, u_inf 0 and 0.3): <= 0.46.  tol/100 cut
         # that error by only ~2x at 15-40 % more iterations.  Re-measured with the
-        # session-3 preconditioner (c = 0.1, c_f = 0.3; tol 1e-4, 1e-6): N = 40 phi
+        # session-3 preconditioner (c = 0.05, c_f = 0.2; tol 1e-4, 1e-6): N = 40 phi
         # 0.1-0.5 and N = 150 clustered, with and without fixed spheres and inflow:
-        # <= 0.15; thesis cell, colliding and at rest, u_inf 0 and 0.3, tol 1e-3 and
-        # 1e-4: <= 0.60.  A far-field share of 0.3 tol instead of 0.1 raised these to
-        # 0.48 and 0.71 (and 1 tol to 1.5 tol), so FAR_TOL_FACTOR stays 0.1.
+        # <= 0.20; thesis cell, colliding and at rest, u_inf 0 and 0.3, tol 1e-3 and
+        # 1e-4: <= 0.67.  With c = 0.1, c_f = 0.3 a far-field share of 0.3 tol instead
+        # of 0.1 raised these from 0.15 / 0.60 to 0.48 / 0.71 (and 1 tol to 1.5 tol),
+        # so FAR_TOL_FACTOR stays 0.1.
         self.far_tol, self.solver_tol = derived_tolerances(tol, solver_tol)
         self.layout = ParticleLayout.from_positions(comm, positions, box.L)
         lay = self.layout
