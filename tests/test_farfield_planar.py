@@ -146,3 +146,20 @@ def test_petsc_option_turns_the_planar_path_off():
         op.destroy()
     finally:
         opts.delValue("fb_test_planar")
+
+
+def test_quasi2d_run_uses_the_planar_operator_and_3d_does_not():
+    # the thesis cell (quasi-2D: every centre at y = Ly/2) pays for 2-D FFTs only; a 3-D
+    # scene in the same box keeps the 3-D operator
+    from fluidbed_mpi.config import apply_overrides
+    for motion, kind in (("quasi2d", PlanarReciprocalEwald), ("3d", ReciprocalEwald)):
+        sc = apply_overrides(fb.load_scene("thesis_cell"),
+                             ["particles.init=random", "time.t_end=0.2", f"physics.motion={motion}"])
+        sim = fb.Simulation(sc, log_steps=False)
+        try:
+            sim.run(1)
+            assert isinstance(sim._recip, kind)
+            if motion == "quasi2d":
+                assert np.ptp(sim.state.positions[:, 1]) == 0.0
+        finally:
+            sim.close()
