@@ -277,10 +277,9 @@ def _solver_info(scene: Any, petsc_args: list[str], comm: Any) -> dict:
     # the values the solver derives from the scene (so the file says what was used)
     from .ewald_parameters import choose_parameters
     from .lubrication import DEFAULT_LUB_CUTOFF
-    from .resistance_solve import derived_tolerances
+    from .resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE, derived_tolerances
     acc = scene.accuracy
     far_tol, info["krylov_rtol"] = derived_tolerances(acc.tol, acc.solver_tol)
-    from .resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE
     info["ksp_defaults"] = ("gmres, restart 200, right-preconditioned; PC asm overlap 2, sub ILU(0) "
                             f"on K = (I + c R_lub) P_m - c_f P_f, c = {PC_MOBILITY_SCALE}, "
                             f"c_f = {PC_FIXED_SCALE} (prefix fb_; PETSc options override, "

@@ -37,6 +37,13 @@ METHODS = ("ewald", "fast", "auto")
 PLANAR_CHOICES = ("auto", "off")
 
 
+def _plane(positions: np.ndarray, box: Box, planar: str) -> float | None:
+    """The y of the plane holding every centre, if the planar operator applies, else None."""
+    if planar not in PLANAR_CHOICES:
+        raise InputError(f"planar = {planar!r}: allowed values are {PLANAR_CHOICES}")
+    return common_plane(positions[:, 1], box.L[1]) if planar == "auto" else None
+
+
 def reciprocal_operator(comm, box: Box, params: EwaldParameters, positions: np.ndarray,
                         planar: str = "auto"):
     """The reciprocal-space operator for these global positions (N, 3) (collective).
@@ -44,9 +51,7 @@ def reciprocal_operator(comm, box: Box, params: EwaldParameters, positions: np.n
     `PlanarReciprocalEwald` (2-D FFTs, exact along y) when every centre lies in one plane
     y = const and ``planar == "auto"``; the 3-D `ReciprocalEwald` otherwise.
     """
-    if planar not in PLANAR_CHOICES:
-        raise InputError(f"planar = {planar!r}: allowed values are {PLANAR_CHOICES}")
-    y0 = common_plane(positions[:, 1], box.L[1]) if planar == "auto" else None
+    y0 = _plane(positions, box, planar)
     if y0 is not None:
         return PlanarReciprocalEwald(comm, box.L, params, y0)
     return ReciprocalEwald(comm, box.L, params)
@@ -58,9 +63,9 @@ def reciprocal_fits(recip, params: EwaldParameters, positions: np.ndarray, box: 
     planar exactly when `reciprocal_operator` would choose planar (same plane)."""
     if recip is None or recip.params != params:
         return False
-    y0 = common_plane(positions[:, 1], box.L[1]) if planar == "auto" else None
+    y0 = _plane(positions, box, planar)
     if getattr(recip, "planar", False):
-        return y0 is not None and abs(y0 - recip.y0) <= 1e-13 * max(1.0, box.L[1])
+        return y0 is not None and common_plane(np.array([y0, recip.y0]), box.L[1]) is not None
     return y0 is None
 
 

@@ -43,6 +43,42 @@ from .windows import es_fourier
 _GAUSSIAN, _ES = 0, 1
 
 
+class AxisWindows:
+    """The spreading window of a parameter set, axis by axis (shared by the 3-D and planar operators).
+
+    Parameters: params (EwaldParameters), h (3,) grid spacings (a), PP (3,) points per axis.
+    Attributes: ``kind`` (_ES or _GAUSSIAN, as the kernels take it), ``beta`` (ES shape, 0 for
+    the Gaussian), ``shape`` (3,) (ES: 1 / half-width P h / 2; Gaussian: 2 xi^2 / eta) and
+    ``norm`` (3,), the factor that gives axis d's 1-D window unit integral (its transform is 1
+    at k = 0).  `transform(d, k)` is axis d's normalised transform at wave numbers k (1/a).
+    The ES window is a tensor product with half-width P_d h_d / 2 per axis, so it need not be
+    isotropic: its transform is deconvolved axis by axis.
+    """
+
+    def __init__(self, params: EwaldParameters, h: np.ndarray, PP: np.ndarray):
+        self.params = params
+        if params.window == "es":
+            self.kind = _ES
+            self.beta = float(params.beta)
+            self.half_width = 0.5 * PP * h
+            self.shape = 1.0 / self.half_width
+            self._hat0 = np.array([es_fourier(np.zeros(1), w, self.beta)[0] for w in self.half_width])
+            self.norm = 1.0 / self._hat0
+        else:
+            c = 2.0 * params.xi * params.xi / params.eta
+            self.kind = _GAUSSIAN
+            self.beta = 0.0
+            self.shape = np.full(3, c)
+            self.norm = np.full(3, np.sqrt(c / np.pi))
+
+    def transform(self, d: int, k: np.ndarray) -> np.ndarray:
+        """psi_hat_d(k) / psi_hat_d(0), of k's shape."""
+        if self.kind == _ES:
+            return es_fourier(k, self.half_width[d], self.beta) / self._hat0[d]
+        xi = self.params.xi
+        return np.exp(-self.params.eta * k * k / (8 * xi * xi))
+
+
 def window_starts(x: np.ndarray, h: np.ndarray, PP: np.ndarray) -> np.ndarray:
     """First (unwrapped) grid index of each sphere's window per axis, (n, 3) int64.
 
@@ -321,22 +357,9 @@ class ReciprocalEwald:
         self.M = np.array(params.grid, dtype=np.int64)
         self.h = self.L / self.M
         self.PP = np.array(params.support_axes, dtype=np.int64)
-        xi = params.xi
-        if params.window == "es":
-            # per axis half-width P_i h_i / 2: the tensor-product window need
-            # not be isotropic, its transform is deconvolved axis by axis
-            self.kind = _ES
-            self.beta = float(params.beta)
-            self.shape = 2.0 / (self.PP * self.h)
-            # normalised to unit integral per axis (the transform at k = 0 is 1)
-            self.wnorm = float(1.0 / np.prod([es_fourier(np.zeros(1), 0.5 * P * h, self.beta)[0]
-                                              for P, h in zip(self.PP, self.h)]))
-        else:
-            eta = params.eta
-            self.kind = _GAUSSIAN
-            self.beta = 0.0
-            self.shape = np.full(3, 2.0 * xi * xi / eta)
-            self.wnorm = (2.0 * xi * xi / (np.pi * eta)) ** 1.5
+        self.windows = AxisWindows(params, self.h, self.PP)
+        self.kind, self.beta, self.shape = self.windows.kind, self.windows.beta, self.windows.shape
+        self.wnorm = float(np.prod(self.windows.norm))
         self._stage_hook = None     # bench/profile_reciprocal.py times the stages through it
         self.fft = make_fft(self.mpi, self.M)
         self.plane_start, self.plane_end = self.fft.real_planes
@@ -375,8 +398,7 @@ class ReciprocalEwald:
                 # normalised 1D transforms (1 at k = 0), one per axis, computed
                 # once for this axis' grid wave numbers; squared because spreading
                 # and interpolation both apply the window
-                hat = [es_fourier(kk, 0.5 * P * h, self.beta) / es_fourier(np.zeros(1), 0.5 * P * h, self.beta)[0]
-                       for kk, P, h in zip((kx, ky, kz), self.PP, self.h)]
+                hat = [self.windows.transform(d, kk) for d, kk in enumerate((kx, ky, kz))]
                 deconv = (hat[0] * hat[1] * hat[2]) ** 2
                 # modes beyond k_max are dropped: there the transform is small and
                 # dividing by it would amplify aliasing; the truncation error of

@@ -51,8 +51,7 @@ from mpi4py_fft import fftw
 
 from .errors import InputError
 from .ewald_parameters import EwaldParameters, reciprocal_scalar
-from .farfield_reciprocal import _ES, _GAUSSIAN, _axis_points, _window_1d, window_starts
-from .windows import es_fourier
+from .farfield_reciprocal import AxisWindows, _axis_points, _window_1d, window_starts
 
 #: centres whose y differ by at most this (a) count as one plane.  Ignoring a
 #: y offset dy changes the result by O(k_max dy) relative, < 1e-12 here.
@@ -217,24 +216,12 @@ class PlanarReciprocalEwald:
         Mx, Mz = int(self.M[0]), int(self.M[2])
         kx = 2 * np.pi * np.fft.fftfreq(Mx, d=1.0 / Mx) / self.L[0]
         kz = 2 * np.pi * np.arange(Mz // 2 + 1) / self.L[2]
-        if params.window == "es":
-            self.kind = _ES
-            self.beta = float(params.beta)
-            self.shape = 2.0 / (self.PP * self.h)
-            hw = 0.5 * self.PP * self.h
-            h0 = [es_fourier(np.zeros(1), hw[i], self.beta)[0] for i in range(3)]
-            # window normalised to unit integral on the x and z axes only
-            self.wnorm = float(1.0 / (h0[0] * h0[2]))
-            hat_x = es_fourier(kx, hw[0], self.beta) / h0[0]
-            hat_z = es_fourier(kz, hw[2], self.beta) / h0[2]
-        else:
-            xi, eta = params.xi, params.eta
-            self.kind = _GAUSSIAN
-            self.beta = 0.0
-            self.shape = np.full(3, 2.0 * xi * xi / eta)
-            self.wnorm = 2.0 * xi * xi / (np.pi * eta)
-            hat_x = np.exp(-eta * kx * kx / (8 * xi * xi))
-            hat_z = np.exp(-eta * kz * kz / (8 * xi * xi))
+        win = AxisWindows(params, self.h, self.PP)
+        self.kind, self.beta, self.shape = win.kind, win.beta, win.shape
+        # the window normalised to unit integral on the x and z axes only (no window along y)
+        self.wnorm = float(win.norm[0] * win.norm[2])
+        hat_x = win.transform(0, kx)
+        hat_z = win.transform(2, kz)
         deconv = (hat_x[:, None] * hat_z[None, :]) ** 2
         G = plane_multiplier(self.L, params)
         nz = np.any(np.stack(G) != 0.0, axis=0)

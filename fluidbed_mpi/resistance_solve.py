@@ -174,6 +174,7 @@ class TerminalVelocitySolver:
         self.lubrication = bool(lubrication) and hydrodynamics == "full"
         self.formulation = formulation
         self.ksp_prefix = prefix
+        self.pc_scales = (None, None)         # (c, c_f) of the preconditioner, once it is built
         if formulation == "nested" and self.fixed.any():
             raise InputError("formulation = 'nested' supports mobile spheres only (fixed = None); "
                              "use formulation = 'mobility' with fixed spheres")
@@ -330,8 +331,7 @@ class TerminalVelocitySolver:
                     lub_cutoff=self.lub_cutoff if self.lubrication else None,
                     tol=self.tol, solver_tol=self.solver_tol, formulation=self.formulation,
                     parameters=None if self.params is None else self.params.to_dict(),
-                    pc_mobility_scale=getattr(self, "pc_scales", (None, None))[0],
-                    pc_fixed_scale=getattr(self, "pc_scales", (None, None))[1])
+                    pc_mobility_scale=self.pc_scales[0], pc_fixed_scale=self.pc_scales[1])
         if self.hydrodynamics == "stokes_drag":
             # R = I: every sphere on its own (free draining)
             W = F.copy()
