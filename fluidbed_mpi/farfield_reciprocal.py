@@ -88,6 +88,31 @@ def window_starts(x: np.ndarray, h: np.ndarray, PP: np.ndarray) -> np.ndarray:
     return np.ceil(x / h - 0.5 * PP).astype(np.int64)
 
 
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """The low 21 bits of v (uint64) moved to every third bit (bit b -> bit 3 b)."""
+    v = v & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return v
+
+
+def morton_key(st: np.ndarray) -> np.ndarray:
+    """Z-order (Morton) key of integer grid points st (n, 3), uint64 (n,).
+
+    Spreading and interpolation visit the spheres in this order.  A sphere's window touches
+    P^3 grid points, and ~10 other spheres touch each of them; in Z order those spheres come
+    close together at every scale, so the grid rows stay in cache between them.  Sorted by
+    (x, y, z) instead, the spheres of one x plane sweep a 9-plane slab of the whole grid
+    (8 MB per rank at 192^3) before the next plane re-reads it: at N = 1e5, tol 1e-5 that
+    made spreading 3x slower per grid update than at N = 1e4 (measured 3.5 vs 1.1 ns).
+    """
+    u = (st - st.min(axis=0)).astype(np.uint64)
+    return _spread_bits(u[:, 0]) << np.uint64(2) | _spread_bits(u[:, 1]) << np.uint64(1) | _spread_bits(u[:, 2])
+
+
 @numba.njit(cache=True, fastmath=True)
 def _window_1d(x, s, h, P, kind, shape, beta, w):
     """Fill w[:P] with the window weights along one axis for a window starting at grid index s.
@@ -476,8 +501,7 @@ class ReciprocalEwald:
         x = np.ascontiguousarray(x_local, dtype=np.float64)
         st = window_starts(x, self.h, self.PP)
         if x.shape[0]:
-            key = (st[:, 0] * (self.M[1] + 64) + st[:, 1]) * (self.M[2] + 64) + st[:, 2]
-            self._order = np.argsort(key, kind="stable")
+            self._order = np.argsort(morton_key(st), kind="stable")
             x = np.ascontiguousarray(x[self._order])
             self._st = np.ascontiguousarray(st[self._order])
             self._ext_start = int(st[:, 0].min())

@@ -46,6 +46,7 @@ from .farfield import FarFieldMobility, _check_tol, _resolve_comm
 from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
+from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection
 
 #: `method="auto"` uses the dense direct path up to this many spheres.
 #: Measured (1 rank, phi 0.2, tol 1e-6): direct / fast seconds per solve
@@ -87,6 +88,16 @@ def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[flo
     ``solver_tol`` (if > 0) replaces the derived Krylov tolerance."""
     far = max(1e-12, FAR_TOL_FACTOR * float(tol))
     return far, (float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol))
+#: Two-level preconditioner (PRECONDITIONERS "two_level"): the inner solve uses the far field at
+#: INNER_FAR_TOL and stops at INNER_RTOL or INNER_MAX_IT iterations; "auto" uses it from
+#: TWO_LEVEL_MIN_N spheres on (measured: see TWO_LEVEL_MIN_N's table in docs/solver_benchmarks.md)
+INNER_FAR_TOL = 1e-2
+INNER_RTOL = 0.1
+INNER_MAX_IT = 100
+TWO_LEVEL_MIN_N = 5000
+#: "auto" adds the long-wave correction (preconditioner_long_wave) from this many spheres on
+LONG_WAVE_MIN_N = 20000
+PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
 HYDRODYNAMICS = ("full", "farfield", "stokes_drag")
@@ -100,13 +111,16 @@ def _reason_name(reason: int) -> str:
 
 
 class _MobilityFormOperator:
-    """MatPython: z -> P_m z + M (R_lub P_m z - P_f z)."""
+    """MatPython: z -> P_m z + M (R_lub P_m z - P_f z), with M the solver's accurate far field
+    or, for the inner solve of the two-level preconditioner, its cheap one (``minf``)."""
 
-    def __init__(self, solver):
+    def __init__(self, solver, minf=None):
         self.s = solver
+        self.minf = minf
 
     def mult(self, A, z, y):
         s = self.s
+        minf = s.minf if self.minf is None else self.minf
         s.w.pointwiseMult(z, s.mask_m)           # P_m z
         s.g.pointwiseMult(z, s.mask_f)           # P_f z
         if s.rlub is not None:
@@ -115,8 +129,32 @@ class _MobilityFormOperator:
         else:
             s.g.copy(s.t)                        # t = P_f z (petsc4py: x.copy(y) sets y = x)
             s.t.scale(-1.0)
-        s.minf.mult(s.t, y)
+        minf.mult(s.t, y)
         y.axpy(1.0, s.w)
+
+
+class _TwoLevelPreconditioner:
+    """PCShell context: y ~ A^-1 x by an inner Krylov solve of the cheap operator A_c.
+
+    A_c is the mobility form with the far field at a loose tolerance (``inner_far_tol``), whose
+    error is ~1e-3 and whose apply costs a fraction of the accurate one; the inner KSP (prefix
+    ``fb_inner_``, GMRES with the near-field preconditioner K) stops at a loose relative
+    residual.  The outer flexible GMRES then needs only a few applies of the accurate A.
+    """
+
+    def __init__(self, solver):
+        self.s = solver
+
+    def apply(self, pc, x, y):
+        s = self.s
+        s.inner.solve(x, y)
+        r = s.inner.getConvergedReason()
+        # the inner solve is a preconditioner: stopping at max_it is fine, a breakdown is not
+        if r < 0 and r != PETSc.KSP.ConvergedReason.DIVERGED_ITS:
+            raise SolverError(f"inner solve of the two-level preconditioner failed: {_reason_name(r)} "
+                              f"after {s.inner.getIterationNumber()} iterations", _reason_name(r),
+                              s.inner.getIterationNumber())
+        s.inner_its += s.inner.getIterationNumber()
 
 
 class _ResistanceOperator:
@@ -160,7 +198,7 @@ class TerminalVelocitySolver:
     def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
                  hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
                  max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
-                 recip=None):
+                 recip=None, preconditioner="auto", inner_far_tol=None, long_wave_modes=None):
         if formulation not in FORMULATIONS:
             raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
         if hydrodynamics not in HYDRODYNAMICS:
@@ -201,6 +239,15 @@ class TerminalVelocitySolver:
         self.ksp = None
         self.inner = None
         self.far = None
+        self.far_inner = None
+        self.op_inner = None
+        self.two_level = False
+        self.inner_far_tol = None
+        self.inner_params = None
+        self.long_wave_modes = 0.0
+        self.long_wave = None
+        self.near_pcs = []
+        self.positions = positions
         self.vecs = []
         self.inner_its = 0
         if hydrodynamics == "stokes_drag":
@@ -209,15 +256,20 @@ class TerminalVelocitySolver:
         # far-field errors are amplified by the lubrication stiffness in V:
         # ask the far field for tol/10 (measured: tests/test_resistance_solve.py)
         self.params = choose_parameters(box.L, N, self.far_tol, **(ewald_overrides or {}))
+        self._choose_preconditioner(preconditioner, inner_far_tol, long_wave_modes, N, box)
         pairs = None
         if self.lubrication:
             # one neighbour search serves both short-ranged operators
-            pairs = image_pairs(positions, box, max(self.lub_cutoff, self.params.real_cutoff),
-                                rows=lay.owned)
+            pairs = image_pairs(positions, box, max(self.lub_cutoff, self.params.real_cutoff,
+                                                    self.inner_params.real_cutoff if self.two_level
+                                                    else 0.0), rows=lay.owned)
         # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
         self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
                                     pairs=pairs, recip=recip)
         self.minf = self.far.mat
+        if self.two_level:
+            self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
+                                              prefix=prefix + "inner_minf_", pairs=pairs)
         if self.lubrication:
             self.rlub = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
                                              prefix=prefix + "rlub_", pairs=pairs)
@@ -231,20 +283,40 @@ class TerminalVelocitySolver:
         self.w, self.g, self.t = lay.create_vec(), lay.create_vec(), lay.create_vec()
         self.vecs = [self.mask_f, self.mask_m, self.w, self.g, self.t]
         n, nl = 3 * N, 3 * lay.n_local
+        opts = PETSc.Options()
         if formulation == "mobility":
             self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_MobilityFormOperator(self),
                                                comm=comm)
             self.op.setUp()
             self.pcmat = self._near_field_preconditioner_matrix()
+            if self.two_level:
+                # inner: GMRES on the cheap operator A_c, preconditioned by K (ASM/ILU as below)
+                self.op_inner = PETSc.Mat().createPython(
+                    ((nl, n), (nl, n)), context=_MobilityFormOperator(self, self.far_inner.mat), comm=comm)
+                self.op_inner.setUp()
+                inner = PETSc.KSP().create(comm=comm)
+                inner.setOptionsPrefix(prefix + "inner_")
+                inner.setType(PETSc.KSP.Type.GMRES)
+                inner.setGMRESRestart(200)
+                inner.setPCSide(PETSc.PC.Side.RIGHT)
+                inner.setOperators(self.op_inner, self.pcmat)
+                self._attach_near_field_preconditioner(inner, prefix + "inner_")
+                inner.setTolerances(rtol=INNER_RTOL, atol=1e-50, max_it=INNER_MAX_IT)
+                inner.setFromOptions()
+                self.inner = inner
             ksp = PETSc.KSP().create(comm=comm)
             ksp.setOptionsPrefix(prefix)
-            ksp.setType(PETSc.KSP.Type.GMRES)
+            # the two-level preconditioner changes from apply to apply (an inner Krylov
+            # solve): flexible GMRES
+            ksp.setType(PETSc.KSP.Type.FGMRES if self.two_level else PETSc.KSP.Type.GMRES)
             ksp.setGMRESRestart(200)
             ksp.setPCSide(PETSc.PC.Side.RIGHT)
-            # additive Schwarz with overlap 2: the slab partition cuts through
-            # near-contact clusters; block Jacobi then needs 101 iterations on
-            # 2 ranks for the thesis cell, ASM(2) 49 (1 rank: 46)
-            ksp.getPC().setType(PETSc.PC.Type.ASM)
+            if self.two_level:
+                pc = ksp.getPC()
+                pc.setType(PETSc.PC.Type.PYTHON)
+                pc.setPythonContext(_TwoLevelPreconditioner(self))
+            else:
+                self._attach_near_field_preconditioner(ksp, prefix)
         else:
             self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_ResistanceOperator(self),
                                                comm=comm)
@@ -263,6 +335,60 @@ class TerminalVelocitySolver:
             ksp.setType(PETSc.KSP.Type.CG)
             ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setOperators(self.op, self.pcmat)
+        if formulation == "nested" and not opts.hasName(prefix + "pc_asm_overlap"):
+            opts.setValue(prefix + "pc_asm_overlap", 2)
+        ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
+        ksp.setFromOptions()
+        self.ksp = ksp
+        self.ksp_rtol = ksp.getTolerances()[0]       # -fb_ksp_rtol wins over solver_tol
+        self.setup_time = time.perf_counter() - t0
+
+    def _choose_preconditioner(self, preconditioner, inner_far_tol, long_wave_modes, N, box):
+        """Near-field K alone, or the two-level preconditioner (sets ``two_level``,
+        ``inner_far_tol``, ``inner_params``).  ``-fb_two_level 0|1`` and ``-fb_inner_far_tol``
+        override the arguments."""
+        if preconditioner not in PRECONDITIONERS:
+            raise InputError(f"preconditioner = {preconditioner!r}: allowed {PRECONDITIONERS}")
+        opts = PETSc.Options(self.ksp_prefix)
+        t = INNER_FAR_TOL if inner_far_tol is None else float(inner_far_tol)
+        t = opts.getReal("inner_far_tol", t)
+        if not (np.isfinite(t) and 1e-12 <= t <= 0.1):
+            raise InputError(f"inner_far_tol = {t}: must be in [1e-12, 0.1]")
+        # the cheap operator must be cheaper: looser than the accurate one
+        useful = (self.formulation == "mobility" and self.lubrication and t > self.far_tol)
+        if preconditioner == "auto":
+            on = useful and N >= TWO_LEVEL_MIN_N
+        else:
+            on = preconditioner == "two_level"
+        if opts.hasName("two_level"):
+            on = opts.getBool("two_level")
+        if on and not (self.formulation == "mobility" and self.lubrication):
+            raise InputError("preconditioner = 'two_level' needs formulation = 'mobility' and "
+                             "lubrication (hydrodynamics 'full')")
+        self.two_level = bool(on)
+        self.inner_far_tol = t if on else None
+        n2 = long_wave_modes
+        if n2 is None:
+            n2 = LONG_WAVE_MODES if (N >= LONG_WAVE_MIN_N and self.formulation == "mobility") else 0
+        n2 = opts.getReal("pc_long_wave_modes", n2)
+        if not (np.isfinite(n2) and n2 >= 0):
+            raise InputError(f"long_wave_modes = {n2}: must be >= 0 (0: off)")
+        if n2 > 0 and self.formulation != "mobility":
+            raise InputError("long_wave_modes > 0 needs formulation = 'mobility'")
+        self.long_wave_modes = float(n2)
+        self.inner_params = (choose_parameters(box.L, N, max(t, self.far_tol)) if on else None)
+
+    def _attach_near_field_preconditioner(self, ksp, prefix):
+        """Give ``ksp`` the near-field preconditioner K^-1 (ASM, options ``prefix``), with the
+        long-wave correction (`preconditioner_long_wave`) when ``long_wave_modes`` > 0.
+
+        With the correction the KSP's PC is of type python and K^-1 a separate PC with the same
+        prefix, so ``-<prefix>pc_asm_overlap`` and ``-<prefix>sub_pc_factor_levels`` reach it
+        either way; ``-<prefix>pc_type`` replaces the whole preconditioner (correction included).
+        """
+        # additive Schwarz with overlap 2: the slab partition cuts through
+        # near-contact clusters; block Jacobi then needs 101 iterations on
+        # 2 ranks for the thesis cell, ASM(2) 49 (1 rank: 46).
         # ILU(0) on each subdomain.  ILU(2) (or an exact LU) saves ~25 % of the
         # iterations on one rank (thesis cell: 46 vs 63), but on 2 ranks a
         # settled thesis-cell bed made GMRES break down with it (stagnation at
@@ -271,11 +397,31 @@ class TerminalVelocitySolver:
         opts = PETSc.Options()
         if not opts.hasName(prefix + "pc_asm_overlap"):
             opts.setValue(prefix + "pc_asm_overlap", 2)
-        ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
-        ksp.setFromOptions()
-        self.ksp = ksp
-        self.ksp_rtol = ksp.getTolerances()[0]       # -fb_ksp_rtol wins over solver_tol
-        self.setup_time = time.perf_counter() - t0
+        if self.long_wave_modes <= 0:
+            ksp.getPC().setType(PETSc.PC.Type.ASM)
+            return
+        near = PETSc.PC().create(comm=self.comm)
+        near.setOptionsPrefix(prefix)
+        near.setOperators(self.pcmat, self.pcmat)
+        near.setType(PETSc.PC.Type.ASM)
+        near.setFromOptions()
+        self.near_pcs.append(near)
+        self.long_wave = LongWaveCorrection(self.comm, self.layout.local_from_global(self.positions),
+                                            self.box.L, near, self._b_mult, self.long_wave_modes)
+        pc = ksp.getPC()
+        pc.setType(PETSc.PC.Type.PYTHON)
+        pc.setPythonContext(self.long_wave)
+
+    def _b_mult(self, x, y):
+        """y = B x = (R_lub P_m - P_f) x, the force part of the mobility form (A = P_m + M B)."""
+        self.w.pointwiseMult(x, self.mask_m)
+        self.g.pointwiseMult(x, self.mask_f)
+        if self.rlub is not None:
+            self.rlub.mult(self.w, y)
+            y.axpy(-1.0, self.g)
+        else:
+            self.g.copy(y)
+            y.scale(-1.0)
 
     def _near_field_preconditioner_matrix(self):
         """K = (I + c R_lub) P_m - c_f P_f (mobility form) or I + R_lub (nested), sparse.
@@ -331,7 +477,11 @@ class TerminalVelocitySolver:
                     lub_cutoff=self.lub_cutoff if self.lubrication else None,
                     tol=self.tol, solver_tol=self.solver_tol, formulation=self.formulation,
                     parameters=None if self.params is None else self.params.to_dict(),
-                    pc_mobility_scale=self.pc_scales[0], pc_fixed_scale=self.pc_scales[1])
+                    pc_mobility_scale=self.pc_scales[0], pc_fixed_scale=self.pc_scales[1],
+                    preconditioner="two_level" if self.two_level else "near_field",
+                    inner_far_tol=self.inner_far_tol, long_wave_modes=self.long_wave_modes,
+                    long_wave_columns=0 if self.long_wave is None else self.long_wave.n_modes,
+                    inner_parameters=None if self.inner_params is None else self.inner_params.to_dict())
         if self.hydrodynamics == "stokes_drag":
             # R = I: every sphere on its own (free draining)
             W = F.copy()
@@ -426,12 +576,13 @@ class TerminalVelocitySolver:
         return None if self.far is None else self.far.release_recip()
 
     def destroy(self):
-        for obj in [self.ksp, self.inner, getattr(self, "op", None), getattr(self, "pcmat", None),
-                    self.rlub] + self.vecs:
+        for obj in [self.ksp, self.inner, getattr(self, "op", None), self.op_inner,
+                    getattr(self, "pcmat", None), self.rlub] + self.near_pcs + self.vecs:
             if obj is not None:
                 obj.destroy()
-        if self.far is not None:
-            self.far.destroy()
+        for far in (self.far, self.far_inner):
+            if far is not None:
+                far.destroy()
         self.vecs = []
 
 

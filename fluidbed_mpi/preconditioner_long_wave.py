@@ -1,0 +1,148 @@
+"""Long-wave correction of the near-field preconditioner (a coarse space of Fourier modes).
+
+The near-field preconditioner K = (I + c R_lub) P_m - c_f P_f of the mobility form
+
+    A = P_m + M_inf B,    B = R_lub P_m - P_f        (resistance_solve.py)
+
+replaces M_inf by a constant.  That is right for the stiff near-contact modes, wrong for the
+long waves: on a force field of wave vector k, M_inf acts as the Oseen-RPY multiplier
+
+    G(k) = (6 pi / k^2) (I - k k / k^2) (sin k / k)^2 / V     (units a = 1, 6 pi mu a = 1)
+
+which grows as 1/k^2, so the smallest k of a larger box give larger outlying eigenvalues of
+A K^-1: the GMRES iterations grew from 32 at N = 1e4 to 51 at N = 1e5 (phi 0.3, tol 1e-4).
+Here the few longest waves of M_inf are added to K,
+
+    K_2 = K + Q S Q^T B,
+
+with Q (3 n, n_c) the real Fourier modes cos(k.x_p) e, sin(k.x_p) e (e the two polarisations
+normal to k) of every wave vector in half of k-space with 0 < |k| <= k_cut, and S the diagonal
+2 G(k) / V.  K_2 is inverted exactly by the Woodbury identity,
+
+    K_2^-1 = K^-1 - Z E^-1 Q^T B K^-1,   Z = K^-1 Q,   E = S^-1 + Q^T B Z  (n_c x n_c),
+
+so a preconditioner apply costs one K^-1, one B, and two thin dense products with Q and Z.
+Set-up: n_c applies of K^-1 and of B.  k_cut = 2 pi sqrt(n2) / L_max: the modes of wave
+length >= L_max / sqrt(n2) (n2 = `modes`, 4 by default: n_c = 64 in a cube).
+
+Measured (bench/bench_solve.py configuration, phi 0.3, tol 1e-4, 2 ranks, GMRES iterations
+without / with the correction at n2 = 4): N = 1e4: 32 / 29; N = 1e5: 51 / 32.
+"""
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+from .errors import InputError
+
+#: default n2: the modes of wave length >= L_max / 2
+LONG_WAVE_MODES = 4
+
+
+def long_wave_vectors(box_lengths, n2: float) -> np.ndarray:
+    """Wave vectors k = 2 pi (i/Lx, j/Ly, l/Lz) with 0 < |k| <= 2 pi sqrt(n2) / L_max, one of
+    each pair +-k, shape (n_k, 3) (1/a)."""
+    L = np.asarray(box_lengths, float)
+    kcut = 2.0 * np.pi * np.sqrt(float(n2)) / L.max()
+    nmax = np.floor(kcut * L / (2.0 * np.pi) + 1e-9).astype(int)
+    axes = [np.arange(-m, m + 1) for m in nmax]
+    n = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    # half space: first non-zero component positive
+    first = np.where(n[:, 0] != 0, n[:, 0], np.where(n[:, 1] != 0, n[:, 1], n[:, 2]))
+    n = n[first > 0]
+    k = 2.0 * np.pi * n / L
+    kk = np.sqrt(np.einsum("ij,ij->i", k, k))
+    return k[kk <= kcut * (1.0 + 1e-12)]
+
+
+def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
+    """(Q, s): Q (3 n_local, n_c) the real Fourier modes at the owned centres x_local (n_local, 3)
+    in PETSc order, s (n_c,) the diagonal of S (M_inf restricted to the modes)."""
+    L = np.asarray(box_lengths, float)
+    V = float(np.prod(L))
+    k = long_wave_vectors(L, n2)
+    nl = x_local.shape[0]
+    cols, s = [], []
+    for kv in k:                                  # n_k <= ~100: a loop over modes, not spheres
+        kn = np.linalg.norm(kv)
+        kh = kv / kn
+        helper = np.array([1.0, 0.0, 0.0]) if abs(kh[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(kh, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(kh, e1)
+        g = 6.0 * np.pi / kn ** 2 * (np.sin(kn) / kn) ** 2
+        phase = x_local @ kv
+        for trig in (np.cos(phase), np.sin(phase)):
+            for e in (e1, e2):
+                cols.append((trig[:, None] * e[None, :]).reshape(-1))
+                s.append(2.0 * g / V)
+    if not cols:
+        return np.zeros((3 * nl, 0)), np.zeros(0)
+    return np.ascontiguousarray(np.array(cols).T), np.array(s)
+
+
+class LongWaveCorrection:
+    """K_2^-1 = K^-1 - Z E^-1 Q^T B K^-1 as a petsc4py PC python context (collective).
+
+    Parameters
+    ----------
+    comm : PETSc communicator
+    x_local : (n_local, 3) owned centres in PETSc order (a)
+    box_lengths : (3,) (a)
+    near_pc : PETSc PC applying K^-1 (set up by this object on first use)
+    b_mult : callable(x Vec, y Vec): y = B x = (R_lub P_m - P_f) x
+    n2 : float > 0, the modes' cut-off (see module docstring)
+    """
+
+    def __init__(self, comm, x_local, box_lengths, near_pc, b_mult, n2=LONG_WAVE_MODES):
+        if not (np.isfinite(n2) and n2 > 0):
+            raise InputError(f"long-wave modes n2 = {n2}: must be > 0")
+        self.mpi = comm.tompi4py()
+        self.near_pc = near_pc
+        self.b_mult = b_mult
+        self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
+        self.n_modes = self.Q.shape[1]
+        self.Z = None
+        self.Einv = None
+        self._x = self._y = self._b = None
+
+    def _vecs(self, like):
+        if self._x is None:
+            self._x, self._y, self._b = like.duplicate(), like.duplicate(), like.duplicate()
+
+    def setUp(self, pc=None):
+        """Z = K^-1 Q and E^-1 (n_c applies of K^-1 and B); once per configuration."""
+        if self.Z is not None:
+            return
+        self.near_pc.setUp()
+        Q = self.Q
+        Z = np.empty_like(Q)
+        BZ = np.empty_like(Q)
+        x = self.near_pc.getOperators()[1].createVecRight()
+        self._vecs(x)
+        x.destroy()
+        for j in range(self.n_modes):
+            self._x.getArray()[:] = Q[:, j]
+            self.near_pc.apply(self._x, self._y)
+            Z[:, j] = self._y.getArray()
+            self.b_mult(self._y, self._b)
+            BZ[:, j] = self._b.getArray()
+        E = self.mpi.allreduce(Q.T @ BZ) + np.diag(1.0 / self.s)
+        self.Z = Z
+        self.Einv = np.linalg.inv(E) if self.n_modes else np.zeros((0, 0))
+
+    def apply(self, pc, r, y):
+        self.setUp()
+        self.near_pc.apply(r, y)
+        if not self.n_modes:
+            return
+        self.b_mult(y, self._b)
+        t = self.mpi.allreduce(self.Q.T @ self._b.getArray())
+        y.getArray()[:] -= self.Z @ (self.Einv @ t)
+
+    def destroy(self, pc=None):
+        for v in (self._x, self._y, self._b):
+            if v is not None:
+                v.destroy()
+        self._x = self._y = self._b = None
+        self.Z = self.Q = self.Einv = None

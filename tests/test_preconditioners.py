@@ -1,0 +1,213 @@
+"""Preconditioners of the terminal-velocity solve: the long-wave correction (Fourier-mode coarse
+space, preconditioner_long_wave.py) and the two-level (inner-outer) preconditioner.
+
+Neither may change the answer: every solve is compared with the dense direct oracle.  The
+correction's pieces are checked against independent dense formulas."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import fluidbed_mpi as fb
+from fluidbed_mpi.errors import InputError
+from fluidbed_mpi.geometry import Box
+from fluidbed_mpi.preconditioner_long_wave import long_wave_modes, long_wave_vectors
+from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
+
+from conftest import rel_err
+
+
+class options:
+    """Set PETSc options for the duration of a with-block."""
+
+    def __init__(self, **kw):
+        self.kw = kw
+
+    def __enter__(self):
+        o = PETSc.Options()
+        for k, v in self.kw.items():
+            o[k] = v
+
+    def __exit__(self, *exc):
+        o = PETSc.Options()
+        for k in self.kw:
+            o.delValue(k)
+
+
+def _dense(mat_mult, n):
+    """Dense matrix of a linear map on R^n given by mat_mult(x Vec, y Vec) (test use only)."""
+    x = PETSc.Vec().createSeq(n)
+    y = PETSc.Vec().createSeq(n)
+    D = np.empty((n, n))
+    for j in range(n):
+        x.set(0.0)
+        x.setValue(j, 1.0)
+        x.assemble()
+        mat_mult(x, y)
+        D[:, j] = y.getArray()
+    x.destroy()
+    y.destroy()
+    return D
+
+
+def test_long_wave_vectors_count_and_cut():
+    # cube, n2 = 4: |n|^2 = 1, 2, 3, 4 have 6, 12, 8, 6 lattice vectors; one of each +-pair
+    k = long_wave_vectors((30.0, 30.0, 30.0), 4)
+    assert k.shape == (16, 3)
+    n = np.rint(k * 30.0 / (2 * np.pi)).astype(int)
+    assert sorted((n ** 2).sum(1).tolist()) == [1] * 3 + [2] * 6 + [3] * 4 + [4] * 3
+    assert not any((-v == n).all(1).any() for v in n)          # never both k and -k
+    # the thesis cell (34, 2, 100): only the two longest waves along z
+    kt = long_wave_vectors((34.0, 2.0, 100.0), 4)
+    assert np.allclose(kt, [[0, 0, 2 * np.pi / 100], [0, 0, 4 * np.pi / 100]])
+
+
+def test_long_wave_modes_are_the_low_k_part_of_the_rpy_sum():
+    # Q S Q^T must equal (1/V) sum over 0 < |k| <= k_cut (both signs) of
+    # (6 pi / k^2) (I - k k / k^2) (sin k / k)^2 exp(i k.(x_p - x_q)), written here with
+    # complex exponentials, independently of the real cos/sin basis of the module
+    rng = np.random.default_rng(3)
+    L = np.array([20.0, 24.0, 28.0])
+    x = rng.uniform(0, 1, (7, 3)) * L
+    Q, s = long_wave_modes(x, L, 4)
+    got = Q @ np.diag(s) @ Q.T
+    kh = long_wave_vectors(L, 4)
+    ks = np.vstack([kh, -kh])
+    M = np.zeros((21, 21), complex)
+    for k in ks:
+        kk = k @ k
+        G = 6 * np.pi / kk * (np.eye(3) - np.outer(k, k) / kk) * (np.sin(np.sqrt(kk)) / np.sqrt(kk)) ** 2
+        ph = np.exp(1j * (x @ k))
+        M += np.kron(np.outer(ph, ph.conj()), G) / L.prod()
+    assert np.abs(M.imag).max() < 1e-14
+    assert np.allclose(got, M.real, rtol=0, atol=1e-14 * np.abs(M.real).max() * 100)
+    assert Q.shape == (21, 4 * kh.shape[0])
+
+
+def test_long_wave_correction_is_the_woodbury_inverse():
+    # one rank, ASM with one subdomain and an exact LU: K^-1 is exact, so the corrected
+    # preconditioner must equal (K + Q S Q^T B)^-1 to round-off (B = R_lub P_m - P_f)
+    n = 30
+    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=5)
+    fixed = np.zeros(n, bool)
+    fixed[::6] = True
+    with options(fb_pc_long_wave_modes=4, fb_sub_pc_type="lu"):
+        s = TerminalVelocitySolver(PETSc.COMM_SELF, x, Box((L,) * 3), fixed, tol=1e-6,
+                                   preconditioner="near_field")
+        s.long_wave.setUp()          # the ASM sub-solvers read their options here
+    try:
+        lw = s.long_wave
+        assert lw is not None and lw.n_modes == 64
+        K = _dense(s.pcmat.mult, 3 * n)
+        B = _dense(s._b_mult, 3 * n)
+        K2 = K + lw.Q @ np.diag(lw.s) @ lw.Q.T @ B
+        r = np.random.default_rng(1).normal(size=3 * n)
+        rv = PETSc.Vec().createSeq(3 * n)
+        yv = rv.duplicate()
+        rv.getArray()[:] = r
+        lw.apply(None, rv, yv)
+        assert rel_err(yv.getArray(), np.linalg.solve(K2, r)) < 1e-10
+        rv.destroy()
+        yv.destroy()
+    finally:
+        s.destroy()
+
+
+def test_long_wave_correction_fixes_the_long_waves():
+    # on the longest transverse wave q, M_inf acts ~ 6 pi n / k^2 ~ 20 times more strongly
+    # than on a single sphere (phi 0.3, L = 24): A K^-1 q is far from q, A K_2^-1 q close to it
+    n = 1000
+    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=2)
+    box = Box((L,) * 3)
+    res = {}
+    for n2 in (0, 4):
+        with options(fb_pc_long_wave_modes=n2):
+            s = TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, tol=1e-4,
+                                       preconditioner="near_field")
+        try:
+            pc = s.ksp.getPC()
+            s.ksp.setUp()
+            q = s.layout.create_vec()
+            k = 2 * np.pi / L
+            q.getArray()[:] = np.outer(np.cos(k * x[s.layout.owned, 2]), [1.0, 0.0, 0.0]).reshape(-1)
+            y, z = q.duplicate(), q.duplicate()
+            pc.apply(q, y)
+            s.op.mult(y, z)
+            z.axpy(-1.0, q)
+            res[n2] = z.norm() / q.norm()
+            for v in (q, y, z):
+                v.destroy()
+        finally:
+            s.destroy()
+    # measured 12.4 without and 0.135 with the correction (what is left is the part of
+    # M_inf on this wave that the single-wave multiplier does not describe: the random
+    # positions); thresholds at a quarter of the first and 1.5x the second
+    assert res[0] > 3.0
+    assert res[4] < 0.2
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("with_fixed", [False, True])
+@pytest.mark.parametrize("two_level", [False, True])
+def test_new_preconditioners_do_not_change_the_answer(with_fixed, two_level):
+    n = 60
+    L = (n * 4 * np.pi / 3 / 0.35) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=9)
+    fixed = None
+    if with_fixed:
+        fixed = np.zeros(n, bool)
+        fixed[::8] = True
+    u = (0.0, 0.0, 0.4)
+    Vd, infd = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="direct", return_info=True)
+    with options(fb_pc_long_wave_modes=4, fb_two_level=int(two_level)):
+        V, info = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="fast", tol=1e-6,
+                                    return_info=True, comm=PETSc.COMM_WORLD)
+    assert info["reason"].startswith("CONVERGED")
+    assert info["preconditioner"] == ("two_level" if two_level else "near_field")
+    assert info["long_wave_columns"] == 64
+    assert (info["inner_iterations"] > 0) == two_level
+    assert rel_err(V, Vd) <= 1e-6
+    if with_fixed:
+        assert rel_err(info["fixed_forces"], infd["fixed_forces"]) <= 1e-6
+    g = MPI.COMM_WORLD.allgather(V)
+    assert all(np.array_equal(v, g[0]) for v in g)
+
+
+@pytest.mark.mpi
+def test_two_level_same_on_one_and_all_ranks():
+    n = 80
+    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=12)
+    with options(fb_pc_long_wave_modes=4, fb_two_level=1):
+        a = terminal_velocity(x, L, tol=1e-7, method="fast", comm=PETSc.COMM_WORLD)
+        b = terminal_velocity(x, L, tol=1e-7, method="fast", comm=PETSc.COMM_SELF)
+    assert rel_err(a, b) < 1e-7
+
+
+def test_auto_choice_and_bad_values():
+    x = fb.random_hard_spheres(40, 12.0, seed=1)
+    box = Box((12.0,) * 3)
+    s = TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, tol=1e-4)
+    try:   # small N: the near-field preconditioner alone
+        assert not s.two_level and s.long_wave_modes == 0
+    finally:
+        s.destroy()
+    # a loose tol: the inner far field would be no cheaper than the outer one
+    s = TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, tol=0.1, preconditioner="auto")
+    try:
+        assert not s.two_level
+    finally:
+        s.destroy()
+    with pytest.raises(InputError, match="preconditioner"):
+        TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, preconditioner="multigrid")
+    with options(fb_inner_far_tol=0.5):
+        with pytest.raises(InputError, match="inner_far_tol"):
+            TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, preconditioner="two_level")
+    with options(fb_pc_long_wave_modes=-1):
+        with pytest.raises(InputError, match="long_wave_modes"):
+            TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None)
+    with pytest.raises(InputError, match="two_level"):
+        TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, lubrication=False,
+                               preconditioner="two_level")
