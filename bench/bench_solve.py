@@ -238,20 +238,35 @@ def table_scaling(args, comm, say):
     say(f"## 1. Solve versus N (phi = {args.phi}, tol = {args.tol:g}, lubrication on, "
         f"lub_cutoff = {DEFAULT_LUB_CUTOFF}, near-contact fraction {args.fraction}, gaps "
         f"log-uniform 1e-4..1e-1, {size} rank(s))")
-    say("| N | ranks | moved | min gap | pairs gap<1e-2 | iterations | setup s | 1st solve s | "
-        "re-solve s | peak MB (sum of ranks) |")
-    say("|---|---|---|---|---|---|---|---|---|---|")
+    say("preconditioners (--pcs): near = K only; near+lw = K with the long-wave correction "
+        "(n2 = 4); two-level = FGMRES over an inner GMRES with the far field at inner_far_tol "
+        "(with the long-wave correction); auto = the default choice.  iterations: outer "
+        "(inner in brackets); dV: relative difference of V to the first row of the same N.")
+    say("| N | ranks | moved | min gap | pairs gap<1e-2 | preconditioner | iterations | setup s | "
+        "1st solve s | re-solve s | dV | peak MB (sum of ranks) |")
+    say("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    choices = {"near": dict(preconditioner="near_field", long_wave_modes=0),
+               "near+lw": dict(preconditioner="near_field", long_wave_modes=4),
+               "two-level": dict(preconditioner="two_level", long_wave_modes=4),
+               "auto": {}}
     for N in sizes:
         box = cubic_box(N, args.phi)
         x, moved = near_contact_configuration(N, box, seed=11, fraction=args.fraction)
         gmin, nclose = gap_summary(x, box)
         F = np.tile([0.0, 0.0, -1.0], (N, 1))
         rep = args.repeat if N < 10000 else min(args.repeat, args.repeat_large)
-        V, info, setup, first, again = timed_solver(comm, x, box, None, F, np.zeros(3),
-                                                    rep, tol=args.tol)
-        mem = peak_memory_mb(mpi)
-        say(f"| {N} | {size} | {moved} | {gmin:.1e} | {nclose} | {info['iterations']} | {setup:.2f} | "
-            f"{first:.2f} | {again:.2f} | {mem:.0f} |")
+        V0 = None
+        for name in args.pcs:
+            V, info, setup, first, again = timed_solver(comm, x, box, None, F, np.zeros(3),
+                                                        rep, tol=args.tol, **choices[name])
+            V0 = V if V0 is None else V0
+            mem = peak_memory_mb(mpi)
+            its = str(info["iterations"]) + (f" ({info['inner_iterations']})"
+                                             if info["preconditioner"] == "two_level" else "")
+            desc = name + (f" ({info['preconditioner']}, lw {info['long_wave_columns']})"
+                           if name == "auto" else "")
+            say(f"| {N} | {size} | {moved} | {gmin:.1e} | {nclose} | {desc} | {its} | {setup:.2f} | "
+                f"{first:.2f} | {again:.2f} | {rel_err(V, V0):.1e} | {mem:.0f} |")
 
 
 def table_gaps(args, comm, say):
@@ -507,8 +522,11 @@ def main():
     ap.add_argument("--tables", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6],
                     help="6 = table 5b (next time step with an initial guess)")
     ap.add_argument("--dt", type=float, default=0.1, help="time step of table 5b (a/U0)")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000, 30000])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[1000, 3000, 10000, 30000])
     ap.add_argument("--large", action="store_true", help="add N = 100000 to table 1")
+    ap.add_argument("--pcs", nargs="+", default=["near", "near+lw", "two-level", "auto"],
+                    choices=["near", "near+lw", "two-level", "auto"],
+                    help="preconditioners compared in table 1")
     ap.add_argument("--phi", type=float, default=0.3)
     ap.add_argument("--tol", type=float, default=1e-4)
     ap.add_argument("--fraction", type=float, default=0.3,

@@ -22,7 +22,7 @@ normal to k) of every wave vector in half of k-space with 0 < |k| <= k_cut, and 
     K_2^-1 = K^-1 - Z E^-1 Q^T B K^-1,   Z = K^-1 Q,   E = S^-1 + Q^T B Z  (n_c x n_c),
 
 so a preconditioner apply costs one K^-1, one B, and two thin dense products with Q and Z.
-Set-up: n_c applies of K^-1 and of B.  k_cut = 2 pi sqrt(n2) / L_max: the modes of wave
+Set-up: K^-1 and B on the n_c columns of Q (one PCMatApply, one MatMatMult).  k_cut = 2 pi sqrt(n2) / L_max: the modes of wave
 length >= L_max / sqrt(n2) (n2 = `modes`, 4 by default: n_c = 64 in a cube).
 
 Measured (bench/bench_solve.py configuration, phi 0.3, tol 1e-4, 2 ranks, GMRES iterations
@@ -91,15 +91,17 @@ class LongWaveCorrection:
     box_lengths : (3,) (a)
     near_pc : PETSc PC applying K^-1 (set up by this object on first use)
     b_mult : callable(x Vec, y Vec): y = B x = (R_lub P_m - P_f) x
+    b_block : callable(X ndarray (3 n_local, m)) -> B X, ndarray of the same shape
     n2 : float > 0, the modes' cut-off (see module docstring)
     """
 
-    def __init__(self, comm, x_local, box_lengths, near_pc, b_mult, n2=LONG_WAVE_MODES):
+    def __init__(self, comm, x_local, box_lengths, near_pc, b_mult, b_block, n2=LONG_WAVE_MODES):
         if not (np.isfinite(n2) and n2 > 0):
             raise InputError(f"long-wave modes n2 = {n2}: must be > 0")
         self.mpi = comm.tompi4py()
         self.near_pc = near_pc
         self.b_mult = b_mult
+        self.b_block = b_block
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
         self.Z = None
@@ -116,17 +118,24 @@ class LongWaveCorrection:
             return
         self.near_pc.setUp()
         Q = self.Q
-        Z = np.empty_like(Q)
-        BZ = np.empty_like(Q)
-        x = self.near_pc.getOperators()[1].createVecRight()
+        K = self.near_pc.getOperators()[1]
+        x = K.createVecRight()
         self._vecs(x)
         x.destroy()
-        for j in range(self.n_modes):
-            self._x.getArray()[:] = Q[:, j]
-            self.near_pc.apply(self._x, self._y)
-            Z[:, j] = self._y.getArray()
-            self.b_mult(self._y, self._b)
-            BZ[:, j] = self._b.getArray()
+        Z = np.zeros_like(Q)
+        if self.n_modes:
+            # all columns in one PCMatApply (ASM: blocked triangular solves, measured 4x faster
+            # than one apply per column at N = 1e4)
+            comm = K.getComm()
+            nl, nc = Q.shape
+            Qm = PETSc.Mat().createDense(((nl, None), (nc, nc)), array=np.asfortranarray(Q), comm=comm)
+            Zm = PETSc.Mat().createDense(((nl, None), (nc, nc)), comm=comm)
+            Zm.setUp()
+            self.near_pc.matApply(Qm, Zm)
+            Z = np.array(Zm.getDenseArray(), order="C")
+            Qm.destroy()
+            Zm.destroy()
+        BZ = self.b_block(Z)
         E = self.mpi.allreduce(Q.T @ BZ) + np.diag(1.0 / self.s)
         self.Z = Z
         self.Einv = np.linalg.inv(E) if self.n_modes else np.zeros((0, 0))

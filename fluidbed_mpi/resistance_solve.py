@@ -91,7 +91,7 @@ def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[flo
 #: Two-level preconditioner (PRECONDITIONERS "two_level"): the inner solve uses the far field at
 #: INNER_FAR_TOL and stops at INNER_RTOL or INNER_MAX_IT iterations; "auto" uses it from
 #: TWO_LEVEL_MIN_N spheres on (measured: see TWO_LEVEL_MIN_N's table in docs/solver_benchmarks.md)
-INNER_FAR_TOL = 1e-2
+INNER_FAR_TOL = 0.1
 INNER_RTOL = 0.1
 INNER_MAX_IT = 100
 TWO_LEVEL_MIN_N = 5000
@@ -407,7 +407,8 @@ class TerminalVelocitySolver:
         near.setFromOptions()
         self.near_pcs.append(near)
         self.long_wave = LongWaveCorrection(self.comm, self.layout.local_from_global(self.positions),
-                                            self.box.L, near, self._b_mult, self.long_wave_modes)
+                                            self.box.L, near, self._b_mult, self._b_block,
+                                            self.long_wave_modes)
         pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.PYTHON)
         pc.setPythonContext(self.long_wave)
@@ -422,6 +423,20 @@ class TerminalVelocitySolver:
         else:
             self.g.copy(y)
             y.scale(-1.0)
+
+    def _b_block(self, X: np.ndarray) -> np.ndarray:
+        """B X for a block of vectors X (3 n_local, m) in PETSc order, column by column (at
+        N = 1e5 and m = 64: 0.9 s, against 1.5 s for one BAIJ-dense MatMatMult)."""
+        out = np.empty_like(X)
+        x = self.layout.create_vec()
+        y = x.duplicate()
+        for j in range(X.shape[1]):              # a loop over the n_c modes, not over spheres
+            x.getArray()[:] = X[:, j]
+            self._b_mult(x, y)
+            out[:, j] = y.getArray()
+        x.destroy()
+        y.destroy()
+        return out
 
     def _near_field_preconditioner_matrix(self):
         """K = (I + c R_lub) P_m - c_f P_f (mobility form) or I + R_lub (nested), sparse.
