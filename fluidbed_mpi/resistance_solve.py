@@ -28,6 +28,20 @@ terms, so iteration counts stay flat as gaps close.  The alternative nested
 formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Sierou & Brady
 2001) is `formulation="nested"`; bench/bench_solve.py compares them.
 
+Large N (``preconditioner="auto"``: from TWO_LEVEL_MIN_N / LONG_WAVE_MIN_N spheres):
+
+* long-wave correction (`preconditioner_long_wave`, ``-fb_pc_long_wave_modes n2``, 0 = off):
+  K + Q S Q^T B, the longest Fourier modes of M_inf added to K and inverted by Woodbury.  The
+  iterations grew with N because K misses M_inf's 1/k^2 growth on long waves (51 at N = 1e5
+  against 32 at 1e4); with the correction 32.
+* two-level (``preconditioner="two_level"``, ``-fb_two_level 0|1``): the outer KSP is flexible
+  GMRES on A; its preconditioner an inner GMRES (prefix ``fb_inner_``: ``-fb_inner_ksp_rtol``,
+  ``-fb_inner_ksp_max_it``, ``-fb_inner_pc_asm_overlap``, ...) on A_c, A with the far field at
+  the loose ``inner_far_tol`` (``-fb_inner_far_tol``, default 0.1), preconditioned by K (and the
+  long-wave correction).  Most Krylov iterations then use the cheap far field (0.25 s against
+  0.97 s per apply at N = 1e5, 2 ranks); the outer residual is that of the accurate A, so the
+  answer's accuracy is unchanged.
+
 Dense direct path (small N, test oracle): dense Ewald M_inf, dense R_lub,
 R = M^-1 + R_lub, Cholesky of R_mm.
 """
@@ -89,14 +103,26 @@ def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[flo
     far = max(1e-12, FAR_TOL_FACTOR * float(tol))
     return far, (float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol))
 #: Two-level preconditioner (PRECONDITIONERS "two_level"): the inner solve uses the far field at
-#: INNER_FAR_TOL and stops at INNER_RTOL or INNER_MAX_IT iterations; "auto" uses it from
-#: TWO_LEVEL_MIN_N spheres on (measured: see TWO_LEVEL_MIN_N's table in docs/solver_benchmarks.md)
+#: INNER_FAR_TOL and stops at INNER_RTOL or INNER_MAX_IT iterations.  Measured (2 ranks, phi 0.3,
+#: tol 1e-4, bench/bench_solve.py --tables 1, docs/solver_benchmarks.md §7): inner far field
+#: 0.01 / 0.03 / 0.1 all gave 5 outer and 38-39 inner iterations at N = 1e4 and 1e5, 0.1 is the
+#: cheapest (at N = 1e5 0.25 s per inner apply against 0.97 s for the accurate one); inner rtol
+#: 0.3 / 0.1 / 0.03 gave 8 (37) / 5 (38) / 4 (44) iterations at N = 1e4.
 INNER_FAR_TOL = 0.1
 INNER_RTOL = 0.1
 INNER_MAX_IT = 100
-TWO_LEVEL_MIN_N = 5000
-#: "auto" adds the long-wave correction (preconditioner_long_wave) from this many spheres on
-LONG_WAVE_MIN_N = 20000
+#: "auto" uses the two-level preconditioner and the long-wave correction
+#: (preconditioner_long_wave) from this many spheres on.  Measured crossover (2 ranks): a cold
+#: solve at N = 1e4 takes 3.0 s with K alone and 1.6-1.75 s two-level; at N = 1e5 51 s with K
+#: alone, 40 s with the long-wave correction, 26 s with both.  But a time step of a 3-D bed
+#: with 1e4 spheres, started from the previous solution, took 3.0 s with K alone (14
+#: iterations) and 4.2 s two-level (2 outer): the cheap far field's set-up and the inner solves
+#: cost more than the few accurate applies they save.  At N = 1e5 an accurate apply costs ~1 s
+#: and a cheap one 0.25 s, so even a warm start's ~20 accurate iterations (estimated from the
+#: 1e4 ratio 14 / 32, not measured in a 1e5 run) cost more than 2-3 outer iterations plus the
+#: cheap far field's ~3 s set-up; the threshold lies between the two measured sizes.
+TWO_LEVEL_MIN_N = 50000
+LONG_WAVE_MIN_N = 50000
 PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
