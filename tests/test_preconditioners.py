@@ -211,3 +211,28 @@ def test_auto_choice_and_bad_values():
     with pytest.raises(InputError, match="two_level"):
         TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, lubrication=False,
                                preconditioner="two_level")
+
+
+@pytest.mark.mpi
+def test_two_level_with_an_initial_guess():
+    # the time-stepping path: solve again from a perturbed previous solution (the correction
+    # solve A d = b - A z0 runs through the same two-level preconditioner)
+    n = 60
+    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=21)
+    fixed = np.zeros(n, bool)
+    fixed[::9] = True
+    Fm = np.tile([0.0, 0.0, -1.0], (int((~fixed).sum()), 1))
+    u = np.array([0.0, 0.0, 0.3])
+    Vd, _ = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="direct", return_info=True)
+    with options(fb_pc_long_wave_modes=4, fb_two_level=1):
+        s = TerminalVelocitySolver(PETSc.COMM_WORLD, x, Box((L,) * 3), fixed, tol=1e-6)
+        try:
+            V0, info0 = s.solve(Fm, u)
+            guess = info0["solution"] * (1 + 1e-3 * np.random.default_rng(0).normal(size=(n, 3)))
+            V1, info1 = s.solve(Fm, u, guess=guess)
+        finally:
+            s.destroy()
+    assert info1["preconditioner"] == "two_level"
+    assert info1["iterations"] < info0["iterations"] or info1["iterations"] <= 2
+    assert rel_err(V0, Vd) <= 1e-6 and rel_err(V1, Vd) <= 1e-6
