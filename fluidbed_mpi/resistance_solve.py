@@ -219,12 +219,20 @@ class TerminalVelocitySolver:
     recip : optional ReciprocalEwald of an earlier solver on the same comm and box (see
         `take_reciprocal`): reused when its parameters equal this solve's, which saves the FFT
         planning and the k-space multiplier (~3 ms a solve in the thesis cell)
+    preconditioner : "auto" (two-level with the long-wave correction from TWO_LEVEL_MIN_N
+        spheres), "near_field" (K, GMRES) or "two_level" (FGMRES over an inner GMRES with the
+        far field at ``inner_far_tol``); ``-fb_two_level 0|1`` overrides
+    inner_far_tol : far-field tolerance of the two-level inner operator (default INNER_FAR_TOL)
+    long_wave_modes : n2 of the long-wave correction (0 = off; default LONG_WAVE_MODES from
+        LONG_WAVE_MIN_N spheres on); ``-fb_pc_long_wave_modes`` overrides
+    inner_recip : like ``recip``, for the inner far field (`take_inner_reciprocal`)
     """
 
     def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
                  hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
                  max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
-                 recip=None, preconditioner="auto", inner_far_tol=None, long_wave_modes=None):
+                 recip=None, preconditioner="auto", inner_far_tol=None, long_wave_modes=None,
+                 inner_recip=None):
         if formulation not in FORMULATIONS:
             raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
         if hydrodynamics not in HYDRODYNAMICS:
@@ -295,7 +303,8 @@ class TerminalVelocitySolver:
         self.minf = self.far.mat
         if self.two_level:
             self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
-                                              prefix=prefix + "inner_minf_", pairs=pairs)
+                                              prefix=prefix + "inner_minf_", pairs=pairs,
+                                              recip=inner_recip)
         if self.lubrication:
             self.rlub = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
                                              prefix=prefix + "rlub_", pairs=pairs)
@@ -615,6 +624,11 @@ class TerminalVelocitySolver:
         """Hand the reciprocal-space operator (FFT plans) to the caller, who destroys it, for
         reuse by the next solver (``recip=``); None if this solver has no far field."""
         return None if self.far is None else self.far.release_recip()
+
+    def take_inner_reciprocal(self):
+        """The same for the two-level preconditioner's cheap far field (``inner_recip=``); None
+        without the two-level preconditioner."""
+        return None if self.far_inner is None else self.far_inner.release_recip()
 
     def destroy(self):
         for obj in [self.ksp, self.inner, getattr(self, "op", None), self.op_inner,

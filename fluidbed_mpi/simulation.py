@@ -189,6 +189,7 @@ class Simulation:
         self._its = 0
         self._res = float("nan")
         self._recip = None                    # ReciprocalEwald shared by every solve of the run
+        self._inner_recip = None              # and the two-level preconditioner's cheap one
         g = self.state.solver_guess
         self._guess = None if g is None else np.array(g, np.float64)
         g = self.state.solver_guess_prev
@@ -280,13 +281,19 @@ class Simulation:
                                        lub_cutoff=lub_cutoff, tol=acc.tol,
                                        solver_tol=acc.solver_tol or None,
                                        max_iterations=sc.solver.max_iterations,
-                                       ewald_overrides=acc.ewald_overrides(), recip=self._recip)
+                                       ewald_overrides=acc.ewald_overrides(), recip=self._recip,
+                                       inner_recip=self._inner_recip)
             if s.far is not None and s.far.recip is not self._recip:
                 # the FFT plans depend on the box, the tolerance and whether the spheres form one
                 # plane: keep them for the run, replaced only when the solver had to make new ones
                 if self._recip is not None:
                     self._recip.destroy()
                 self._recip = s.take_reciprocal()
+            if s.far_inner is not None and s.far_inner.recip is not self._inner_recip:
+                # the same for the two-level preconditioner's cheap far field (large N)
+                if self._inner_recip is not None:
+                    self._inner_recip.destroy()
+                self._inner_recip = s.take_inner_reciprocal()
             try:
                 # the previous solution is a good initial guess: positions move little per step
                 V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
@@ -397,9 +404,11 @@ class Simulation:
 
     def close(self) -> None:
         """Free the FFT plans kept for the run (collective; idempotent)."""
-        if self._recip is not None:
-            self._recip.destroy()
-            self._recip = None
+        for name in ("_recip", "_inner_recip"):
+            r = getattr(self, name)
+            if r is not None:
+                r.destroy()
+                setattr(self, name, None)
 
     def run(self, n_steps: int | None = None,
             callback: Callable[[State, StepStats], Any] | None = None) -> State:

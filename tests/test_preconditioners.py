@@ -236,3 +236,22 @@ def test_two_level_with_an_initial_guess():
     assert info1["preconditioner"] == "two_level"
     assert info1["iterations"] < info0["iterations"] or info1["iterations"] <= 2
     assert rel_err(V0, Vd) <= 1e-6 and rel_err(V1, Vd) <= 1e-6
+
+
+@pytest.mark.mpi
+def test_simulation_with_the_large_n_preconditioners():
+    # a dynamics run forced onto the two-level preconditioner with the long-wave correction
+    # follows the default run to the solver tolerance (tol 1e-8), and keeps the cheap far
+    # field's FFT plans from step to step
+    from test_dynamics import SMALL_CELL, make_scene
+    from fluidbed_mpi.simulation import Simulation
+    scene = make_scene(**SMALL_CELL, accuracy={"tol": 1e-8, "solver_tol": 1e-9})
+    ref = Simulation(scene, comm=PETSc.COMM_WORLD).run(4)
+    with options(fb_two_level=1, fb_pc_long_wave_modes=4):
+        sim = Simulation(scene, comm=PETSc.COMM_WORLD)
+        sim.run(1)
+        first = sim._inner_recip
+        s = sim.run(3)
+        assert first is not None and sim._inner_recip is first
+    assert np.abs(s.positions - ref.positions).max() < 1e-6
+    assert np.abs(s.U - ref.U).max() < 1e-6
