@@ -382,6 +382,10 @@ def es_window_error(P: int, beta: float, kmax: float, hmax: float, xi: float, de
     return ES_PREFACTOR * float(np.sqrt(density * integral / (8 * np.pi**3)))
 
 
+#: the loosest tolerance the parameter choice accepts (see `_choose`)
+MAX_TOL = 0.5
+
+
 def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
             xi: float | None = None, real_cutoff: float | None = None,
             grid=None, support: int | None = None, window: str = DEFAULT_WINDOW) -> EwaldParameters:
@@ -391,13 +395,17 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
     ----------
     box_lengths : (3,) side lengths (a)
     n_particles : number of spheres N (sets the density in the estimates)
-    tol : requested relative accuracy of the far-field velocities, 1e-12..1e-1
+    tol : requested relative accuracy of the far-field velocities, 1e-12..MAX_TOL (0.5)
     xi, real_cutoff, grid, support : optional hand-set values (None/0 = automatic);
         the others are still derived to meet ``tol`` given the hand-set ones.
     window : "es" or "gaussian" (`windows.WINDOWS`)
     """
-    if not (np.isfinite(tol) and 1e-12 <= tol <= 1e-1):
-        raise InputError(f"tol = {tol}: must be in [1e-12, 1e-1] (relative far-field accuracy)")
+    # up to 0.5: the two-level preconditioner's inner operator needs only a rough far field
+    # (measured relative error at N = 1e4, phi 0.3: 6.1e-3 / 1.4e-2 / 2.2e-2 / 3.7e-2 at tol
+    # 0.1 / 0.2 / 0.3 / 0.5); above 0.5 the real-space cut-off collapses towards contact (rc = 2
+    # at tol 1).  The public far-field functions (farfield._check_tol) still stop at 0.1.
+    if not (np.isfinite(tol) and 1e-12 <= tol <= MAX_TOL):
+        raise InputError(f"tol = {tol}: must be in [1e-12, {MAX_TOL}] (relative far-field accuracy)")
     L = np.asarray(box_lengths, dtype=float)
     V = float(np.prod(L))
     n = max(n_particles, 1) / V

@@ -28,19 +28,20 @@ terms, so iteration counts stay flat as gaps close.  The alternative nested
 formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Sierou & Brady
 2001) is `formulation="nested"`; bench/bench_solve.py compares them.
 
-Large N (``preconditioner="auto"``: from TWO_LEVEL_MIN_N / LONG_WAVE_MIN_N spheres):
+Larger N (``preconditioner="auto"``):
 
-* long-wave correction (`preconditioner_long_wave`, ``-fb_pc_long_wave_modes n2``, 0 = off):
-  K + Q S Q^T B, the longest Fourier modes of M_inf added to K and inverted by Woodbury.  The
-  iterations grew with N because K misses M_inf's 1/k^2 growth on long waves (51 at N = 1e5
-  against 32 at 1e4); with the correction 32.
-* two-level (``preconditioner="two_level"``, ``-fb_two_level 0|1``): the outer KSP is flexible
-  GMRES on A; its preconditioner an inner GMRES (prefix ``fb_inner_``: ``-fb_inner_ksp_rtol``,
-  ``-fb_inner_ksp_max_it``, ``-fb_inner_pc_asm_overlap``, ...) on A_c, A with the far field at
-  the loose ``inner_far_tol`` (``-fb_inner_far_tol``, default 0.1), preconditioned by K (and the
-  long-wave correction).  Most Krylov iterations then use the cheap far field (0.25 s against
-  0.97 s per apply at N = 1e5, 2 ranks); the outer residual is that of the accurate A, so the
-  answer's accuracy is unchanged.
+* two-level (from TWO_LEVEL_MIN_N = 1000 spheres; ``preconditioner="two_level"``,
+  ``-fb_two_level 0|1``): the outer KSP is flexible GMRES on A; its preconditioner an inner
+  GMRES (prefix ``fb_inner_``: ``-fb_inner_ksp_rtol``, ``-fb_inner_ksp_max_it``,
+  ``-fb_inner_pc_asm_overlap``, ...) on A_c, A with a rough far field (``inner_far_tol``,
+  ``-fb_inner_far_tol``, default 0.5: error ~4e-2), preconditioned by K.  Most Krylov
+  iterations then use a far field that costs a fraction of the accurate one; the outer residual
+  is that of the accurate A, so the answer's accuracy is unchanged.
+* long-wave correction (`preconditioner_long_wave`, ``-fb_pc_long_wave_modes n2``, 0 = off; by
+  default on only for K alone from LONG_WAVE_MIN_N spheres): K + Q S Q^T B, the longest Fourier
+  modes of M_inf added to K and inverted by Woodbury.  The iterations grew with N because K
+  misses M_inf's 1/k^2 growth on long waves (51 at N = 1e5 against 32 at 1e4); with the
+  correction 32.
 
 Dense direct path (small N, test oracle): dense Ewald M_inf, dense R_lub,
 R = M^-1 + R_lub, Cholesky of R_mm.
@@ -55,7 +56,7 @@ from petsc4py import PETSc
 
 from .distribution import ParticleLayout
 from .errors import InputError, SolverError
-from .ewald_parameters import choose_parameters
+from .ewald_parameters import MAX_TOL, choose_parameters
 from .farfield import FarFieldMobility, _check_tol, _resolve_comm
 from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
@@ -104,24 +105,25 @@ def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[flo
     return far, (float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol))
 #: Two-level preconditioner (PRECONDITIONERS "two_level"): the inner solve uses the far field at
 #: INNER_FAR_TOL and stops at INNER_RTOL or INNER_MAX_IT iterations.  Measured (2 ranks, phi 0.3,
-#: tol 1e-4, bench/bench_solve.py --tables 1, docs/solver_benchmarks.md §7): inner far field
-#: 0.01 / 0.03 / 0.1 all gave 5 outer and 38-39 inner iterations at N = 1e4 and 1e5, 0.1 is the
-#: cheapest (at N = 1e5 0.25 s per inner apply against 0.97 s for the accurate one); inner rtol
-#: 0.3 / 0.1 / 0.03 gave 8 (37) / 5 (38) / 4 (44) iterations at N = 1e4.
-INNER_FAR_TOL = 0.1
+#: tol 1e-4, docs/solver_benchmarks.md §7): the inner far field's tolerance hardly changes the
+#: counts -- N = 1e4: 5 outer and 38-39 inner iterations for every inner tolerance from 0.003 to
+#: 0.5 (actual far-field error 3.7e-2 at 0.5); N = 1e5 (long-wave correction on): 5 (39) at 0.1,
+#: 0.3 and 0.5 -- while its cost falls: N = 1e5 solve 26.0 / 19.5 / 19.8 s at 0.1 / 0.3 / 0.5,
+#: 16.9 s at 0.5 without the correction.  Inner rtol 0.3 / 0.1 / 0.03 gave 8 (37) / 5 (38) /
+#: 4 (44) iterations at N = 1e4.
+INNER_FAR_TOL = 0.5
 INNER_RTOL = 0.1
 INNER_MAX_IT = 100
-#: "auto" uses the two-level preconditioner and the long-wave correction
-#: (preconditioner_long_wave) from this many spheres on.  Measured crossover (2 ranks): a cold
-#: solve at N = 1e4 takes 3.0 s with K alone and 1.6-1.75 s two-level; at N = 1e5 51 s with K
-#: alone, 40 s with the long-wave correction, 26 s with both.  But a time step of a 3-D bed
-#: with 1e4 spheres, started from the previous solution, took 3.0 s with K alone (14
-#: iterations) and 4.2 s two-level (2 outer): the cheap far field's set-up and the inner solves
-#: cost more than the few accurate applies they save.  At N = 1e5 an accurate apply costs ~1 s
-#: and a cheap one 0.25 s, so even a warm start's ~20 accurate iterations (estimated from the
-#: 1e4 ratio 14 / 32, not measured in a 1e5 run) cost more than 2-3 outer iterations plus the
-#: cheap far field's ~3 s set-up; the threshold lies between the two measured sizes.
-TWO_LEVEL_MIN_N = 50000
+#: "auto" uses the two-level preconditioner from TWO_LEVEL_MIN_N spheres on.  Measured (2 ranks,
+#: inner far field 0.5): thesis cell (266 spheres) 54 ms per step two-level, 53 ms with K alone
+#: (bench_thesis_step.py); 3-D bed of 2144 spheres 0.41 / 0.52 s per warm-started step
+#: two-level / K alone, of 10400 spheres 2.18 / 2.62 s (bench_dynamics.py --parts B); cold
+#: solves: N = 1e3 0.21 / 0.28 s, 1e4 1.6 / 3.0 s, 1e5 16.9 / 51 s.
+TWO_LEVEL_MIN_N = 1000
+#: ... and the long-wave correction (preconditioner_long_wave) from LONG_WAVE_MIN_N spheres on
+#: when K is used alone (with -fb_two_level 0): N = 1e5 51 -> 32 iterations, 51 -> 40 s.  In the
+#: two-level solve it saves inner iterations (63 -> 38 at 1e5) but costs as much as it saves
+#: (16.9 s without, 19.8 s with), so there it is off unless asked for (-fb_pc_long_wave_modes 4).
 LONG_WAVE_MIN_N = 50000
 PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
@@ -219,12 +221,13 @@ class TerminalVelocitySolver:
     recip : optional ReciprocalEwald of an earlier solver on the same comm and box (see
         `take_reciprocal`): reused when its parameters equal this solve's, which saves the FFT
         planning and the k-space multiplier (~3 ms a solve in the thesis cell)
-    preconditioner : "auto" (two-level with the long-wave correction from TWO_LEVEL_MIN_N
-        spheres), "near_field" (K, GMRES) or "two_level" (FGMRES over an inner GMRES with the
-        far field at ``inner_far_tol``); ``-fb_two_level 0|1`` overrides
+    preconditioner : "auto" (two-level from TWO_LEVEL_MIN_N spheres), "near_field" (K,
+        GMRES) or "two_level" (FGMRES over an inner GMRES with the far field at
+        ``inner_far_tol``); ``-fb_two_level 0|1`` overrides
     inner_far_tol : far-field tolerance of the two-level inner operator (default INNER_FAR_TOL)
     long_wave_modes : n2 of the long-wave correction (0 = off; default LONG_WAVE_MODES from
-        LONG_WAVE_MIN_N spheres on); ``-fb_pc_long_wave_modes`` overrides
+        LONG_WAVE_MIN_N spheres on when K is used alone, else 0); ``-fb_pc_long_wave_modes``
+        overrides
     inner_recip : like ``recip``, for the inner far field (`take_inner_reciprocal`)
     """
 
@@ -387,8 +390,8 @@ class TerminalVelocitySolver:
         opts = PETSc.Options(self.ksp_prefix)
         t = INNER_FAR_TOL if inner_far_tol is None else float(inner_far_tol)
         t = opts.getReal("inner_far_tol", t)
-        if not (np.isfinite(t) and 1e-12 <= t <= 0.1):
-            raise InputError(f"inner_far_tol = {t}: must be in [1e-12, 0.1]")
+        if not (np.isfinite(t) and 1e-12 <= t <= MAX_TOL):
+            raise InputError(f"inner_far_tol = {t}: must be in [1e-12, {MAX_TOL}]")
         # the cheap operator must be cheaper: looser than the accurate one
         useful = (self.formulation == "mobility" and self.lubrication and t > self.far_tol)
         if preconditioner == "auto":
@@ -404,7 +407,10 @@ class TerminalVelocitySolver:
         self.inner_far_tol = t if on else None
         n2 = long_wave_modes
         if n2 is None:
-            n2 = LONG_WAVE_MODES if (N >= LONG_WAVE_MIN_N and self.formulation == "mobility") else 0
+            # in the two-level solve the correction costs about what it saves (§7 of
+            # docs/solver_benchmarks.md): on by default only for K alone at large N
+            n2 = LONG_WAVE_MODES if (N >= LONG_WAVE_MIN_N and self.formulation == "mobility"
+                                     and not self.two_level) else 0
         n2 = opts.getReal("pc_long_wave_modes", n2)
         if not (np.isfinite(n2) and n2 >= 0):
             raise InputError(f"long_wave_modes = {n2}: must be >= 0 (0: off)")

@@ -202,7 +202,7 @@ def test_auto_choice_and_bad_values():
         s.destroy()
     with pytest.raises(InputError, match="preconditioner"):
         TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, preconditioner="multigrid")
-    with options(fb_inner_far_tol=0.5):
+    with options(fb_inner_far_tol=0.7):
         with pytest.raises(InputError, match="inner_far_tol"):
             TerminalVelocitySolver(PETSc.COMM_SELF, x, box, None, preconditioner="two_level")
     with options(fb_pc_long_wave_modes=-1):
@@ -255,3 +255,33 @@ def test_simulation_with_the_large_n_preconditioners():
         assert first is not None and sim._inner_recip is first
     assert np.abs(s.positions - ref.positions).max() < 1e-6
     assert np.abs(s.U - ref.U).max() < 1e-6
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("tol", [0.2, 0.5])
+def test_rough_far_field_of_the_inner_operator_meets_its_tolerance(tol):
+    # the inner operator's far field is chosen for tol up to 0.5 (ewald_parameters.MAX_TOL);
+    # against the dense Ewald sum its relative error must still be below tol (measured at
+    # N = 1e4: 1.4e-2 at 0.2, 3.7e-2 at 0.5; here N = 300, phi 0.3, random forces)
+    from fluidbed_mpi.distribution import ParticleLayout
+    from fluidbed_mpi.ewald_parameters import choose_parameters
+    from fluidbed_mpi.farfield import FarFieldMobility
+    from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+    n = 300
+    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
+    x = fb.random_hard_spheres(n, L, seed=4)
+    box = Box((L,) * 3)
+    F = np.random.default_rng(2).normal(size=(n, 3))
+    ref = (ewald_mobility_matrix(x, box) @ F.reshape(-1)).reshape(n, 3)
+    lay = ParticleLayout.from_positions(PETSc.COMM_WORLD, x, box.L)
+    p = choose_parameters(box.L, n, tol)
+    far = FarFieldMobility(lay, x, box, p)
+    try:
+        got = far.apply_global(F)
+    finally:
+        far.destroy()
+    assert rel_err(got, ref) < tol
+    # and the looser tolerance buys a cheaper operator than the public limit 0.1 does
+    p1 = choose_parameters(box.L, n, 0.1)
+    cost = lambda q: np.prod(q.grid) * q.support ** 3
+    assert cost(p) <= cost(p1) and (cost(p) < cost(p1) or p.real_cutoff < p1.real_cutoff)
