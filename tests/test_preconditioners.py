@@ -50,6 +50,12 @@ def _dense(mat_mult, n):
     return D
 
 
+def _suspension(n, phi, seed):
+    """n random hard spheres at volume fraction phi in a periodic cube: (x (n, 3), L)."""
+    L = (n * 4 * np.pi / 3 / phi) ** (1 / 3)
+    return fb.random_hard_spheres(n, L, seed=seed), L
+
+
 def test_long_wave_vectors_count_and_cut():
     # cube, n2 = 4: |n|^2 = 1, 2, 3, 4 have 6, 12, 8, 6 lattice vectors; one of each +-pair
     k = long_wave_vectors((30.0, 30.0, 30.0), 4)
@@ -88,8 +94,7 @@ def test_long_wave_correction_is_the_woodbury_inverse():
     # one rank, ASM with one subdomain and an exact LU: K^-1 is exact, so the corrected
     # preconditioner must equal (K + Q S Q^T B)^-1 to round-off (B = R_lub P_m - P_f)
     n = 30
-    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
-    x = fb.random_hard_spheres(n, L, seed=5)
+    x, L = _suspension(n, 0.3, 5)
     fixed = np.zeros(n, bool)
     fixed[::6] = True
     with options(fb_pc_long_wave_modes=4, fb_sub_pc_type="lu"):
@@ -118,8 +123,7 @@ def test_long_wave_correction_fixes_the_long_waves():
     # on the longest transverse wave q, M_inf acts ~ 6 pi n / k^2 ~ 20 times more strongly
     # than on a single sphere (phi 0.3, L = 24): A K^-1 q is far from q, A K_2^-1 q close to it
     n = 1000
-    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
-    x = fb.random_hard_spheres(n, L, seed=2)
+    x, L = _suspension(n, 0.3, 2)
     box = Box((L,) * 3)
     res = {}
     for n2 in (0, 4):
@@ -153,8 +157,7 @@ def test_long_wave_correction_fixes_the_long_waves():
 @pytest.mark.parametrize("two_level", [False, True])
 def test_new_preconditioners_do_not_change_the_answer(with_fixed, two_level):
     n = 60
-    L = (n * 4 * np.pi / 3 / 0.35) ** (1 / 3)
-    x = fb.random_hard_spheres(n, L, seed=9)
+    x, L = _suspension(n, 0.35, 9)
     fixed = None
     if with_fixed:
         fixed = np.zeros(n, bool)
@@ -178,8 +181,7 @@ def test_new_preconditioners_do_not_change_the_answer(with_fixed, two_level):
 @pytest.mark.mpi
 def test_two_level_same_on_one_and_all_ranks():
     n = 80
-    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
-    x = fb.random_hard_spheres(n, L, seed=12)
+    x, L = _suspension(n, 0.3, 12)
     with options(fb_pc_long_wave_modes=4, fb_two_level=1):
         a = terminal_velocity(x, L, tol=1e-7, method="fast", comm=PETSc.COMM_WORLD)
         b = terminal_velocity(x, L, tol=1e-7, method="fast", comm=PETSc.COMM_SELF)
@@ -218,8 +220,7 @@ def test_two_level_with_an_initial_guess():
     # the time-stepping path: solve again from a perturbed previous solution (the correction
     # solve A d = b - A z0 runs through the same two-level preconditioner)
     n = 60
-    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
-    x = fb.random_hard_spheres(n, L, seed=21)
+    x, L = _suspension(n, 0.3, 21)
     fixed = np.zeros(n, bool)
     fixed[::9] = True
     Fm = np.tile([0.0, 0.0, -1.0], (int((~fixed).sum()), 1))
@@ -268,8 +269,7 @@ def test_rough_far_field_of_the_inner_operator_meets_its_tolerance(tol):
     from fluidbed_mpi.farfield import FarFieldMobility
     from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
     n = 300
-    L = (n * 4 * np.pi / 3 / 0.3) ** (1 / 3)
-    x = fb.random_hard_spheres(n, L, seed=4)
+    x, L = _suspension(n, 0.3, 4)
     box = Box((L,) * 3)
     F = np.random.default_rng(2).normal(size=(n, 3))
     ref = (ewald_mobility_matrix(x, box) @ F.reshape(-1)).reshape(n, 3)
