@@ -106,22 +106,16 @@ class LongWaveCorrection:
         self.n_modes = self.Q.shape[1]
         self.Z = None
         self.Einv = None
-        self._x = self._y = self._b = None
-
-    def _vecs(self, like):
-        if self._x is None:
-            self._x, self._y, self._b = like.duplicate(), like.duplicate(), like.duplicate()
+        self._b = None                   # work vector for B y in `apply`
 
     def setUp(self, pc=None):
-        """Z = K^-1 Q and E^-1 (n_c applies of K^-1 and B); once per configuration."""
+        """Z = K^-1 Q and E^-1 (K^-1 and B on the n_c columns); once per configuration."""
         if self.Z is not None:
             return
         self.near_pc.setUp()
         Q = self.Q
         K = self.near_pc.getOperators()[1]
-        x = K.createVecRight()
-        self._vecs(x)
-        x.destroy()
+        self._b = K.createVecRight()
         Z = np.zeros_like(Q)
         if self.n_modes:
             # all columns in one PCMatApply (ASM: blocked triangular solves, measured 4x faster
@@ -150,8 +144,7 @@ class LongWaveCorrection:
         y.getArray()[:] -= self.Z @ (self.Einv @ t)
 
     def destroy(self, pc=None):
-        for v in (self._x, self._y, self._b):
-            if v is not None:
-                v.destroy()
-        self._x = self._y = self._b = None
+        if self._b is not None:
+            self._b.destroy()
+        self._b = None
         self.Z = self.Q = self.Einv = None

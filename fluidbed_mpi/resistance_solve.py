@@ -149,14 +149,7 @@ class _MobilityFormOperator:
     def mult(self, A, z, y):
         s = self.s
         minf = s.minf if self.minf is None else self.minf
-        s.w.pointwiseMult(z, s.mask_m)           # P_m z
-        s.g.pointwiseMult(z, s.mask_f)           # P_f z
-        if s.rlub is not None:
-            s.rlub.mult(s.w, s.t)
-            s.t.axpy(-1.0, s.g)
-        else:
-            s.g.copy(s.t)                        # t = P_f z (petsc4py: x.copy(y) sets y = x)
-            s.t.scale(-1.0)
+        s._b_mult(z, s.t)                        # t = B z; leaves w = P_m z
         minf.mult(s.t, y)
         y.axpy(1.0, s.w)
 
@@ -164,8 +157,8 @@ class _MobilityFormOperator:
 class _TwoLevelPreconditioner:
     """PCShell context: y ~ A^-1 x by an inner Krylov solve of the cheap operator A_c.
 
-    A_c is the mobility form with the far field at a loose tolerance (``inner_far_tol``), whose
-    error is ~1e-3 and whose apply costs a fraction of the accurate one; the inner KSP (prefix
+    A_c is the mobility form with the far field at a loose tolerance (``inner_far_tol``, 0.5 by
+    default: error ~4e-2), whose apply costs a fraction of the accurate one; the inner KSP (prefix
     ``fb_inner_``, GMRES with the near-field preconditioner K) stops at a loose relative
     residual.  The outer flexible GMRES then needs only a few applies of the accurate A.
     """
@@ -284,7 +277,6 @@ class TerminalVelocitySolver:
         self.long_wave_modes = 0.0
         self.long_wave = None
         self.near_pcs = []
-        self.positions = positions
         self.vecs = []
         self.inner_its = 0
         if hydrodynamics == "stokes_drag":
@@ -321,7 +313,6 @@ class TerminalVelocitySolver:
         self.w, self.g, self.t = lay.create_vec(), lay.create_vec(), lay.create_vec()
         self.vecs = [self.mask_f, self.mask_m, self.w, self.g, self.t]
         n, nl = 3 * N, 3 * lay.n_local
-        opts = PETSc.Options()
         if formulation == "mobility":
             self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_MobilityFormOperator(self),
                                                comm=comm)
@@ -373,8 +364,12 @@ class TerminalVelocitySolver:
             ksp.setType(PETSc.KSP.Type.CG)
             ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setOperators(self.op, self.pcmat)
-        if formulation == "nested" and not opts.hasName(prefix + "pc_asm_overlap"):
-            opts.setValue(prefix + "pc_asm_overlap", 2)
+        if formulation == "nested":
+            # as before session 4: the ASM overlap default also under the nested formulation
+            # (its block Jacobi ignores it; a -fb_pc_type asm given by hand gets overlap 2)
+            opts = PETSc.Options()
+            if not opts.hasName(prefix + "pc_asm_overlap"):
+                opts.setValue(prefix + "pc_asm_overlap", 2)
         ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
         ksp.setFromOptions()
         self.ksp = ksp
@@ -447,22 +442,22 @@ class TerminalVelocitySolver:
         near.setType(PETSc.PC.Type.ASM)
         near.setFromOptions()
         self.near_pcs.append(near)
-        self.long_wave = LongWaveCorrection(self.comm, self.layout.local_from_global(self.positions),
-                                            self.box.L, near, self._b_mult, self._b_block,
-                                            self.long_wave_modes)
+        self.long_wave = LongWaveCorrection(self.comm, self.far.x_local, self.box.L, near,
+                                            self._b_mult, self._b_block, self.long_wave_modes)
         pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.PYTHON)
         pc.setPythonContext(self.long_wave)
 
     def _b_mult(self, x, y):
-        """y = B x = (R_lub P_m - P_f) x, the force part of the mobility form (A = P_m + M B)."""
+        """y = B x = (R_lub P_m - P_f) x, the force part of the mobility form (A = P_m + M B);
+        leaves the work vectors w = P_m x and g = P_f x (the operator adds w)."""
         self.w.pointwiseMult(x, self.mask_m)
         self.g.pointwiseMult(x, self.mask_f)
         if self.rlub is not None:
             self.rlub.mult(self.w, y)
             y.axpy(-1.0, self.g)
         else:
-            self.g.copy(y)
+            self.g.copy(y)                       # y = P_f x (petsc4py: x.copy(y) sets y = x)
             y.scale(-1.0)
 
     def _b_block(self, X: np.ndarray) -> np.ndarray:
