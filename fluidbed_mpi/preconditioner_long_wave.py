@@ -19,10 +19,10 @@ with Q (3 n, n_c) the real Fourier modes cos(k.x_p) e, sin(k.x_p) e (e the two p
 normal to k) of every wave vector in half of k-space with 0 < |k| <= k_cut, and S the diagonal
 2 G(k) / V.  K_2 is inverted exactly by the Woodbury identity,
 
-    K_2^-1 = K^-1 - Z E^-1 Q^T B K^-1,   Z = K^-1 Q,   E = S^-1 + Q^T B Z  (n_c x n_c),
+    K_2^-1 = K^-1 - Z E^-1 Q^T B K^-1,   Z = K^-1 Q,   E = S^-1 + Q^T B Z  (n_c x n_c);
 
-so a preconditioner apply costs one K^-1, one B, and two thin dense products with Q and Z.
-Set-up: K^-1 and B on the n_c columns of Q (one PCMatApply, one MatMatMult).  k_cut = 2 pi sqrt(n2) / L_max: the modes of wave
+with W = B^T Q precomputed (W^T y = Q^T B y) a preconditioner apply costs one K^-1 and two
+thin dense products with W and Z.  Set-up: K^-1 and B^T on the n_c columns of Q.  k_cut = 2 pi sqrt(n2) / L_max: the modes of wave
 length >= L_max / sqrt(n2) (n2 = `modes`, 4 by default: n_c = 64 in a cube).
 
 Measured (bench/bench_solve.py configuration, phi 0.3, tol 1e-4, 2 ranks, GMRES iterations
@@ -82,7 +82,11 @@ def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
 
 
 class LongWaveCorrection:
-    """K_2^-1 = K^-1 - Z E^-1 Q^T B K^-1 as a petsc4py PC python context (collective).
+    """K_2^-1 = K^-1 - Z E^-1 W^T K^-1 as a petsc4py PC python context (collective).
+
+    W = B^T Q, so W^T y = Q^T B y: the apply needs no B product, only K^-1 and two thin dense
+    products (at N = 1e5, n_c = 64, 2 ranks: 41 ms per apply with B applied each time, against
+    13 ms for K^-1 alone; W^T y and Z c are memory-bound, ~9 ms each).
 
     Parameters
     ----------
@@ -90,61 +94,60 @@ class LongWaveCorrection:
     x_local : (n_local, 3) owned centres in PETSc order (a)
     box_lengths : (3,) (a)
     near_pc : PETSc PC applying K^-1 (set up by this object on first use)
-    b_mult : callable(x Vec, y Vec): y = B x = (R_lub P_m - P_f) x
-    b_block : callable(X ndarray (3 n_local, m)) -> B X, ndarray of the same shape
+    bt_block : callable(X ndarray (3 n_local, m)) -> B^T X, ndarray of the same shape
+        (B^T = P_m R_lub - P_f: R_lub is symmetric)
     n2 : float > 0, the modes' cut-off (see module docstring)
     """
 
-    def __init__(self, comm, x_local, box_lengths, near_pc, b_mult, b_block, n2=LONG_WAVE_MODES):
+    def __init__(self, comm, x_local, box_lengths, near_pc, bt_block, n2=LONG_WAVE_MODES):
         if not (np.isfinite(n2) and n2 > 0):
             raise InputError(f"long-wave modes n2 = {n2}: must be > 0")
         self.mpi = comm.tompi4py()
         self.near_pc = near_pc
-        self.b_mult = b_mult
-        self.b_block = b_block
+        self.bt_block = bt_block
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
-        self.Z = None
+        self.Z = None                    # K^-1 Q, (3 n_local, n_c)
+        self.Wt = None                   # (B^T Q)^T, (n_c, 3 n_local)
         self.Einv = None
-        self._b = None                   # work vector for B y in `apply`
+        self.setup_time = 0.0
 
     def setUp(self, pc=None):
-        """Z = K^-1 Q and E^-1 (K^-1 and B on the n_c columns); once per configuration."""
+        """Z = K^-1 Q, W = B^T Q and E^-1 = (S^-1 + W^T Z)^-1; once per configuration."""
         if self.Z is not None:
             return
+        import time
+        t0 = time.perf_counter()
         self.near_pc.setUp()
         Q = self.Q
-        K = self.near_pc.getOperators()[1]
-        self._b = K.createVecRight()
+        nl, nc = Q.shape
         Z = np.zeros_like(Q)
-        if self.n_modes:
-            # all columns in one PCMatApply (ASM: blocked triangular solves, measured 4x faster
-            # than one apply per column at N = 1e4)
-            comm = K.getComm()
-            nl, nc = Q.shape
-            Qm = PETSc.Mat().createDense(((nl, None), (nc, nc)), array=np.asfortranarray(Q), comm=comm)
-            Zm = PETSc.Mat().createDense(((nl, None), (nc, nc)), comm=comm)
-            Zm.setUp()
-            self.near_pc.matApply(Qm, Zm)
-            Z = np.array(Zm.getDenseArray(), order="C")
-            Qm.destroy()
-            Zm.destroy()
-        BZ = self.b_block(Z)
-        E = self.mpi.allreduce(Q.T @ BZ) + np.diag(1.0 / self.s)
+        if nc:
+            # one K^-1 apply per column: measured cheaper than one PCMatApply of all columns
+            # (2 ranks, n_c = 64: N = 1e4 0.09 vs 0.14 s, N = 1e5 0.8 vs 1.8 s)
+            K = self.near_pc.getOperators()[1]
+            x, y = K.createVecs()
+            for j in range(nc):                  # a loop over the n_c modes, not over spheres
+                x.getArray()[:] = Q[:, j]
+                self.near_pc.apply(x, y)
+                Z[:, j] = y.getArray()
+            x.destroy()
+            y.destroy()
+        Wt = np.ascontiguousarray(self.bt_block(Q).T)
+        E = self.mpi.allreduce(Wt @ Z) + np.diag(1.0 / self.s)
         self.Z = Z
-        self.Einv = np.linalg.inv(E) if self.n_modes else np.zeros((0, 0))
+        self.Wt = Wt
+        self.Einv = np.linalg.inv(E) if nc else np.zeros((0, 0))
+        self.setup_time = time.perf_counter() - t0
 
     def apply(self, pc, r, y):
         self.setUp()
         self.near_pc.apply(r, y)
         if not self.n_modes:
             return
-        self.b_mult(y, self._b)
-        t = self.mpi.allreduce(self.Q.T @ self._b.getArray())
-        y.getArray()[:] -= self.Z @ (self.Einv @ t)
+        t = self.mpi.allreduce(self.Wt @ y.getArray(readonly=True))
+        with y as ya:                            # the context restores y (its state changes)
+            ya -= self.Z @ (self.Einv @ t)
 
     def destroy(self, pc=None):
-        if self._b is not None:
-            self._b.destroy()
-        self._b = None
-        self.Z = self.Q = self.Einv = None
+        self.Z = self.Q = self.Wt = self.Einv = None

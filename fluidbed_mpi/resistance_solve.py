@@ -38,10 +38,10 @@ Larger N (``preconditioner="auto"``):
   iterations then use a far field that costs a fraction of the accurate one; the outer residual
   is that of the accurate A, so the answer's accuracy is unchanged.
 * long-wave correction (`preconditioner_long_wave`, ``-fb_pc_long_wave_modes n2``, 0 = off; by
-  default on only for K alone from LONG_WAVE_MIN_N spheres): K + Q S Q^T B, the longest Fourier
-  modes of M_inf added to K and inverted by Woodbury.  The iterations grew with N because K
-  misses M_inf's 1/k^2 growth on long waves (51 at N = 1e5 against 32 at 1e4); with the
-  correction 32.
+  default on from LONG_WAVE_MIN_N spheres, for K alone and inside the two-level solve): K + Q S
+  Q^T B, the longest Fourier modes of M_inf added to K and inverted by Woodbury.  The iterations
+  grew with N because K misses M_inf's 1/k^2 growth on long waves (K alone: 51 at N = 1e5
+  against 32 at 1e4, with the correction 32; two-level inner iterations 63 -> 38).
 
 Dense direct path (small N, test oracle): dense Ewald M_inf, dense R_lub,
 R = M^-1 + R_lub, Cholesky of R_mm.
@@ -108,8 +108,8 @@ def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[flo
 #: tol 1e-4, docs/solver_benchmarks.md §7): the inner far field's tolerance hardly changes the
 #: counts -- N = 1e4: 5 outer and 38-39 inner iterations for every inner tolerance from 0.003 to
 #: 0.5 (actual far-field error 3.7e-2 at 0.5); N = 1e5 (long-wave correction on): 5 (39) at 0.1,
-#: 0.3 and 0.5 -- while its cost falls: N = 1e5 solve 26.0 / 19.5 / 19.8 s at 0.1 / 0.3 / 0.5,
-#: 16.9 s at 0.5 without the correction.  Inner rtol 0.3 / 0.1 / 0.03 gave 8 (37) / 5 (38) /
+#: 0.3 and 0.5 -- while its cost falls: N = 1e5 solve 26.0 / 19.5 / 19.8 s at 0.1 / 0.3 / 0.5
+#: (session 4, the correction's older, dearer apply).  Inner rtol 0.3 / 0.1 / 0.03 gave 8 (37) / 5 (38) /
 #: 4 (44) iterations at N = 1e4.
 INNER_FAR_TOL = 0.5
 INNER_RTOL = 0.1
@@ -120,10 +120,14 @@ INNER_MAX_IT = 100
 #: two-level / K alone, of 10400 spheres 2.18 / 2.62 s (bench_dynamics.py --parts B); cold
 #: solves: N = 1e3 0.21 / 0.28 s, 1e4 1.6 / 3.0 s, 1e5 16.9 / 51 s.
 TWO_LEVEL_MIN_N = 1000
-#: ... and the long-wave correction (preconditioner_long_wave) from LONG_WAVE_MIN_N spheres on
-#: when K is used alone (with -fb_two_level 0): N = 1e5 51 -> 32 iterations, 51 -> 40 s.  In the
-#: two-level solve it saves inner iterations (63 -> 38 at 1e5) but costs as much as it saves
-#: (16.9 s without, 19.8 s with), so there it is off unless asked for (-fb_pc_long_wave_modes 4).
+#: ... and the long-wave correction (preconditioner_long_wave, n2 = 4: 64 modes in a cube) from
+#: LONG_WAVE_MIN_N spheres on, with K alone and in the two-level solve.  Measured (2 ranks, phi 0.3,
+#: tol 1e-4, bench/bench_solve.py configuration, session 5 with the correction's apply free of B
+#: products): two-level outer (inner) iterations and first-solve seconds, without / with --
+#: N = 1e4 5 (39) 0.88-1.10 s / 5 (33) 0.78-1.12 s; N = 3e4 5 (45) 2.92-3.02 s / 5 (38)
+#: 3.14-3.66 s (its set-up, 0.8 s, eats the gain); N = 1e5 5 (63) 14.8-15.6 s / 5 (38)
+#: 10.9 s (set-up 2.6 s).  K alone at N = 1e5: 51 -> 32 iterations.  With n2 = 1 / 2 (12 / 36
+#: modes) at N = 1e5: 5 (49) 14.4 s / 5 (43) 11.7 s.
 LONG_WAVE_MIN_N = 50000
 PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
@@ -219,8 +223,7 @@ class TerminalVelocitySolver:
         ``inner_far_tol``); ``-fb_two_level 0|1`` overrides
     inner_far_tol : far-field tolerance of the two-level inner operator (default INNER_FAR_TOL)
     long_wave_modes : n2 of the long-wave correction (0 = off; default LONG_WAVE_MODES from
-        LONG_WAVE_MIN_N spheres on when K is used alone, else 0); ``-fb_pc_long_wave_modes``
-        overrides
+        LONG_WAVE_MIN_N spheres on, else 0); ``-fb_pc_long_wave_modes`` overrides
     inner_recip : like ``recip``, for the inner far field (`take_inner_reciprocal`)
     """
 
@@ -402,10 +405,9 @@ class TerminalVelocitySolver:
         self.inner_far_tol = t if on else None
         n2 = long_wave_modes
         if n2 is None:
-            # in the two-level solve the correction costs about what it saves (§7 of
-            # docs/solver_benchmarks.md): on by default only for K alone at large N
-            n2 = LONG_WAVE_MODES if (N >= LONG_WAVE_MIN_N and self.formulation == "mobility"
-                                     and not self.two_level) else 0
+            # on by default from LONG_WAVE_MIN_N spheres, with K alone and in the two-level
+            # solve (measured there: see LONG_WAVE_MIN_N)
+            n2 = LONG_WAVE_MODES if (N >= LONG_WAVE_MIN_N and self.formulation == "mobility") else 0
         n2 = opts.getReal("pc_long_wave_modes", n2)
         if not (np.isfinite(n2) and n2 >= 0):
             raise InputError(f"long_wave_modes = {n2}: must be >= 0 (0: off)")
@@ -443,7 +445,7 @@ class TerminalVelocitySolver:
         near.setFromOptions()
         self.near_pcs.append(near)
         self.long_wave = LongWaveCorrection(self.comm, self.far.x_local, self.box.L, near,
-                                            self._b_mult, self._b_block, self.long_wave_modes)
+                                            self._bt_block, self.long_wave_modes)
         pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.PYTHON)
         pc.setPythonContext(self.long_wave)
@@ -460,15 +462,26 @@ class TerminalVelocitySolver:
             self.g.copy(y)                       # y = P_f x (petsc4py: x.copy(y) sets y = x)
             y.scale(-1.0)
 
-    def _b_block(self, X: np.ndarray) -> np.ndarray:
-        """B X for a block of vectors X (3 n_local, m) in PETSc order, column by column (at
+    def _bt_mult(self, x, y):
+        """y = B^T x = (P_m R_lub - P_f) x (R_lub is symmetric); uses the work vector g."""
+        self.g.pointwiseMult(x, self.mask_f)
+        if self.rlub is not None:
+            self.rlub.mult(x, y)
+            y.pointwiseMult(y, self.mask_m)
+            y.axpy(-1.0, self.g)
+        else:
+            self.g.copy(y)
+            y.scale(-1.0)
+
+    def _bt_block(self, X: np.ndarray) -> np.ndarray:
+        """B^T X for a block of vectors X (3 n_local, m) in PETSc order, column by column (at
         N = 1e5 and m = 64: 0.9 s, against 1.5 s for one BAIJ-dense MatMatMult)."""
         out = np.empty_like(X)
         x = self.layout.create_vec()
         y = x.duplicate()
         for j in range(X.shape[1]):              # a loop over the n_c modes, not over spheres
             x.getArray()[:] = X[:, j]
-            self._b_mult(x, y)
+            self._bt_mult(x, y)
             out[:, j] = y.getArray()
         x.destroy()
         y.destroy()

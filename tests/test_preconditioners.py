@@ -188,6 +188,25 @@ def test_two_level_same_on_one_and_all_ranks():
     assert rel_err(a, b) < 1e-7
 
 
+def test_auto_choice_at_large_n():
+    # the policy of "auto" at the sizes a test cannot afford to build: the choice method alone,
+    # on a solver shell with the attributes it reads (a 1e5-sphere solver takes ~30 s)
+    from fluidbed_mpi.resistance_solve import (LONG_WAVE_MIN_N, LONG_WAVE_MODES, TWO_LEVEL_MIN_N,
+                                               derived_tolerances)
+    box = Box((100.0,) * 3)
+    for n, two_level, lw in [(TWO_LEVEL_MIN_N - 1, False, 0.0), (TWO_LEVEL_MIN_N, True, 0.0),
+                             (LONG_WAVE_MIN_N - 1, True, 0.0),
+                             (LONG_WAVE_MIN_N, True, float(LONG_WAVE_MODES))]:
+        shell = TerminalVelocitySolver.__new__(TerminalVelocitySolver)
+        shell.formulation, shell.lubrication, shell.ksp_prefix = "mobility", True, "fb_"
+        shell.far_tol, _ = derived_tolerances(1e-4)
+        shell._choose_preconditioner("auto", None, None, n, box)
+        assert (shell.two_level, shell.long_wave_modes) == (two_level, lw), n
+    with options(fb_two_level=0):      # K alone keeps the correction at large N
+        shell._choose_preconditioner("auto", None, None, LONG_WAVE_MIN_N, box)
+        assert (shell.two_level, shell.long_wave_modes) == (False, float(LONG_WAVE_MODES))
+
+
 def test_auto_choice_and_bad_values():
     x = fb.random_hard_spheres(40, 12.0, seed=1)
     box = Box((12.0,) * 3)
