@@ -5,7 +5,8 @@ Builds the bench_solve.py table-1 configuration (phi 0.3, near-contact gaps) at 
 a TerminalVelocitySolver with the default choices, solves once, then times each operator
 of the solve on its own (best of --repeat applies, max over ranks):
 accurate far field (real + reciprocal), cheap inner far field, R_lub, the near-field
-preconditioner K^-1, and the solve's count of each.
+preconditioner (K^-1, with the long-wave correction where it is on), and the solve's count of
+the far-field applies.
 
     mpirun -n 2 .venv/bin/python bench/profile_solve.py --n 100000
 PETSc options pass through (-fb_two_level 0, -fb_inner_far_tol 0.3, ...).
@@ -92,6 +93,11 @@ def main():
     ksp = s.inner if s.two_level else s.ksp
     pc = ksp.getPC()
     rows.append((f"near-field PC apply ({pc.getType()})", best(lambda: pc.apply(x1, y1))))
+    if s.long_wave is not None:
+        lw = s.long_wave
+        rows.append((f"  of which K^-1 alone", best(lambda: lw.near_pc.apply(x1, y1))))
+        rows.append((f"long-wave set-up, {lw.n_modes} modes (once per solver; " +
+                     ", ".join(f"{k} {v:.2f}" for k, v in lw.setup_times.items()) + ")", lw.setup_time))
     if s.two_level:
         rows.append(("inner operator A_c mult", best(lambda: s.op_inner.mult(x1, y1))))
     rows.append(("outer operator A mult", best(lambda: s.op.mult(x1, y1))))

@@ -30,8 +30,10 @@ without / with the correction at n2 = 4): N = 1e4: 32 / 29; N = 1e5: 51 / 32.
 """
 from __future__ import annotations
 
+import time
+
+import numba
 import numpy as np
-from petsc4py import PETSc
 
 from .errors import InputError
 
@@ -57,7 +59,7 @@ def long_wave_vectors(box_lengths, n2: float) -> np.ndarray:
 
 def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
     """(Q, s): Q (3 n_local, n_c) the real Fourier modes at the owned centres x_local (n_local, 3)
-    in PETSc order, s (n_c,) the diagonal of S (M_inf restricted to the modes)."""
+    in PETSc order (column-major), s (n_c,) the diagonal of S (M_inf restricted to the modes)."""
     L = np.asarray(box_lengths, float)
     V = float(np.prod(L))
     k = long_wave_vectors(L, n2)
@@ -77,8 +79,40 @@ def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
                 cols.append((trig[:, None] * e[None, :]).reshape(-1))
                 s.append(2.0 * g / V)
     if not cols:
-        return np.zeros((3 * nl, 0)), np.zeros(0)
-    return np.ascontiguousarray(np.array(cols).T), np.array(s)
+        return np.zeros((3 * nl, 0), order="F"), np.zeros(0)
+    # column-major: one mode per contiguous column (the set-up applies K^-1 and B^T column by
+    # column; strided columns of a row-major array made that 2x slower at N = 1e5)
+    return np.asfortranarray(np.array(cols).T), np.array(s)
+
+
+@numba.njit(cache=True, fastmath=True)
+def transposed_product(W, Z):
+    """W^T Z for tall thin W (n, m) and Z (n, m2), C order: out (m, m2).
+
+    Four rows at a time, so each pass over the (m, m2) result (in L1 cache) does four
+    multiply-adds per element; measured at n = 1.5e5, m = m2 = 64: 0.27 s, against 0.9-1.0 s for
+    numpy's matmul on the reference BLAS these machines use.
+    """
+    n, m = W.shape
+    m2 = Z.shape[1]
+    out = np.zeros((m, m2))
+    i = 0
+    while i + 4 <= n:
+        for a in range(m):
+            w0 = W[i, a]
+            w1 = W[i + 1, a]
+            w2 = W[i + 2, a]
+            w3 = W[i + 3, a]
+            for b in range(m2):
+                out[a, b] += w0 * Z[i, b] + w1 * Z[i + 1, b] + w2 * Z[i + 2, b] + w3 * Z[i + 3, b]
+        i += 4
+    while i < n:
+        for a in range(m):
+            w = W[i, a]
+            for b in range(m2):
+                out[a, b] += w * Z[i, b]
+        i += 1
+    return out
 
 
 class LongWaveCorrection:
@@ -94,8 +128,8 @@ class LongWaveCorrection:
     x_local : (n_local, 3) owned centres in PETSc order (a)
     box_lengths : (3,) (a)
     near_pc : PETSc PC applying K^-1 (set up by this object on first use)
-    bt_block : callable(X ndarray (3 n_local, m)) -> B^T X, ndarray of the same shape
-        (B^T = P_m R_lub - P_f: R_lub is symmetric)
+    bt_block : callable(X ndarray (3 n_local, m), column-major) -> B^T X, ndarray of the same
+        shape (B^T = P_m R_lub - P_f: R_lub is symmetric)
     n2 : float > 0, the modes' cut-off (see module docstring)
     """
 
@@ -107,21 +141,22 @@ class LongWaveCorrection:
         self.bt_block = bt_block
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
-        self.Z = None                    # K^-1 Q, (3 n_local, n_c)
-        self.Wt = None                   # (B^T Q)^T, (n_c, 3 n_local)
+        self.Z = None                    # K^-1 Q, (3 n_local, n_c), column-major
+        self.W = None                    # B^T Q, (3 n_local, n_c), column-major
         self.Einv = None
-        self.setup_time = 0.0
+        self.setup_time = 0.0            # seconds of the set-up beyond K's own (setUp)
+        self.setup_times = {}
 
     def setUp(self, pc=None):
         """Z = K^-1 Q, W = B^T Q and E^-1 = (S^-1 + W^T Z)^-1; once per configuration."""
         if self.Z is not None:
             return
-        import time
         t0 = time.perf_counter()
-        self.near_pc.setUp()
+        self.near_pc.setUp()                     # K's factorisation: not the correction's cost
+        t1 = time.perf_counter()
         Q = self.Q
         nl, nc = Q.shape
-        Z = np.zeros_like(Q)
+        Z = np.zeros((nl, nc), order="F")
         if nc:
             # one K^-1 apply per column: measured cheaper than one PCMatApply of all columns
             # (2 ranks, n_c = 64: N = 1e4 0.09 vs 0.14 s, N = 1e5 0.8 vs 1.8 s)
@@ -133,21 +168,27 @@ class LongWaveCorrection:
                 Z[:, j] = y.getArray()
             x.destroy()
             y.destroy()
-        Wt = np.ascontiguousarray(self.bt_block(Q).T)
-        E = self.mpi.allreduce(Wt @ Z) + np.diag(1.0 / self.s)
+        t2 = time.perf_counter()
+        W = np.asfortranarray(self.bt_block(Q))
+        t3 = time.perf_counter()
+        E = self.mpi.allreduce(transposed_product(np.ascontiguousarray(W), np.ascontiguousarray(Z)))
+        E += np.diag(1.0 / self.s)
         self.Z = Z
-        self.Wt = Wt
+        self.W = W
         self.Einv = np.linalg.inv(E) if nc else np.zeros((0, 0))
-        self.setup_time = time.perf_counter() - t0
+        t4 = time.perf_counter()
+        #: seconds of the set-up's parts (K's own factorisation, K^-1 Q, B^T Q, E^-1)
+        self.setup_times = dict(near_setup=t1 - t0, z=t2 - t1, w=t3 - t2, e=t4 - t3)
+        self.setup_time = t4 - t1
 
     def apply(self, pc, r, y):
         self.setUp()
         self.near_pc.apply(r, y)
         if not self.n_modes:
             return
-        t = self.mpi.allreduce(self.Wt @ y.getArray(readonly=True))
+        t = self.mpi.allreduce(self.W.T @ y.getArray(readonly=True))
         with y as ya:                            # the context restores y (its state changes)
             ya -= self.Z @ (self.Einv @ t)
 
     def destroy(self, pc=None):
-        self.Z = self.Q = self.Wt = self.Einv = None
+        self.Z = self.Q = self.W = self.Einv = None

@@ -475,8 +475,9 @@ class TerminalVelocitySolver:
 
     def _bt_block(self, X: np.ndarray) -> np.ndarray:
         """B^T X for a block of vectors X (3 n_local, m) in PETSc order, column by column (at
-        N = 1e5 and m = 64: 0.9 s, against 1.5 s for one BAIJ-dense MatMatMult)."""
-        out = np.empty_like(X)
+        N = 1e5 and m = 64: 0.9 s, against 1.5 s for one BAIJ-dense MatMatMult); the result is
+        column-major (contiguous columns: give X column-major too)."""
+        out = np.empty(X.shape, order="F")
         x = self.layout.create_vec()
         y = x.duplicate()
         for j in range(X.shape[1]):              # a loop over the n_c modes, not over spheres

@@ -11,7 +11,8 @@ from petsc4py import PETSc
 import fluidbed_mpi as fb
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.preconditioner_long_wave import long_wave_modes, long_wave_vectors
+from fluidbed_mpi.preconditioner_long_wave import (long_wave_modes, long_wave_vectors,
+                                                   transposed_product)
 from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
 
 from conftest import rel_err
@@ -88,6 +89,16 @@ def test_long_wave_modes_are_the_low_k_part_of_the_rpy_sum():
     assert np.abs(M.imag).max() < 1e-14
     assert np.allclose(got, M.real, rtol=0, atol=1e-14 * np.abs(M.real).max() * 100)
     assert Q.shape == (21, 4 * kh.shape[0])
+
+
+@pytest.mark.parametrize("n", [0, 3, 4, 1001])
+def test_transposed_product_equals_numpy(n):
+    # the compiled W^T Z of the correction's set-up, against numpy (rows not a multiple of 4)
+    rng = np.random.default_rng(n)
+    W, Z = rng.normal(size=(n, 7)), rng.normal(size=(n, 5))
+    got = transposed_product(W, Z)
+    assert got.shape == (7, 5)
+    assert np.allclose(got, W.T @ Z, rtol=0, atol=1e-12 * max(1, n))
 
 
 def test_long_wave_correction_is_the_woodbury_inverse():
