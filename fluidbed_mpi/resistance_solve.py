@@ -237,7 +237,8 @@ class TerminalVelocitySolver:
         if hydrodynamics not in HYDRODYNAMICS:
             raise InputError(f"hydrodynamics = {hydrodynamics!r}: allowed {HYDRODYNAMICS}")
         t0 = time.perf_counter()
-        self.comm = comm
+        self.comm = _resolve_comm(comm)          # a PETSc Comm (an mpi4py one is wrapped)
+        comm = self.comm
         self.box = box
         N = positions.shape[0]
         self.fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)

@@ -279,7 +279,8 @@ def test_simulation_with_the_large_n_preconditioners():
     scene = make_scene(**SMALL_CELL, accuracy={"tol": 1e-8, "solver_tol": 1e-9})
     ref = Simulation(scene, comm=PETSc.COMM_WORLD).run(4)
     with options(fb_two_level=1, fb_pc_long_wave_modes=4):
-        sim = Simulation(scene, comm=PETSc.COMM_WORLD)
+        # an mpi4py communicator, as the drivers pass it (the correction once failed on one)
+        sim = Simulation(scene, comm=MPI.COMM_WORLD)
         sim.run(1)
         first = sim._inner_recip
         s = sim.run(3)
