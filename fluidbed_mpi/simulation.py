@@ -283,17 +283,11 @@ class Simulation:
                                        max_iterations=sc.solver.max_iterations,
                                        ewald_overrides=acc.ewald_overrides(), recip=self._recip,
                                        inner_recip=self._inner_recip)
-            if s.far is not None and s.far.recip is not self._recip:
-                # the FFT plans depend on the box, the tolerance and whether the spheres form one
-                # plane: keep them for the run, replaced only when the solver had to make new ones
-                if self._recip is not None:
-                    self._recip.destroy()
-                self._recip = s.take_reciprocal()
-            if s.far_inner is not None and s.far_inner.recip is not self._inner_recip:
-                # the same for the two-level preconditioner's cheap far field (large N)
-                if self._inner_recip is not None:
-                    self._inner_recip.destroy()
-                self._inner_recip = s.take_inner_reciprocal()
+            # the FFT plans depend on the box, the tolerance and whether the spheres form one
+            # plane: keep them for the run, replaced only when the solver had to make new ones
+            # (the accurate far field's, and the two-level preconditioner's cheap one at large N)
+            self._keep_reciprocal("_recip", s.far, s.take_reciprocal)
+            self._keep_reciprocal("_inner_recip", s.far_inner, s.take_inner_reciprocal)
             try:
                 # the previous solution is a good initial guess: positions move little per step
                 V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
@@ -401,6 +395,16 @@ class Simulation:
                      stats.iterations, stats.solves, stats.substeps, stats.collisions,
                      stats.min_gap, stats.wall_time)
         return stats
+
+    def _keep_reciprocal(self, name: str, far, take) -> None:
+        """Keep ``far``'s reciprocal operator (FFT plans) in attribute ``name`` if the solver made
+        a new one (``take`` hands it over), destroying the one kept before."""
+        if far is None or far.recip is getattr(self, name):
+            return
+        old = getattr(self, name)
+        if old is not None:
+            old.destroy()
+        setattr(self, name, take())
 
     def close(self) -> None:
         """Free the FFT plans kept for the run (collective; idempotent)."""
