@@ -20,7 +20,7 @@ class SolverError(RuntimeError):
     Attributes
     ----------
     reason : str
-        PETSc KSPConvergedReason name (e.g. ``"DIVERGED_ITS"``).
+        PETSc KSPConvergedReason name (e.g. ``"DIVERGED_MAX_IT"``).
     iterations : int
         Iterations performed before the solver stopped.
     residual : float

@@ -26,7 +26,9 @@ thin dense products with W and Z.  Set-up: K^-1 and B^T on the n_c columns of Q.
 length >= L_max / sqrt(n2) (n2 = `modes`, 4 by default: n_c = 64 in a cube).
 
 Measured (bench/bench_solve.py configuration, phi 0.3, tol 1e-4, 2 ranks, GMRES iterations
-without / with the correction at n2 = 4): N = 1e4: 32 / 29; N = 1e5: 51 / 32.
+without / with the correction at n2 = 4): N = 1e4: 32 / 29; N = 1e5: 51 / 32.  Inside the
+two-level solve (inner iterations): N = 1e4 39 / 33, N = 1e5 63 / 38, solve 19-21 s / 17.5-18.7 s
+in one run (docs/solver_benchmarks.md §8c).
 """
 from __future__ import annotations
 

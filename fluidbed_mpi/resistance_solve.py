@@ -175,7 +175,7 @@ class _TwoLevelPreconditioner:
         s.inner.solve(x, y)
         r = s.inner.getConvergedReason()
         # the inner solve is a preconditioner: stopping at max_it is fine, a breakdown is not
-        if r < 0 and r != PETSc.KSP.ConvergedReason.DIVERGED_ITS:
+        if r < 0 and r != PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
             raise SolverError(f"inner solve of the two-level preconditioner failed: {_reason_name(r)} "
                               f"after {s.inner.getIterationNumber()} iterations", _reason_name(r),
                               s.inner.getIterationNumber())

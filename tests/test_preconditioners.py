@@ -246,6 +246,23 @@ def test_auto_choice_and_bad_values():
 
 
 @pytest.mark.mpi
+def test_two_level_inner_solve_stopping_at_its_limit_is_accepted():
+    # the inner solve is only a preconditioner: stopping at -fb_inner_ksp_max_it is allowed (the
+    # outer FGMRES still meets its own tolerance); this path once raised AttributeError
+    # (petsc4py has DIVERGED_MAX_IT, not DIVERGED_ITS)
+    n = 60
+    x, L = _suspension(n, 0.3, 21)
+    Vd = terminal_velocity(x, L, method="direct")
+    with options(fb_two_level=1, fb_inner_ksp_max_it=2):
+        V, info = terminal_velocity(x, L, tol=1e-6, method="fast", comm=PETSc.COMM_WORLD,
+                                    return_info=True)
+    assert info["preconditioner"] == "two_level" and info["reason"].startswith("CONVERGED")
+    # every inner solve stopped at 2 iterations: 2 per outer iteration
+    assert info["inner_iterations"] == 2 * info["iterations"]
+    assert rel_err(V, Vd) < 1e-6
+
+
+@pytest.mark.mpi
 def test_two_level_with_an_initial_guess():
     # the time-stepping path: solve again from a perturbed previous solution (the correction
     # solve A d = b - A z0 runs through the same two-level preconditioner)
