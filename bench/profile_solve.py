@@ -95,7 +95,7 @@ def main():
     rows.append((f"near-field PC apply ({pc.getType()})", best(lambda: pc.apply(x1, y1))))
     if s.long_wave is not None:
         lw = s.long_wave
-        rows.append((f"  of which K^-1 alone", best(lambda: lw.near_pc.apply(x1, y1))))
+        rows.append(("  of which K^-1 alone", best(lambda: lw.near_pc.apply(x1, y1))))
         rows.append((f"long-wave set-up, {lw.n_modes} modes (once per solver; " +
                      ", ".join(f"{k} {v:.2f}" for k, v in lw.setup_times.items()) + ")", lw.setup_time))
     if s.two_level:

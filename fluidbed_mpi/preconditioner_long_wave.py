@@ -117,12 +117,24 @@ def transposed_product(W, Z):
     return out
 
 
+def apply_to_columns(apply, X: np.ndarray, x, y) -> np.ndarray:
+    """apply(x Vec, y Vec) on every column of X (3 n_local, m), column-major out (a loop over the
+    m modes, not over spheres); x, y are work vectors of the right layout.  Columns of a
+    column-major X are contiguous (strided ones made the set-up 2x slower at N = 1e5)."""
+    out = np.zeros(X.shape, order="F")
+    for j in range(X.shape[1]):
+        x.getArray()[:] = X[:, j]
+        apply(x, y)
+        out[:, j] = y.getArray()
+    return out
+
+
 class LongWaveCorrection:
     """K_2^-1 = K^-1 - Z E^-1 W^T K^-1 as a petsc4py PC python context (collective).
 
     W = B^T Q, so W^T y = Q^T B y: the apply needs no B product, only K^-1 and two thin dense
-    products (at N = 1e5, n_c = 64, 2 ranks: 41 ms per apply with B applied each time, against
-    13 ms for K^-1 alone; W^T y and Z c are memory-bound, ~9 ms each).
+    products (at N = 1e5, n_c = 64, 2 ranks: 32-50 ms per apply, against 58 ms with a B product
+    in every apply and 12-16 ms for K^-1 alone; W^T y and Z c are memory-bound).
 
     Parameters
     ----------
@@ -130,17 +142,16 @@ class LongWaveCorrection:
     x_local : (n_local, 3) owned centres in PETSc order (a)
     box_lengths : (3,) (a)
     near_pc : PETSc PC applying K^-1 (set up by this object on first use)
-    bt_block : callable(X ndarray (3 n_local, m), column-major) -> B^T X, ndarray of the same
-        shape (B^T = P_m R_lub - P_f: R_lub is symmetric)
+    bt_mult : callable(x Vec, y Vec): y = B^T x (B^T = P_m R_lub - P_f: R_lub is symmetric)
     n2 : float > 0, the modes' cut-off (see module docstring)
     """
 
-    def __init__(self, comm, x_local, box_lengths, near_pc, bt_block, n2=LONG_WAVE_MODES):
+    def __init__(self, comm, x_local, box_lengths, near_pc, bt_mult, n2=LONG_WAVE_MODES):
         if not (np.isfinite(n2) and n2 > 0):
             raise InputError(f"long-wave modes n2 = {n2}: must be > 0")
         self.mpi = comm.tompi4py()
         self.near_pc = near_pc
-        self.bt_block = bt_block
+        self.bt_mult = bt_mult
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
         self.Z = None                    # K^-1 Q, (3 n_local, n_c), column-major
@@ -157,27 +168,20 @@ class LongWaveCorrection:
         self.near_pc.setUp()                     # K's factorisation: not the correction's cost
         t1 = time.perf_counter()
         Q = self.Q
-        nl, nc = Q.shape
-        Z = np.zeros((nl, nc), order="F")
-        if nc:
-            # one K^-1 apply per column: measured cheaper than one PCMatApply of all columns
-            # (2 ranks, n_c = 64: N = 1e4 0.09 vs 0.14 s, N = 1e5 0.8 vs 1.8 s)
-            K = self.near_pc.getOperators()[1]
-            x, y = K.createVecs()
-            for j in range(nc):                  # a loop over the n_c modes, not over spheres
-                x.getArray()[:] = Q[:, j]
-                self.near_pc.apply(x, y)
-                Z[:, j] = y.getArray()
-            x.destroy()
-            y.destroy()
+        x, y = self.near_pc.getOperators()[1].createVecs()
+        # one K^-1 apply per column: measured cheaper than one PCMatApply of all columns
+        # (2 ranks, n_c = 64: N = 1e4 0.09 vs 0.14 s, N = 1e5 0.8 vs 1.8 s)
+        Z = apply_to_columns(self.near_pc.apply, Q, x, y)
         t2 = time.perf_counter()
-        W = np.asfortranarray(self.bt_block(Q))
+        W = apply_to_columns(self.bt_mult, Q, x, y)
+        x.destroy()
+        y.destroy()
         t3 = time.perf_counter()
         E = self.mpi.allreduce(transposed_product(np.ascontiguousarray(W), np.ascontiguousarray(Z)))
         E += np.diag(1.0 / self.s)
         self.Z = Z
         self.W = W
-        self.Einv = np.linalg.inv(E) if nc else np.zeros((0, 0))
+        self.Einv = np.linalg.inv(E) if self.n_modes else np.zeros((0, 0))
         t4 = time.perf_counter()
         #: seconds of the set-up's parts (K's own factorisation, K^-1 Q, B^T Q, E^-1)
         self.setup_times = dict(near_setup=t1 - t0, z=t2 - t1, w=t3 - t2, e=t4 - t3)

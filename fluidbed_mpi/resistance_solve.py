@@ -446,7 +446,7 @@ class TerminalVelocitySolver:
         near.setFromOptions()
         self.near_pcs.append(near)
         self.long_wave = LongWaveCorrection(self.comm, self.far.x_local, self.box.L, near,
-                                            self._bt_block, self.long_wave_modes)
+                                            self._bt_mult, self.long_wave_modes)
         pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.PYTHON)
         pc.setPythonContext(self.long_wave)
@@ -473,21 +473,6 @@ class TerminalVelocitySolver:
         else:
             self.g.copy(y)
             y.scale(-1.0)
-
-    def _bt_block(self, X: np.ndarray) -> np.ndarray:
-        """B^T X for a block of vectors X (3 n_local, m) in PETSc order, column by column (at
-        N = 1e5 and m = 64: 0.9 s, against 1.5 s for one BAIJ-dense MatMatMult); the result is
-        column-major (contiguous columns: give X column-major too)."""
-        out = np.empty(X.shape, order="F")
-        x = self.layout.create_vec()
-        y = x.duplicate()
-        for j in range(X.shape[1]):              # a loop over the n_c modes, not over spheres
-            x.getArray()[:] = X[:, j]
-            self._bt_mult(x, y)
-            out[:, j] = y.getArray()
-        x.destroy()
-        y.destroy()
-        return out
 
     def _near_field_preconditioner_matrix(self):
         """K = (I + c R_lub) P_m - c_f P_f (mobility form) or I + R_lub (nested), sparse.
