@@ -457,6 +457,10 @@ class AccuracyConfig(_Section):
         window: far-field spreading window, ``"es"`` (exponential of semicircle) or
             ``"gaussian"``; default ``"es"`` (1.5-2x faster at equal measured error,
             docs/farfield_benchmarks.md).
+        precision: floating-point precision of the reciprocal-space far field (grids, FFTs),
+            ``"auto"`` (single from tol 1e-5 of the far field on, i.e. accuracy.tol >= 1e-4;
+            double below: `ewald_parameters.SINGLE_PRECISION_MIN_TOL`), ``"single"`` or
+            ``"double"``; default ``"auto"``.
         lub_cutoff: centre distance in a below which lubrication is added; 0 = automatic, else
             > 2. Default 0.
         solver_tol: relative KSP tolerance; 0 = derived from ``tol``, else
@@ -475,6 +479,8 @@ class AccuracyConfig(_Section):
     support: int = _spec(0, "window support points per axis",
                          rule=_Range(lo=3, hi=32, auto_zero=True))
     window: str = _spec("es", "far-field spreading window", choices=("es", "gaussian"))
+    precision: str = _spec("auto", "precision of the reciprocal-space far field",
+                           choices=("auto", "single", "double"))
     lub_cutoff: float = _spec(0.0, "centre distance below which lubrication is added, a",
                               rule=_Range(lo=2.0, lo_open=True, auto_zero=True))
     solver_tol: float = _spec(0.0, "relative KSP tolerance; 0 = derived from accuracy.tol",
@@ -483,7 +489,7 @@ class AccuracyConfig(_Section):
     def ewald_overrides(self) -> dict:
         """The far-field knobs set by hand here (0 = derived from tol), as keyword arguments
         of `ewald_parameters.choose_parameters`."""
-        out: dict = {"window": self.window}
+        out: dict = {"window": self.window, "precision": self.precision}
         if self.ewald_xi:
             out["xi"] = float(self.ewald_xi)
         if self.real_cutoff:

@@ -9,7 +9,12 @@ r owns blocks ``offsets[r]:offsets[r+1]``.
 
 The partition is spatial: equal slabs along x (axis 0), the axis along which
 the FFT grid is distributed, so a rank spreads its spheres mostly onto its
-own grid planes.  A layout is cheap to rebuild, so dynamics re-balances by
+own grid planes.  Within a rank the spheres are in spatial order too (cells of
+side SORT_CELL, `spatial_order`): rows of neighbouring spheres then share most
+of their partners, so every sparse operator (real-space Ewald, R_lub, the
+preconditioner's triangular solves) reads cached vector entries.  In the
+caller's numbering (random for `random_hard_spheres`) the real-space SpMV of the
+N = 1e5 solve took 2x as long (docs/solver_benchmarks.md §9).  A layout is cheap to rebuild, so dynamics re-balances by
 building a new one from the current positions (`ParticleLayout.from_positions`)
 whenever spheres have moved across slab boundaries.
 """
@@ -18,6 +23,20 @@ from __future__ import annotations
 import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
+
+
+#: cell side (a) of `spatial_order`: about the lubrication cut-off, so that one cell
+#: column's partners lie in its 5 x 5 neighbouring columns at the real-space cut-off
+SORT_CELL = 4.0
+
+
+def spatial_order(x: np.ndarray, box_lengths, cell: float = SORT_CELL) -> np.ndarray:
+    """Permutation (n,) that puts centres x (n, 3) in spatial order: cells of side ~``cell``,
+    lexicographic in the (x, y) cell, then by z (a walk along z columns)."""
+    L = np.asarray(box_lengths, dtype=float)
+    nc = np.maximum(np.floor(L / cell), 1.0)
+    c = np.minimum(np.floor(np.asarray(x, float) / (L / nc)), nc - 1).astype(np.int64)
+    return np.lexsort((x[:, 2], c[:, 1], c[:, 0]))
 
 
 class ParticleLayout:
@@ -32,14 +51,21 @@ class ParticleLayout:
     owned : (n_local,) int64 -- global indices of the spheres this rank owns.
     """
 
-    def __init__(self, comm, owner: np.ndarray):
+    def __init__(self, comm, owner: np.ndarray, order: np.ndarray | None = None):
+        """owner (N,): rank of each sphere; order (N,) optional sphere order within the ranks
+        (a permutation of range(N): ``perm`` lists each rank's spheres as they come in it;
+        default the global index order)."""
         self.comm = comm
         self.mpi_comm = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
         size = self.mpi_comm.Get_size()
         rank = self.mpi_comm.Get_rank()
         owner = np.asarray(owner, dtype=np.int64)
         self.n_global = int(owner.size)
-        self.perm = np.argsort(owner, kind="stable").astype(np.int64)
+        if order is None:
+            self.perm = np.argsort(owner, kind="stable").astype(np.int64)
+        else:
+            order = np.asarray(order, dtype=np.int64)
+            self.perm = order[np.argsort(owner[order], kind="stable")]
         counts = np.bincount(owner, minlength=size).astype(np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self.rank = rank
@@ -53,13 +79,14 @@ class ParticleLayout:
 
     @classmethod
     def from_positions(cls, comm, positions: np.ndarray, box_lengths) -> "ParticleLayout":
-        """Equal-width slabs along x: sphere with x in [r Lx/p, (r+1) Lx/p) goes to rank r."""
+        """Equal-width slabs along x: sphere with x in [r Lx/p, (r+1) Lx/p) goes to rank r;
+        within a rank in `spatial_order`."""
         mpi = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
         size = mpi.Get_size()
         Lx = float(box_lengths[0])
         owner = np.floor(positions[:, 0] / Lx * size).astype(np.int64)
         np.clip(owner, 0, size - 1, out=owner)
-        return cls(comm, owner)
+        return cls(comm, owner, spatial_order(positions, box_lengths))
 
     @property
     def n_local(self) -> int:

@@ -59,6 +59,7 @@ Units: lengths in sphere radii a, xi in 1/a, k in 1/a.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import asdict, dataclass, field
 
@@ -114,6 +115,16 @@ SHARES = {"es": (0.25, 0.25, 0.25), "gaussian": (0.2, 0.2, 0.03)}
 XI_REFINE = (-0.5, -0.25, 0.25, 0.5)
 
 COST_TIE = 0.03         # relative cost difference treated as a tie (the model is not better than that)
+
+#: "auto" precision of the reciprocal operator (grids, FFTs, ghost planes; `precision`):
+#: single (float32) for tolerances >= SINGLE_PRECISION_MIN_TOL, double below.  The
+#: reciprocal part is memory-bound, and float32 halves its traffic.  Measured at N = 1e5,
+#: phi 0.3, 2 ranks (random forces, against the same operator in double): relative rms
+#: difference 1.6e-7 at tol 1e-5 (192^3, P 9; 0.45 -> 0.34 s per apply) and 2.3e-7 at tol 0.5
+#: (96^3, P 3; 0.045 -> 0.033 s), i.e. a few float32 epsilons (6e-8) of the velocity, <= 0.08 tol
+#: at 1e-5 (velocities ~5 there).  The planar operator always runs in double.
+SINGLE_PRECISION_MIN_TOL = 1e-5
+PRECISIONS = ("auto", "single", "double")
 
 
 def _factor_counts(n: int):
@@ -173,6 +184,8 @@ class EwaldParameters:
     beta : float          ES shape parameter (0 for the Gaussian)
     upsampling : float    ES: sigma = pi / (h_max k_max), how finely the grid
         resolves the kept modes |k| <= k_max (0 for the Gaussian)
+    precision : "double" or "single", the floating-point precision of the reciprocal
+        operator's grids and FFTs (see SINGLE_PRECISION_MIN_TOL)
     """
 
     xi: float
@@ -191,6 +204,7 @@ class EwaldParameters:
     window: str = "gaussian"
     beta: float = 0.0
     upsampling: float = 0.0
+    precision: str = "double"
 
     @property
     def support_axes(self) -> tuple:
@@ -214,7 +228,8 @@ class EwaldParameters:
         else:
             win = f"window=gaussian eta={self.eta:.4g}"
         return (f"xi={self.xi:.5g} real_cutoff={self.real_cutoff:.5g} grid={g} "
-                f"support={self.support} (per axis {self.support_axes}) {win} (tol={self.tol:.3g}; est real "
+                f"support={self.support} (per axis {self.support_axes}) {win} {self.precision} "
+                f"(tol={self.tol:.3g}; est real "
                 f"{self.est_real:.2e} recip {self.est_recip:.2e} window {self.est_window:.2e}"
                 + (f"; set by hand: {','.join(self.by_hand)}" if self.by_hand else "") + ")")
 
@@ -350,20 +365,28 @@ def support_for(tol: float) -> int:
 
 
 @functools.lru_cache(maxsize=64)
-def _choose_cached(L3, n_particles, tol, xi, real_cutoff, grid, support, window):
-    return _choose(L3, n_particles, tol, xi=xi, real_cutoff=real_cutoff, grid=grid, support=support,
-                   window=window)
+def _choose_cached(L3, n_particles, tol, xi, real_cutoff, grid, support, window, precision):
+    p = _choose(L3, n_particles, tol, xi=xi, real_cutoff=real_cutoff, grid=grid, support=support,
+                window=window)
+    if precision == "auto":
+        precision = "single" if tol >= SINGLE_PRECISION_MIN_TOL else "double"
+    return dataclasses.replace(p, precision=precision)
 
 
 def choose_parameters(box_lengths, n_particles: int, tol: float = 1e-6, *, xi=None, real_cutoff=None,
-                      grid=None, support=None, window=None) -> "EwaldParameters":
-    """Derive (xi, real_cutoff, grid, support, window shape) from one tolerance (cached); see `_choose`."""
+                      grid=None, support=None, window=None, precision=None) -> "EwaldParameters":
+    """Derive (xi, real_cutoff, grid, support, window shape) from one tolerance (cached); see
+    `_choose`.  precision: "auto" (default: single from SINGLE_PRECISION_MIN_TOL on), "single"
+    or "double", the reciprocal operator's floating-point precision."""
     g = None if grid is None else tuple(int(v) for v in grid)
     w = DEFAULT_WINDOW if window is None else window
     if w not in WINDOWS:
         raise InputError(f"window = {window!r}: allowed values are {WINDOWS}")
+    prec = "auto" if precision is None else str(precision)
+    if prec not in PRECISIONS:
+        raise InputError(f"precision = {precision!r}: allowed values are {PRECISIONS}")
     return _choose_cached(tuple(float(v) for v in np.asarray(box_lengths).reshape(-1)), int(n_particles),
-                          float(tol), xi, real_cutoff, g, support, w)
+                          float(tol), xi, real_cutoff, g, support, w, prec)
 
 
 def es_window_error(P: int, beta: float, kmax: float, hmax: float, xi: float, density: float) -> float:

@@ -25,6 +25,7 @@ from petsc4py import PETSc
 from .block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
                            preallocated_block_matrix)
 from .ewald_parameters import EwaldParameters, self_term
+from .distribution import spatial_order
 from .geometry import Box, image_pair_counts, image_pairs, pairs_within
 
 
@@ -59,29 +60,21 @@ def real_space_FG_pairs(d, xi):
 CHUNK_PAIRS = 500_000
 
 
-#: cell side (a) of the spatial sort of `spatial_layout`: rows of neighbouring spheres then
-#: share most of their partners, so the SpMV and the assembly reuse cached vector entries
-SORT_CELL = 4.0
-
-
 def spatial_layout(layout, positions: np.ndarray, box: Box):
     """Copy of ``layout`` with each rank's spheres in spatial order (same owners and offsets).
 
-    Order: cells of side ~SORT_CELL, lexicographic in (x, y) cells, then by z.
-    In the order of the caller's sphere numbering (random for
+    Order: `distribution.spatial_order` (cells of side ~SORT_CELL, lexicographic in (x, y)
+    cells, then by z), the order `ParticleLayout.from_positions` already gives (then this
+    is a plain copy).  In the order of the caller's sphere numbering (random for
     `random_hard_spheres`), the real-space SpMV at N = 1e5 took 1.7x and its
     assembly 2.3x as long (docs/farfield_benchmarks.md).
     """
-    L = np.asarray(box.L, dtype=float)
-    nc = np.maximum(np.floor(L / SORT_CELL), 1.0)
     sl = copy.copy(layout)
     perm = layout.perm.copy()
     for r in range(layout.size):
         a, b = int(layout.offsets[r]), int(layout.offsets[r + 1])
         idx = perm[a:b]
-        x = positions[idx]
-        c = np.minimum(np.floor(x / (L / nc)), nc - 1).astype(np.int64)
-        perm[a:b] = idx[np.lexsort((x[:, 2], c[:, 1], c[:, 0]))]
+        perm[a:b] = idx[spatial_order(positions[idx], box.L)]
     sl.perm = perm
     sl.owned = perm[sl.start:sl.end]
     sl.iperm = np.empty_like(perm)
@@ -136,8 +129,11 @@ def assemble_real_space_spatial(layout, positions: np.ndarray, box: Box, params:
     SpMV differs.
     """
     sl = spatial_layout(layout, positions, box)
-    inner = assemble_real_space(sl, positions, box, params, prefix=prefix)
     loc = layout.iperm[sl.owned] - layout.start
+    if np.array_equal(loc, np.arange(loc.size)):
+        # the layout is in spatial order already (`ParticleLayout.from_positions`)
+        return assemble_real_space(layout, positions, box, params, prefix=prefix)
+    inner = assemble_real_space(sl, positions, box, params, prefix=prefix)
     n = 3 * layout.n_global
     nl = 3 * layout.n_local
     ctx = PermutedMat(inner, loc)

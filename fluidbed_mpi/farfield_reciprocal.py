@@ -367,7 +367,9 @@ class ReciprocalEwald:
     ----------
     comm : petsc4py Comm or mpi4py Comm (all ranks of the operator)
     box_lengths : (3,) side lengths (a)
-    params : EwaldParameters (uses window, xi, grid, support, eta or beta, k_max)
+    params : EwaldParameters (uses window, xi, grid, support, eta or beta, k_max, precision:
+        "single" keeps the grids, FFTs and ghost planes in float32, which halves the memory
+        traffic of a memory-bound apply; the forces, window weights and results stay float64)
 
     Call `set_positions(x_local)` once per configuration and then
     `apply(f_local)` collectively: positions and forces (n_local, 3) of the
@@ -386,7 +388,9 @@ class ReciprocalEwald:
         self.kind, self.beta, self.shape = self.windows.kind, self.windows.beta, self.windows.shape
         self.wnorm = float(np.prod(self.windows.norm))
         self._stage_hook = None     # bench/profile_reciprocal.py times the stages through it
-        self.fft = make_fft(self.mpi, self.M)
+        self.dtype = np.dtype(np.float32 if params.precision == "single" else np.float64)
+        self._mpi_real = MPI.FLOAT if self.dtype == np.float32 else MPI.DOUBLE
+        self.fft = make_fft(self.mpi, self.M, self.dtype)
         self.plane_start, self.plane_end = self.fft.real_planes
         # who owns each x-plane of the real-space grid
         ranges = self.mpi.allgather((self.plane_start, self.plane_end))
@@ -395,6 +399,13 @@ class ReciprocalEwald:
             self.plane_owner[a:b] = r
         self._real_v = self.fft.real
         self._spec_v = self.fft.spec
+        # touch every FFT array once now: their first use in an apply otherwise pays the page
+        # faults (measured at N = 1e5, 192^3, 2 ranks: the first apply took 1.2 s against
+        # 0.46 s for the next ones); the arrays live as long as the operator (reused by the
+        # next configurations through `recip=`), so this is a set-up cost
+        for a in list(self._real_v) + list(self._spec_v) + list(getattr(self.fft, "buffers", [])):
+            a.fill(0)
+        self._ext_buf = np.empty(0, self.dtype)   # extended-slab buffer, grown as needed
         self._build_multiplier()
 
     def _axis_wavenumbers(self):
@@ -430,7 +441,8 @@ class ReciprocalEwald:
                 # dropping them is est_recip
                 scale = np.where(inside, m / np.where(inside, deconv, 1.0), 0.0)
             scale[k2 == 0] = 0.0          # k = 0 excluded: zero mean fluid velocity
-        self.scale = np.ascontiguousarray(scale)
+        # in the grids' precision: read on every apply
+        self.scale = np.ascontiguousarray(scale, dtype=self.dtype)
         self.k_axes = [np.ascontiguousarray(kk.reshape(-1)) for kk in (kx, ky, kz)]
 
     # -- ghost-plane exchange ----------------------------------------------------
@@ -471,9 +483,10 @@ class ReciprocalEwald:
         if plan["remote"]:
             per = 3 * int(self.M[1] * self.M[2])
             sendbuf = np.ascontiguousarray(ext[plan["order"]])
-            recvbuf = np.empty((plan["recv_loc"].size, self.M[1], self.M[2], 3))
-            self.mpi.Alltoallv([sendbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE],
-                               [recvbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE])
+            recvbuf = np.empty((plan["recv_loc"].size, self.M[1], self.M[2], 3), self.dtype)
+            dt = self._mpi_real
+            self.mpi.Alltoallv([sendbuf, plan["counts"] * per, plan["sdispl"] * per, dt],
+                               [recvbuf, plan["recv_counts"] * per, plan["rdispl"] * per, dt])
             _add_planes(recvbuf, np.arange(plan["recv_loc"].size), plan["recv_loc"], R0, R1, R2)
 
     def _unfold(self, plan, ext):
@@ -483,11 +496,12 @@ class ReciprocalEwald:
         if plan["remote"]:
             per = 3 * int(self.M[1] * self.M[2])
             n_send = plan["recv_loc"].size
-            sendbuf = np.empty((n_send, self.M[1], self.M[2], 3))
+            sendbuf = np.empty((n_send, self.M[1], self.M[2], 3), self.dtype)
             _copy_planes(R0, R1, R2, plan["recv_loc"], sendbuf, np.arange(n_send))
-            recvbuf = np.empty((plan["order"].size, self.M[1], self.M[2], 3))
-            self.mpi.Alltoallv([sendbuf, plan["recv_counts"] * per, plan["rdispl"] * per, MPI.DOUBLE],
-                               [recvbuf, plan["counts"] * per, plan["sdispl"] * per, MPI.DOUBLE])
+            recvbuf = np.empty((plan["order"].size, self.M[1], self.M[2], 3), self.dtype)
+            dt = self._mpi_real
+            self.mpi.Alltoallv([sendbuf, plan["recv_counts"] * per, plan["rdispl"] * per, dt],
+                               [recvbuf, plan["counts"] * per, plan["sdispl"] * per, dt])
             ext[plan["order"]] = recvbuf
 
     # -- the operator ---------------------------------------------------------------
@@ -515,9 +529,15 @@ class ReciprocalEwald:
         # sqrt per sphere in each of spreading and interpolation
         self._W = _window_weights(x, self._st, self.h, self.PP, self.kind, self.shape, self.beta)
         self._plan = self._plan_exchange(self._ext_start, self._n_ext)
-        # one extended buffer per configuration, reused by spreading and
-        # interpolation: a fresh 100+ MB array per apply costs its page faults
-        self._ext = np.empty((self._n_ext, self.M[1], self.M[2], 3))
+        # one extended buffer, reused by spreading and interpolation and kept across
+        # configurations (grown when a thicker slab needs it): a fresh 100+ MB array costs
+        # its page faults on first use (0.3 s at N = 1e5)
+        size = self._n_ext * int(self.M[1] * self.M[2]) * 3
+        if self._ext_buf.size < size:
+            self._ext_buf = None
+            self._ext_buf = np.empty(int(1.1 * size), self.dtype)
+            self._ext_buf.fill(0)                 # touched now (np.zeros would defer the faults)
+        self._ext = self._ext_buf[:size].reshape(self._n_ext, self.M[1], self.M[2], 3)
 
     def apply(self, f_local: np.ndarray) -> np.ndarray:
         """Reciprocal-space velocities (n_local, 3) of the owned spheres (collective).
@@ -556,4 +576,4 @@ class ReciprocalEwald:
 
     def destroy(self):
         self.fft.destroy()
-        self._real_v = self._spec_v = self._ext = self._W = None
+        self._real_v = self._spec_v = self._ext = self._ext_buf = self._W = None

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .block_sparse import assemble_block_matrix
+from .block_sparse import build_block_csr, petsc_block_matrix
 from .geometry import Box, image_pairs, pairs_within
 from .resistance_functions import lubrication_functions, lubrication_pair_sum_functions
 
@@ -49,7 +49,8 @@ DEFAULT_LUB_CUTOFF = 4.0
 
 
 def assemble_lubrication(layout, positions: np.ndarray, box: Box, lub_cutoff: float,
-                         fixed: np.ndarray | None = None, prefix: str = "fb_rlub_", pairs=None):
+                         fixed: np.ndarray | None = None, prefix: str = "fb_rlub_", pairs=None,
+                         return_csr: bool = False):
     """Assemble R_lub for the owned rows (MATMPIBAIJ, bs 3, symmetric), assembled.
 
     Parameters
@@ -61,6 +62,10 @@ def assemble_lubrication(layout, positions: np.ndarray, box: Box, lub_cutoff: fl
     fixed : optional (N,) bool mask of fixed spheres
     pairs : optional ``image_pairs(positions, box, c, rows=layout.owned)`` result for some
         cut-off ``c >= lub_cutoff`` (shared with the real-space Ewald assembly)
+    return_csr : also return the owned rows' block CSR (indptr (n_local+1,), global PETSc
+        block columns (nnz,), blocks (nnz, 3, 3)), as `block_sparse.build_block_csr` gives it
+
+    Returns the Mat, or (Mat, csr) with ``return_csr``.
     """
     if pairs is None:
         pi, pj, r = image_pairs(positions, box, lub_cutoff, rows=layout.owned)
@@ -87,8 +92,9 @@ def assemble_lubrication(layout, positions: np.ndarray, box: Box, lub_cutoff: fl
         Xs, Ys = lubrication_pair_sum_functions(s[together])
         a_diag[together] = Ys
         b_diag[together] = Xs - Ys
-    return assemble_block_matrix(layout, pi, pj, r, a_off, b_off, a_diag, b_diag,
-                                 diag_shift=0.0, prefix=prefix)
+    csr = build_block_csr(layout, pi, pj, r, a_off, b_off, a_diag, b_diag, diag_shift=0.0)
+    A = petsc_block_matrix(layout, csr, prefix)
+    return (A, csr) if return_csr else A
 
 
 def dense_lubrication(positions: np.ndarray, box: Box, lub_cutoff: float,

@@ -59,14 +59,13 @@ def long_wave_vectors(box_lengths, n2: float) -> np.ndarray:
     return k[kk <= kcut * (1.0 + 1e-12)]
 
 
-def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
-    """(Q, s): Q (3 n_local, n_c) the real Fourier modes at the owned centres x_local (n_local, 3)
-    in PETSc order (column-major), s (n_c,) the diagonal of S (M_inf restricted to the modes)."""
+def _mode_basis(box_lengths, n2: float):
+    """Wave vectors k (n_k, 3), the two polarisations e1, e2 (n_k, 3) normal to each, and the
+    diagonal of S (4 n_k,), in the column order of `long_wave_modes`."""
     L = np.asarray(box_lengths, float)
     V = float(np.prod(L))
     k = long_wave_vectors(L, n2)
-    nl = x_local.shape[0]
-    cols, s = [], []
+    e1s, e2s, s = [], [], []
     for kv in k:                                  # n_k <= ~100: a loop over modes, not spheres
         kn = np.linalg.norm(kv)
         kh = kv / kn
@@ -75,46 +74,215 @@ def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(kh, e1)
         g = 6.0 * np.pi / kn ** 2 * (np.sin(kn) / kn) ** 2
-        phase = x_local @ kv
-        for trig in (np.cos(phase), np.sin(phase)):
-            for e in (e1, e2):
-                cols.append((trig[:, None] * e[None, :]).reshape(-1))
-                s.append(2.0 * g / V)
-    if not cols:
-        return np.zeros((3 * nl, 0), order="F"), np.zeros(0)
-    # column-major: one mode per contiguous column (the set-up applies K^-1 and B^T column by
+        e1s.append(e1)
+        e2s.append(e2)
+        s += [2.0 * g / V] * 4
+    return (k.reshape(-1, 3), np.array(e1s).reshape(-1, 3), np.array(e2s).reshape(-1, 3),
+            np.array(s))
+
+
+@numba.njit(cache=True, fastmath=True)
+def _fill_mode_rows(x, k, e1, e2, out):
+    """out[3 p + c, 4 j + 2 t + u] = trig_t(k_j . x_p) e_u[j, c], trig_0 = cos, trig_1 = sin."""
+    for p in range(x.shape[0]):
+        for j in range(k.shape[0]):
+            ph = x[p, 0] * k[j, 0] + x[p, 1] * k[j, 1] + x[p, 2] * k[j, 2]
+            cs = np.cos(ph)
+            sn = np.sin(ph)
+            for c in range(3):
+                out[3 * p + c, 4 * j] = cs * e1[j, c]
+                out[3 * p + c, 4 * j + 1] = cs * e2[j, c]
+                out[3 * p + c, 4 * j + 2] = sn * e1[j, c]
+                out[3 * p + c, 4 * j + 3] = sn * e2[j, c]
+
+
+def long_wave_mode_rows(x: np.ndarray, box_lengths, n2: float):
+    """(Q, s) as `long_wave_modes`, with Q row-major (3 n, n_c): the modes of one sphere
+    component contiguous (for `block_csr_times_rows`)."""
+    k, e1, e2, s = _mode_basis(box_lengths, n2)
+    x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+    out = np.empty((3 * x.shape[0], 4 * k.shape[0]))
+    _fill_mode_rows(x, k, e1, e2, out)
+    return out, s
+
+
+def long_wave_modes(x_local: np.ndarray, box_lengths, n2: float):
+    """(Q, s): Q (3 n_local, n_c) the real Fourier modes at the owned centres x_local (n_local, 3)
+    in PETSc order (column-major), s (n_c,) the diagonal of S (M_inf restricted to the modes).
+
+    Columns: for each wave vector k (`long_wave_vectors`), cos(k.x) e1, cos(k.x) e2,
+    sin(k.x) e1, sin(k.x) e2 with e1, e2 unit vectors normal to k and to each other."""
+    Q, s = long_wave_mode_rows(x_local, box_lengths, n2)
+    # column-major: one mode per contiguous column (the set-up applies K^-1 column by
     # column; strided columns of a row-major array made that 2x slower at N = 1e5)
-    return np.asfortranarray(np.array(cols).T), np.array(s)
+    return np.asfortranarray(Q), s
+
+
+#: rows per block of `transposed_product`: two (BLOCK_ROWS, 64) float64 blocks stay in L1/L2
+BLOCK_ROWS = 64
 
 
 @numba.njit(cache=True, fastmath=True)
 def transposed_product(W, Z):
-    """W^T Z for tall thin W (n, m) and Z (n, m2), C order: out (m, m2).
+    """W^T Z for tall thin W (n, m) and Z (n, m2) of any memory order (column-major from the
+    set-up): out (m, m2) float64.
 
-    Four rows at a time, so each pass over the (m, m2) result (in L1 cache) does four
-    multiply-adds per element; measured at n = 1.5e5, m = m2 = 64: 0.27 s, against 0.9-1.0 s for
-    numpy's matmul on the reference BLAS these machines use.
+    Rows are taken BLOCK_ROWS at a time into small row-major buffers (no copy of the whole
+    arrays: 77 MB each at N = 1e5), then four rows at a time, so each pass over the (m, m2)
+    result (in L1 cache) does four multiply-adds per element; measured at n = 1.5e5,
+    m = m2 = 64: 0.27 s with whole-array row-major copies first, against 0.9-1.0 s for numpy's
+    matmul on the reference BLAS these machines use.
     """
     n, m = W.shape
     m2 = Z.shape[1]
     out = np.zeros((m, m2))
-    i = 0
-    while i + 4 <= n:
+    wb = np.empty((BLOCK_ROWS, m))
+    zb = np.empty((BLOCK_ROWS, m2))
+    for i0 in range(0, n, BLOCK_ROWS):
+        nb = min(BLOCK_ROWS, n - i0)
         for a in range(m):
-            w0 = W[i, a]
-            w1 = W[i + 1, a]
-            w2 = W[i + 2, a]
-            w3 = W[i + 3, a]
-            for b in range(m2):
-                out[a, b] += w0 * Z[i, b] + w1 * Z[i + 1, b] + w2 * Z[i + 2, b] + w3 * Z[i + 3, b]
-        i += 4
-    while i < n:
-        for a in range(m):
-            w = W[i, a]
-            for b in range(m2):
-                out[a, b] += w * Z[i, b]
-        i += 1
+            for i in range(nb):
+                wb[i, a] = W[i0 + i, a]
+        for b in range(m2):
+            for i in range(nb):
+                zb[i, b] = Z[i0 + i, b]
+        i = 0
+        while i + 4 <= nb:
+            for a in range(m):
+                w0 = wb[i, a]
+                w1 = wb[i + 1, a]
+                w2 = wb[i + 2, a]
+                w3 = wb[i + 3, a]
+                for b in range(m2):
+                    out[a, b] += w0 * zb[i, b] + w1 * zb[i + 1, b] + w2 * zb[i + 2, b] + w3 * zb[i + 3, b]
+            i += 4
+        while i < nb:
+            for a in range(m):
+                w = wb[i, a]
+                for b in range(m2):
+                    out[a, b] += w * zb[i, b]
+            i += 1
     return out
+
+
+#: entries per block of `modes_dot` / `subtract_modes`: the block of y (16 kB) stays in L1
+#: while all the modes pass over it (y itself, 1.2 MB a rank at N = 1e5, does not)
+VECTOR_BLOCK = 2048
+
+
+@numba.njit(cache=True, fastmath=True)
+def modes_dot(WT, y):
+    """t = WT y for WT (m, n) row-major (one mode per row) of any float type and y (n,)
+    float64, summed in float64 (a fixed linear map whatever WT's storage precision).
+
+    Four modes per pass over a block of y: one mode at a time did not vectorise (13.5 ms
+    against 3.9 ms at n = 1.5e5, m = 64, float32 WT; numpy's float64 product: 10 ms)."""
+    m, n = WT.shape
+    t = np.zeros(m)
+    m4 = m - m % 4
+    for i0 in range(0, n, VECTOR_BLOCK):
+        i1 = min(n, i0 + VECTOR_BLOCK)
+        for a in range(0, m4, 4):
+            r0 = WT[a]
+            r1 = WT[a + 1]
+            r2 = WT[a + 2]
+            r3 = WT[a + 3]
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            s3 = 0.0
+            for i in range(i0, i1):
+                yi = y[i]
+                s0 += r0[i] * yi
+                s1 += r1[i] * yi
+                s2 += r2[i] * yi
+                s3 += r3[i] * yi
+            t[a] += s0
+            t[a + 1] += s1
+            t[a + 2] += s2
+            t[a + 3] += s3
+        for a in range(m4, m):
+            r0 = WT[a]
+            s0 = 0.0
+            for i in range(i0, i1):
+                s0 += r0[i] * y[i]
+            t[a] += s0
+    return t
+
+
+@numba.njit(cache=True, fastmath=True)
+def subtract_modes(ZT, c, y):
+    """y -= ZT^T c in place, ZT (m, n) row-major of any float type, c (m,), y (n,) float64
+    (four modes per pass over a block of y, as `modes_dot`)."""
+    m, n = ZT.shape
+    m4 = m - m % 4
+    for i0 in range(0, n, VECTOR_BLOCK):
+        i1 = min(n, i0 + VECTOR_BLOCK)
+        for a in range(0, m4, 4):
+            r0 = ZT[a]
+            r1 = ZT[a + 1]
+            r2 = ZT[a + 2]
+            r3 = ZT[a + 3]
+            c0 = c[a]
+            c1 = c[a + 1]
+            c2 = c[a + 2]
+            c3 = c[a + 3]
+            for i in range(i0, i1):
+                y[i] -= r0[i] * c0 + r1[i] * c1 + r2[i] * c2 + r3[i] * c3
+        for a in range(m4, m):
+            r0 = ZT[a]
+            c0 = c[a]
+            for i in range(i0, i1):
+                y[i] -= r0[i] * c0
+
+
+@numba.njit(cache=True, fastmath=True, boundscheck=False)
+def block_csr_times_rows(indptr, cols, values, X):
+    """Y = A X for a block-CSR A (rows (n_rows + 1,) indptr, compact block columns cols
+    (nnz,) into X's blocks, values (nnz, 3, 3)) and a row-major X (3 n_cols, m): Y (3 n_rows, m)
+    row-major.  All m columns in one pass over the matrix (a sparse product per column reads
+    it m times: 64 x 16 ms at N = 1e5); per block the three rows of X are read once and the
+    nine multiply-adds per column vectorise (4x faster than a loop over the block's entries:
+    0.34 against 1.28 s for 2e6 blocks, 64 columns, one process)."""
+    n_rows = indptr.shape[0] - 1
+    m = X.shape[1]
+    Y = np.zeros((3 * n_rows, m))
+    for r in range(n_rows):
+        y0 = Y[3 * r]
+        y1 = Y[3 * r + 1]
+        y2 = Y[3 * r + 2]
+        for p in range(indptr[r], indptr[r + 1]):
+            c = cols[p]
+            x0 = X[3 * c]
+            x1 = X[3 * c + 1]
+            x2 = X[3 * c + 2]
+            v = values[p]
+            v00, v01, v02 = v[0, 0], v[0, 1], v[0, 2]
+            v10, v11, v12 = v[1, 0], v[1, 1], v[1, 2]
+            v20, v21, v22 = v[2, 0], v[2, 1], v[2, 2]
+            for q in range(m):
+                a = x0[q]
+                b = x1[q]
+                d = x2[q]
+                y0[q] += v00 * a + v01 * b + v02 * d
+                y1[q] += v10 * a + v11 * b + v12 * d
+                y2[q] += v20 * a + v21 * b + v22 * d
+    return Y
+
+
+def lubrication_times_modes(csr, positions, perm, box_lengths, n2):
+    """R_lub Q on the owned rows, (3 n_local, n_c) row-major, from R_lub's owned block rows
+    ``csr`` (`lubrication.assemble_lubrication(..., return_csr=True)`: global PETSc block
+    columns) and the analytic modes at every sphere the rows reach (positions (N, 3) global,
+    perm: PETSc block index -> sphere).  Needs no communication: each rank evaluates the
+    modes at its rows' partner spheres, owned or not (`long_wave_modes` at their centres)."""
+    indptr, indices, values = csr
+    ucols, cols = np.unique(indices, return_inverse=True)
+    Xu, _ = long_wave_mode_rows(np.asarray(positions, float)[perm[ucols]], box_lengths, n2)
+    Y = block_csr_times_rows(np.ascontiguousarray(indptr, dtype=np.int64),
+                             np.ascontiguousarray(cols.reshape(-1), dtype=np.int64),
+                             np.ascontiguousarray(values, dtype=np.float64), Xu)
+    return Y
 
 
 def apply_to_columns(apply, X: np.ndarray, x, y) -> np.ndarray:
@@ -144,25 +312,33 @@ class LongWaveCorrection:
     near_pc : PETSc PC applying K^-1 (set up by this object on first use)
     bt_mult : callable(x Vec, y Vec): y = B^T x (B^T = P_m R_lub - P_f: R_lub is symmetric)
     n2 : float > 0, the modes' cut-off (see module docstring)
+    bt_modes : optional callable(Q) -> B^T Q (3 n_local, n_c) (any memory order), all columns at
+        once (the solver's: from R_lub's block rows, `lubrication_times_modes`); without it
+        B^T Q takes one ``bt_mult`` per column
+    storage : dtype in which Z and W are kept for the applies (float32 by default: half the
+        memory traffic; the products sum in float64, see `modes_dot`)
     """
 
-    def __init__(self, comm, x_local, box_lengths, near_pc, bt_mult, n2=LONG_WAVE_MODES):
+    def __init__(self, comm, x_local, box_lengths, near_pc, bt_mult, n2=LONG_WAVE_MODES,
+                 storage=np.float32, bt_modes=None):
         if not (np.isfinite(n2) and n2 > 0):
             raise InputError(f"long-wave modes n2 = {n2}: must be > 0")
         self.mpi = comm.tompi4py()
         self.near_pc = near_pc
         self.bt_mult = bt_mult
+        self.bt_modes = bt_modes
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
-        self.Z = None                    # K^-1 Q, (3 n_local, n_c), column-major
-        self.W = None                    # B^T Q, (3 n_local, n_c), column-major
+        self.storage = np.dtype(storage)
+        self.ZT = None                   # (K^-1 Q)^T, (n_c, 3 n_local) float32
+        self.WT = None                   # (B^T Q)^T, (n_c, 3 n_local) float32
         self.Einv = None
         self.setup_time = 0.0            # seconds of the set-up beyond K's own (setUp)
         self.setup_times = {}
 
     def setUp(self, pc=None):
         """Z = K^-1 Q, W = B^T Q and E^-1 = (S^-1 + W^T Z)^-1; once per configuration."""
-        if self.Z is not None:
+        if self.ZT is not None:
             return
         t0 = time.perf_counter()
         self.near_pc.setUp()                     # K's factorisation: not the correction's cost
@@ -173,14 +349,24 @@ class LongWaveCorrection:
         # (2 ranks, n_c = 64: N = 1e4 0.09 vs 0.14 s, N = 1e5 0.8 vs 1.8 s)
         Z = apply_to_columns(self.near_pc.apply, Q, x, y)
         t2 = time.perf_counter()
-        W = apply_to_columns(self.bt_mult, Q, x, y)
+        if self.bt_modes is not None:
+            W = self.bt_modes(Q)
+            self.bt_modes = None                 # may hold the block rows: drop them
+        else:
+            W = apply_to_columns(self.bt_mult, Q, x, y)
         x.destroy()
         y.destroy()
         t3 = time.perf_counter()
-        E = self.mpi.allreduce(transposed_product(np.ascontiguousarray(W), np.ascontiguousarray(Z)))
+        E = self.mpi.allreduce(transposed_product(W, Z))
         E += np.diag(1.0 / self.s)
-        self.Z = Z
-        self.W = W
+        # kept in float32 for the applies: they read W and Z once each (2 x 77 MB a rank at
+        # N = 1e5 in float64), memory-bound; the products still sum in float64, so the
+        # preconditioner stays one fixed linear map (K_2 with Q, B^T Q rounded to float32)
+        # (stored transposed, one mode per contiguous row: a column-major (n, m) array's
+        # transpose is exactly that, so this is only the conversion)
+        self.ZT = np.ascontiguousarray(Z.T, dtype=self.storage)
+        self.WT = np.ascontiguousarray(W.T, dtype=self.storage)
+        del Z, W
         self.Einv = np.linalg.inv(E) if self.n_modes else np.zeros((0, 0))
         t4 = time.perf_counter()
         #: seconds of the set-up's parts (K's own factorisation, K^-1 Q, B^T Q, E^-1)
@@ -192,9 +378,9 @@ class LongWaveCorrection:
         self.near_pc.apply(r, y)
         if not self.n_modes:
             return
-        t = self.mpi.allreduce(self.W.T @ y.getArray(readonly=True))
+        t = self.mpi.allreduce(modes_dot(self.WT, y.getArray(readonly=True)))
         with y as ya:                            # the context restores y (its state changes)
-            ya -= self.Z @ (self.Einv @ t)
+            subtract_modes(self.ZT, self.Einv @ t, ya)
 
     def destroy(self, pc=None):
-        self.Z = self.Q = self.W = self.Einv = None
+        self.ZT = self.Q = self.WT = self.Einv = None

@@ -61,7 +61,7 @@ from .farfield import FarFieldMobility, _check_tol, _resolve_comm
 from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
-from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection
+from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
 
 #: `method="auto"` uses the dense direct path up to this many spheres.
 #: Measured (1 rank, phi 0.2, tol 1e-6): direct / fast seconds per solve
@@ -129,6 +129,12 @@ TWO_LEVEL_MIN_N = 1000
 #: 10.9 s (set-up 2.6 s).  K alone at N = 1e5: 51 -> 32 iterations.  With n2 = 1 / 2 (12 / 36
 #: modes) at N = 1e5: 5 (49) 14.4 s / 5 (43) 11.7 s.
 LONG_WAVE_MIN_N = 50000
+#: up to this many spheres one neighbour search (to the largest cut-off) serves R_lub and the
+#: real-space far fields (full-row MATMPIBAIJ from the shared list); beyond, each operator
+#: searches on its own and the far fields are assembled chunk by chunk as symmetric MATMPISBAIJ.
+#: Measured at N = 1e5 (phi 0.3, tol 1e-4, 2 ranks, accurate rc 8.3): shared list search 1.8 s
+#: + BAIJ assembly 6.1 s, SpMV 0.20 s; own chunked SBAIJ assembly 3.6 s, SpMV 0.10 s.
+SHARED_PAIRS_MAX_N = 2000
 PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
@@ -283,31 +289,49 @@ class TerminalVelocitySolver:
         self.near_pcs = []
         self.vecs = []
         self.inner_its = 0
+        self._rlub_rows = self._positions = None   # R_lub's block rows, kept for `_bt_modes`
         if hydrodynamics == "stokes_drag":
             self.setup_time = time.perf_counter() - t0
             return
         # far-field errors are amplified by the lubrication stiffness in V:
         # ask the far field for tol/10 (measured: tests/test_resistance_solve.py)
-        self.params = choose_parameters(box.L, N, self.far_tol, **(ewald_overrides or {}))
+        self._ewald_overrides = dict(ewald_overrides or {})
+        self.params = choose_parameters(box.L, N, self.far_tol, **self._ewald_overrides)
         self._choose_preconditioner(preconditioner, inner_far_tol, long_wave_modes, N, box)
         pairs = None
         if self.lubrication:
-            # one neighbour search serves both short-ranged operators
-            pairs = image_pairs(positions, box, max(self.lub_cutoff, self.params.real_cutoff,
-                                                    self.inner_params.real_cutoff if self.two_level
-                                                    else 0.0), rows=lay.owned)
+            # one neighbour search serves all short-ranged operators while the pair list is
+            # small; beyond SHARED_PAIRS_MAX_N spheres R_lub gets its own search to lub_cutoff
+            # and the real-space far fields their chunked, symmetric (SBAIJ) assembly
+            shared = N <= SHARED_PAIRS_MAX_N
+            cut = self.lub_cutoff
+            if shared:
+                cut = max(cut, self.params.real_cutoff,
+                          self.inner_params.real_cutoff if self.two_level else 0.0)
+            pairs = image_pairs(positions, box, cut, rows=lay.owned)
+            far_pairs = pairs if shared else None
         # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
+        else:
+            far_pairs = None
         self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
-                                    pairs=pairs, recip=recip)
+                                    pairs=far_pairs, recip=recip)
         self.minf = self.far.mat
         if self.two_level:
             self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
-                                              prefix=prefix + "inner_minf_", pairs=pairs,
+                                              prefix=prefix + "inner_minf_", pairs=far_pairs,
                                               recip=inner_recip)
         if self.lubrication:
-            self.rlub = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
-                                             prefix=prefix + "rlub_", pairs=pairs)
-        del pairs
+            # with the long-wave correction R_lub's block rows are kept until its set-up, which
+            # multiplies them with all the modes at once (`_bt_modes`)
+            out = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
+                                       prefix=prefix + "rlub_", pairs=pairs,
+                                       return_csr=self.long_wave_modes > 0)
+            if self.long_wave_modes > 0:
+                self.rlub, self._rlub_rows = out
+                self._positions = positions
+            else:
+                self.rlub = out
+        del pairs, far_pairs
         # masks and work vectors
         fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
         self.mask_f = lay.create_vec()
@@ -415,7 +439,11 @@ class TerminalVelocitySolver:
         if n2 > 0 and self.formulation != "mobility":
             raise InputError("long_wave_modes > 0 needs formulation = 'mobility'")
         self.long_wave_modes = float(n2)
-        self.inner_params = (choose_parameters(box.L, N, max(t, self.far_tol)) if on else None)
+        # the inner far field is derived from its own tolerance; a precision set by hand
+        # applies to it too
+        self.inner_params = (choose_parameters(box.L, N, max(t, self.far_tol),
+                                               precision=self._ewald_overrides.get("precision"))
+                             if on else None)
 
     def _attach_near_field_preconditioner(self, ksp, prefix):
         """Give ``ksp`` the near-field preconditioner K^-1 (ASM, options ``prefix``), with the
@@ -446,7 +474,8 @@ class TerminalVelocitySolver:
         near.setFromOptions()
         self.near_pcs.append(near)
         self.long_wave = LongWaveCorrection(self.comm, self.far.x_local, self.box.L, near,
-                                            self._bt_mult, self.long_wave_modes)
+                                            self._bt_mult, self.long_wave_modes,
+                                            bt_modes=self._bt_modes if self._rlub_rows else None)
         pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.PYTHON)
         pc.setPythonContext(self.long_wave)
@@ -473,6 +502,18 @@ class TerminalVelocitySolver:
         else:
             self.g.copy(y)
             y.scale(-1.0)
+
+    def _bt_modes(self, Q):
+        """B^T Q = P_m R_lub Q - P_f Q for the long-wave modes Q (3 n_local, n_c), row-major:
+        one compiled pass over R_lub's kept block rows for all columns
+        (`preconditioner_long_wave.lubrication_times_modes`), then the rows are dropped.
+        Measured at N = 1e5, 64 columns, 2 ranks: 0.2 s against 1.2 s for 64 products."""
+        W = lubrication_times_modes(self._rlub_rows, self._positions, self.layout.perm,
+                                    self.box.L, self.long_wave_modes)
+        self._rlub_rows = self._positions = None
+        fixed_rows = np.repeat(self.fixed[self.layout.owned], 3)
+        W[fixed_rows] = -Q[fixed_rows]
+        return W
 
     def _near_field_preconditioner_matrix(self):
         """K = (I + c R_lub) P_m - c_f P_f (mobility form) or I + R_lub (nested), sparse.
@@ -640,6 +681,7 @@ class TerminalVelocitySolver:
             if far is not None:
                 far.destroy()
         self.vecs = []
+        self._rlub_rows = self._positions = None
 
 
 def dense_terminal_velocity(positions, box: Box, forces_mobile, fixed, u_inf, *, lubrication=True,

@@ -43,23 +43,44 @@ import numpy as np
 from mpi4py import MPI
 from mpi4py_fft import PFFT, fftw, newDistArray
 from mpi4py_fft.fftw import fftw_xfftn as _fftw_double
+from mpi4py_fft.fftw import fftwf_xfftn as _fftw_single
 
 _ESTIMATE = (fftw.FFTW_ESTIMATE,)
 _PLANNERS = {"estimate": fftw.FFTW_ESTIMATE, "measure": fftw.FFTW_MEASURE, "patient": fftw.FFTW_PATIENT}
 
 
-def wisdom_path():
-    """Path of the FFTW wisdom file (see the module docstring); None: no file (ESTIMATE plans)."""
+#: the two precisions the transforms come in: real dtype -> (complex dtype, FFTW library
+#: module of mpi4py-fft, MPI datatype of a complex value, wisdom-file suffix); single
+#: precision (fftwf) serves the looser far fields, see ewald_parameters.SINGLE_PRECISION_MIN_TOL
+PRECISIONS = {
+    np.dtype(np.float64): (np.dtype(np.complex128), _fftw_double, MPI.C_DOUBLE_COMPLEX, ""),
+    np.dtype(np.float32): (np.dtype(np.complex64), _fftw_single, MPI.C_FLOAT_COMPLEX, ".f32"),
+}
+
+
+def _precision(dtype):
+    dtype = np.dtype(dtype)
+    if dtype not in PRECISIONS:
+        raise ValueError(f"FFT dtype {dtype}: allowed float64, float32")
+    return dtype
+
+
+def wisdom_path(dtype=np.float64):
+    """Path of the FFTW wisdom file (see the module docstring) of the transforms in ``dtype``
+    (fftw and fftwf keep separate wisdom; the single-precision file has the suffix .f32);
+    None: no file (ESTIMATE plans)."""
+    suffix = PRECISIONS[_precision(dtype)][3]
     p = os.environ.get("FLUIDBED_FFTW_WISDOM")
     if p is not None:
-        return p or None
+        return (p + suffix) if p else None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "fluidbed_mpi", f"fftw_wisdom_{socket.gethostname()}.txt")
+    return os.path.join(base, "fluidbed_mpi", f"fftw_wisdom_{socket.gethostname()}.txt{suffix}")
 
 
 @contextlib.contextmanager
-def planning():
-    """Context for creating FFTW plans reproducibly; yields the planner flags to use.
+def planning(dtype=np.float64):
+    """Context for creating FFTW plans in ``dtype`` (float64: fftw, float32: fftwf)
+    reproducibly; yields the planner flags to use.
 
     With a usable wisdom file: lock it (exclusive, so concurrent processes
     never measure the same problem twice with different outcomes), import it,
@@ -67,8 +88,10 @@ def planning():
     wisdom atomically (temporary file + rename) and unlock.  Otherwise yield
     (FFTW_ESTIMATE,).  Not collective: every rank plans its own local transforms.
     """
+    dtype = _precision(dtype)
+    lib = PRECISIONS[dtype][1]
     planner = os.environ.get("FLUIDBED_FFTW_PLANNER", "measure").lower()
-    path = wisdom_path()
+    path = wisdom_path(dtype)
     if planner not in _PLANNERS or planner == "estimate" or path is None:
         yield _ESTIMATE
         return
@@ -94,13 +117,13 @@ def planning():
             if os.path.exists(path):
                 # FFTW rejects wisdom (import returns 0) until its planner has been set up by a
                 # first plan in this process: make a trivial one first
-                fftw.rfftn(aligned_empty((4,), np.float64), axes=(0,), flags=_ESTIMATE)
+                fftw.rfftn(aligned_empty((4,), dtype), axes=(0,), flags=_ESTIMATE)
                 # merged into this process's wisdom; an unreadable file is replaced below
-                _fftw_double.import_wisdom(bytearray(path, "utf-8"))
+                lib.import_wisdom(bytearray(path, "utf-8"))
             yield (_PLANNERS[planner],)
             fd, tmp = tempfile.mkstemp(dir=folder, prefix=".wisdom")
             os.close(fd)
-            if _fftw_double.export_wisdom(bytearray(tmp, "utf-8")):
+            if lib.export_wisdom(bytearray(tmp, "utf-8")):
                 os.replace(tmp, path)
             else:
                 os.unlink(tmp)
@@ -132,18 +155,20 @@ def split_range(n: int, parts: int) -> np.ndarray:
 
 
 class SerialFFT:
-    """One rank: FFTW 3-D plans, grid shape M (3,)."""
+    """One rank: FFTW 3-D plans, grid shape M (3,), real arrays of ``dtype`` (float64 or float32)."""
 
-    def __init__(self, M):
+    def __init__(self, M, dtype=np.float64):
+        dtype = _precision(dtype)
+        cdtype = PRECISIONS[dtype][0]
+        self.dtype = dtype
         shape = tuple(int(m) for m in M)
         self.real_planes = (0, shape[0])
         self.spec_slices = (slice(0, shape[0]), slice(0, shape[1]), slice(0, shape[2] // 2 + 1))
         self._fwd, self._bwd = [], []
-        with planning() as flags:
+        with planning(dtype) as flags:
             for _ in range(3):
-                f = fftw.rfftn(aligned_empty(shape, np.float64), axes=(0, 1, 2), flags=flags,
-                               output_array=aligned_empty(shape[:2] + (shape[2] // 2 + 1,),
-                                                          np.complex128))
+                f = fftw.rfftn(aligned_empty(shape, dtype), axes=(0, 1, 2), flags=flags,
+                               output_array=aligned_empty(shape[:2] + (shape[2] // 2 + 1,), cdtype))
                 # the backward plan works on the same two arrays: c2r destroys its input,
                 # but the spectrum is recomputed by every forward transform anyway
                 b = fftw.irfftn(f.output_array, s=shape, axes=(0, 1, 2), flags=flags,
@@ -173,9 +198,13 @@ class SlabFFT:
     ----------
     mpi : mpi4py communicator
     M : (3,) grid points per axis; needs M0 >= ranks and M1 >= ranks
+    dtype : real dtype of the grids, float64 or float32
     """
 
-    def __init__(self, mpi, M):
+    def __init__(self, mpi, M, dtype=np.float64):
+        dtype = _precision(dtype)
+        cdtype, _, self._mpi_complex, _ = PRECISIONS[dtype]
+        self.dtype = dtype
         self.mpi = mpi
         size, rank = mpi.Get_size(), mpi.Get_rank()
         M0, M1, M2 = (int(m) for m in M)
@@ -192,13 +221,13 @@ class SlabFFT:
         # three arrays per component: the backward plans reuse the forward plans'
         # arrays (each intermediate is recomputed every apply) and the x-transforms
         # are in place
-        with planning() as flags:
+        with planning(dtype) as flags:
             for _ in range(3):
-                f = fftw.rfftn(aligned_empty((nx, M1, M2), np.float64), axes=(1, 2), flags=flags,
-                               output_array=aligned_empty((nx, M1, Mh), np.complex128))
+                f = fftw.rfftn(aligned_empty((nx, M1, M2), dtype), axes=(1, 2), flags=flags,
+                               output_array=aligned_empty((nx, M1, Mh), cdtype))
                 b = fftw.irfftn(f.output_array, s=(M1, M2), axes=(1, 2), flags=flags,
                                 output_array=f.input_array)
-                spec = aligned_empty((M0, ny, Mh), np.complex128)
+                spec = aligned_empty((M0, ny, Mh), cdtype)
                 fx = fftw.fftn(spec, axes=(0,), flags=flags, output_array=spec)
                 bx = fftw.ifftn(spec, axes=(0,), flags=flags, output_array=spec)
                 self._r2c.append(f)
@@ -216,7 +245,9 @@ class SlabFFT:
         self._yx_counts = nx_r * ny * Mh
         self._xy_displ = np.concatenate([[0], np.cumsum(self._xy_counts)[:-1]])
         self._yx_displ = np.concatenate([[0], np.cumsum(self._yx_counts)[:-1]])
-        self._buf = np.empty(nx * M1 * Mh, dtype=np.complex128)      # one component, packed by y-block
+        self._buf = np.empty(nx * M1 * Mh, dtype=cdtype)      # one component, packed by y-block
+        # work arrays besides real and spec: the packing buffer, the 2-D transforms' outputs
+        self.buffers = [self._buf] + [f.output_array for f in self._r2c]
 
     def forward(self):
         """real (owned x-planes) -> spec (all x, owned y), unnormalised."""
@@ -228,9 +259,9 @@ class SlabFFT:
                 y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
                 d = self._xy_displ[r]
                 self._buf[d:d + self._xy_counts[r]].reshape(nx, y1 - y0, Mh)[...] = out[:, y0:y1, :]
-            self.mpi.Alltoallv([self._buf, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX],
+            self.mpi.Alltoallv([self._buf, self._xy_counts, self._xy_displ, self._mpi_complex],
                                [self.spec[c].reshape(-1), self._yx_counts, self._yx_displ,
-                                MPI.C_DOUBLE_COMPLEX])
+                                self._mpi_complex])
             self._fx[c]()
 
     def backward(self):
@@ -240,8 +271,8 @@ class SlabFFT:
             self._bx[c](normalize=True)               # in place on spec
             # spec's planes x0_r..x1_r are rank r's block: sent without packing
             self.mpi.Alltoallv([self.spec[c].reshape(-1), self._yx_counts, self._yx_displ,
-                                MPI.C_DOUBLE_COMPLEX],
-                               [self._buf, self._xy_counts, self._xy_displ, MPI.C_DOUBLE_COMPLEX])
+                                self._mpi_complex],
+                               [self._buf, self._xy_counts, self._xy_displ, self._mpi_complex])
             inp = self._c2r[c].input_array
             for r in range(len(self.yb) - 1):
                 y0, y1 = int(self.yb[r]), int(self.yb[r + 1])
@@ -256,8 +287,9 @@ class SlabFFT:
 class PencilFFT:
     """Fallback through mpi4py-fft's PFFT (x-slabs in real space)."""
 
-    def __init__(self, mpi, M):
-        self.fft = PFFT(mpi, tuple(int(m) for m in M), axes=(0, 1, 2), dtype=np.float64,
+    def __init__(self, mpi, M, dtype=np.float64):
+        self.dtype = _precision(dtype)
+        self.fft = PFFT(mpi, tuple(int(m) for m in M), axes=(0, 1, 2), dtype=self.dtype,
                         grid=(-1, 1, 1), backend="fftw", planner_effort="FFTW_ESTIMATE")
         rs = self.fft.local_slice(False)
         self.real_planes = (rs[0].start, rs[0].stop)
@@ -281,11 +313,12 @@ class PencilFFT:
         self._real = self._spec = self.real = self.spec = None
 
 
-def make_fft(mpi, M):
-    """The fastest applicable implementation for communicator ``mpi`` and grid M (3,)."""
+def make_fft(mpi, M, dtype=np.float64):
+    """The fastest applicable implementation for communicator ``mpi``, grid M (3,) and real
+    dtype (float64 or float32)."""
     size = mpi.Get_size()
     if size == 1:
-        return SerialFFT(M)
+        return SerialFFT(M, dtype)
     if int(M[0]) >= size and int(M[1]) >= size:
-        return SlabFFT(mpi, M)
-    return PencilFFT(mpi, M)
+        return SlabFFT(mpi, M, dtype)
+    return PencilFFT(mpi, M, dtype)

@@ -318,13 +318,15 @@ def test_both_windows_small_dense_box(window):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("kind", ["auto", "pencil"])
-def test_distributed_fft_matches_numpy(kind):
+def test_distributed_fft_matches_numpy(kind, dtype):
     from fluidbed_mpi.slab_fft import PencilFFT, make_fft
     mpi = MPI.COMM_WORLD
     M = (7, 5, 6)           # odd sizes: uneven slabs on 2 ranks
     data = np.random.default_rng(0).standard_normal((3,) + M)
-    fft = make_fft(mpi, M) if kind == "auto" else PencilFFT(mpi, M)
+    fft = make_fft(mpi, M, dtype) if kind == "auto" else PencilFFT(mpi, M, dtype)
+    assert all(r.dtype == dtype for r in fft.real)
     try:
         x0, x1 = fft.real_planes
         for c in range(3):
@@ -336,9 +338,35 @@ def test_distributed_fft_matches_numpy(kind):
         err_b = max(np.max(np.abs(fft.real[c] - data[c, x0:x1])) for c in range(3))
     finally:
         fft.destroy()
-    # O(1) data, 210 points: round-off of a few 1e-15 per value
-    assert mpi.allreduce(err_f, op=MPI.MAX) < 1e-12
-    assert mpi.allreduce(err_b, op=MPI.MAX) < 1e-12
+    # O(1) data, 210 points: round-off of a few 1e-15 per value in double, a few 1e-7 in
+    # single (epsilon 6e-8)
+    bound = 1e-12 if dtype == np.float64 else 1e-5
+    assert mpi.allreduce(err_f, op=MPI.MAX) < bound
+    assert mpi.allreduce(err_b, op=MPI.MAX) < bound
+
+
+@pytest.mark.mpi
+def test_single_precision_reciprocal_operator():
+    # the "auto" precision: float32 grids and FFTs from SINGLE_PRECISION_MIN_TOL on, float64
+    # below; single precision adds only float32 round-off (measured 1.6e-7 relative at N = 1e5),
+    # so it still meets tol against the direct Ewald sum, on 1 or 2 ranks
+    import dataclasses
+    from fluidbed_mpi.ewald_parameters import SINGLE_PRECISION_MIN_TOL
+    x, box = config("cube", n=40, seed=5)
+    L = box.lengths
+    F = np.random.default_rng(8).standard_normal((40, 3))
+    ref = (ewald_mobility_matrix(x, box) @ F.reshape(-1)).reshape(-1, 3)
+    assert fb.choose_parameters(L, 40, 1e-6).precision == "double"
+    assert fb.choose_parameters(L, 40, 1e-6, precision="single").precision == "single"
+    with pytest.raises(fb.InputError, match="precision"):
+        fb.choose_parameters(L, 40, 1e-4, precision="half")
+    for tol in (SINGLE_PRECISION_MIN_TOL, 1e-3):
+        p = fb.choose_parameters(L, 40, tol)
+        assert p.precision == "single"
+        U1 = _fast_apply(x, L, F, p, PETSc.COMM_WORLD)
+        U2 = _fast_apply(x, L, F, dataclasses.replace(p, precision="double"), PETSc.COMM_WORLD)
+        assert rel_err(U1, ref) <= tol
+        assert 0 < rel_err(U1, U2) <= 2e-6
 
 
 @pytest.mark.mpi

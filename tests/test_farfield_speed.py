@@ -15,10 +15,10 @@ from fluidbed_mpi.distribution import ParticleLayout
 from fluidbed_mpi.geometry import Box
 
 _FFT_SCRIPT = """
-import hashlib, sys
+import hashlib, os, sys
 import numpy as np
 from fluidbed_mpi.slab_fft import SerialFFT
-fft = SerialFFT((30, 24, 20))
+fft = SerialFFT((30, 24, 20), os.environ.get("FB_TEST_DTYPE", "float64"))
 data = np.random.default_rng(0).standard_normal((3, 30, 24, 20))
 for c in range(3):
     fft.real[c][...] = data[c]
@@ -54,13 +54,36 @@ def test_measured_plans_reproducible_across_processes(tmp_path):
     assert np.max(np.abs(se - s1)) <= 1e-12 * np.max(np.abs(s1))
 
 
+def test_single_precision_plans_have_their_own_wisdom(tmp_path):
+    # fftwf keeps separate wisdom: a file of its own (suffix .f32), reproducible the same way,
+    # and the float32 transform agrees with the float64 one to float32 round-off
+    w = str(tmp_path / "wisdom.txt")
+    h1, s1 = _run_fft(tmp_path, "a", FLUIDBED_FFTW_WISDOM=w, FB_TEST_DTYPE="float32")
+    assert os.path.exists(w + ".f32") and not os.path.exists(w)
+    assert s1.dtype == np.complex64
+    h2, _ = _run_fft(tmp_path, "b", FLUIDBED_FFTW_WISDOM=w, FB_TEST_DTYPE="float32")
+    assert h1 == h2
+    _, sd = _run_fft(tmp_path, "d", FLUIDBED_FFTW_WISDOM=w)
+    assert os.path.exists(w)
+    # 14400 points per transform: float32 round-off ~ eps sqrt(log n) of the largest values
+    assert np.max(np.abs(s1 - sd)) <= 2e-6 * np.max(np.abs(sd))
+
+
 @pytest.mark.mpi
 def test_spatially_ordered_real_space_matches_plain():
     from fluidbed_mpi.farfield_real import assemble_real_operator, assemble_real_space
     x = fb.random_hard_spheres(300, (16.0, 12.0, 20.0), seed=3)
     box = Box((16.0, 12.0, 20.0))
     params = fb.choose_parameters(box.L, 300, 1e-6)
-    lay = ParticleLayout.from_positions(PETSc.COMM_WORLD, x, box.L)
+    # a layout in the spheres' own (random) order within the ranks: the operator is assembled
+    # in spatial order and wrapped; from_positions' layout is spatial already (no wrapper)
+    spatial = ParticleLayout.from_positions(PETSc.COMM_WORLD, x, box.L)
+    owner = np.floor(x[:, 0] / box.L[0] * spatial.size).astype(np.int64).clip(0, spatial.size - 1)
+    lay = ParticleLayout(PETSc.COMM_WORLD, owner)
+    assert np.array_equal(np.sort(lay.owned), np.sort(spatial.owned))
+    C = assemble_real_operator(spatial, x, box, params)
+    assert C.getType() != "python"
+    C.destroy()
     A = assemble_real_space(lay, x, box, params)
     B = assemble_real_operator(lay, x, box, params)
     try:

@@ -11,8 +11,8 @@ from petsc4py import PETSc
 import fluidbed_mpi as fb
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.preconditioner_long_wave import (long_wave_modes, long_wave_vectors,
-                                                   transposed_product)
+from fluidbed_mpi.preconditioner_long_wave import (apply_to_columns, long_wave_modes,
+                                                   long_wave_vectors, transposed_product)
 from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
 
 from conftest import rel_err
@@ -91,12 +91,14 @@ def test_long_wave_modes_are_the_low_k_part_of_the_rpy_sum():
     assert Q.shape == (21, 4 * kh.shape[0])
 
 
-@pytest.mark.parametrize("n", [0, 3, 4, 1001])
-def test_transposed_product_equals_numpy(n):
-    # the compiled W^T Z of the correction's set-up, against numpy (rows not a multiple of 4)
+@pytest.mark.parametrize("order", ["C", "F"])
+@pytest.mark.parametrize("n", [0, 3, 4, 64, 1001])
+def test_transposed_product_equals_numpy(n, order):
+    # the compiled W^T Z of the correction's set-up, against numpy (rows not a multiple of 4
+    # nor of the kernel's row block; row- and column-major inputs, as the set-up passes)
     rng = np.random.default_rng(n)
     W, Z = rng.normal(size=(n, 7)), rng.normal(size=(n, 5))
-    got = transposed_product(W, Z)
+    got = transposed_product(np.asarray(W, order=order), np.asarray(Z, order=order))
     assert got.shape == (7, 5)
     assert np.allclose(got, W.T @ Z, rtol=0, atol=1e-12 * max(1, n))
 
@@ -111,6 +113,7 @@ def test_long_wave_correction_is_the_woodbury_inverse():
     with options(fb_pc_long_wave_modes=4, fb_sub_pc_type="lu"):
         s = TerminalVelocitySolver(PETSc.COMM_SELF, x, Box((L,) * 3), fixed, tol=1e-6,
                                    preconditioner="near_field")
+        s.long_wave.storage = np.dtype(np.float64)      # exact algebra first
         s.long_wave.setUp()          # the ASM sub-solvers read their options here
     try:
         lw = s.long_wave
@@ -123,9 +126,48 @@ def test_long_wave_correction_is_the_woodbury_inverse():
         yv = rv.duplicate()
         rv.getArray()[:] = r
         lw.apply(None, rv, yv)
-        assert rel_err(yv.getArray(), np.linalg.solve(K2, r)) < 1e-10
+        exact = np.linalg.solve(K2, r)
+        assert rel_err(yv.getArray(), exact) < 1e-10
+        # the default float32 storage of Z and W: their rounding (6e-8 relative) only, the
+        # correction being a part of the apply (measured 2.0e-7 here)
+        lw.ZT = None
+        lw.storage = np.dtype(np.float32)
+        lw.setUp()
+        assert lw.ZT.dtype == np.float32 and lw.WT.dtype == np.float32
+        lw.apply(None, rv, yv)
+        assert 0 < rel_err(yv.getArray(), exact) < 1e-6
         rv.destroy()
         yv.destroy()
+    finally:
+        s.destroy()
+
+
+@pytest.mark.mpi
+def test_modes_times_lubrication_rows_equals_the_column_products():
+    # B^T Q from R_lub's kept block rows and the analytic modes at the partner spheres (no
+    # communication), against one B^T product per column through PETSc, with fixed spheres
+    # and a thin box (a sphere's partners include periodic images of itself and of ghosts)
+    n = 200
+    L = np.array([12.0, 9.0, 30.0])
+    x = fb.random_hard_spheres(n, tuple(L), seed=7)
+    fixed = np.zeros(n, bool)
+    fixed[::9] = True
+    with options(fb_pc_long_wave_modes=4):
+        s = TerminalVelocitySolver(PETSc.COMM_WORLD, x, Box(tuple(L)), fixed, tol=1e-4,
+                                   preconditioner="near_field", lub_cutoff=5.0)
+    try:
+        lw = s.long_wave
+        assert lw is not None and s._rlub_rows is not None
+        u, v = s.layout.create_vec(), s.layout.create_vec()
+        ref = apply_to_columns(s._bt_mult, lw.Q, u, v)
+        got = s._bt_modes(lw.Q)
+        assert s._rlub_rows is None                      # the rows are dropped once used
+        assert got.shape == ref.shape == lw.Q.shape
+        scale = MPI.COMM_WORLD.allreduce(float(np.abs(ref).max()) if ref.size else 0.0, op=MPI.MAX)
+        err = MPI.COMM_WORLD.allreduce(float(np.abs(got - ref).max()) if ref.size else 0.0, op=MPI.MAX)
+        assert scale > 1.0 and err <= 1e-12 * scale      # the same sums in another order
+        u.destroy()
+        v.destroy()
     finally:
         s.destroy()
 

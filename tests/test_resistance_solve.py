@@ -7,7 +7,8 @@ from petsc4py import PETSc
 
 import fluidbed_mpi as fb
 from fluidbed_mpi.resistance_functions import two_sphere_mobility
-from fluidbed_mpi.resistance_solve import terminal_velocity
+from fluidbed_mpi.geometry import Box
+from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
 
 from conftest import rel_err
 
@@ -312,8 +313,9 @@ def _clustered(n, phi, seed):
 @pytest.mark.parametrize("with_fixed", [False, True])
 def test_preconditioner_scale_changes_iterations_not_the_answer(with_fixed):
     # K = (I + c R_lub) P_m - c_f P_f: c, c_f only change the preconditioner, so V (and the
-    # fixed forces) agree with the dense solve for every choice; the defaults need fewer
-    # iterations than c = c_f = 1 in a lubrication-stiff suspension (measured 1.2-2x fewer)
+    # fixed forces) agree with the dense solve for every choice, while the iteration counts
+    # change (measured, 150 clustered spheres, spatial layout: 34 / 28 / 34 mobile, 38 / 55 / 40
+    # with fixed spheres; that the defaults pay off at larger N: the next test)
     from fluidbed_mpi.resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE
     x, L = _clustered(150, 0.3, 4)
     fixed = None
@@ -341,7 +343,35 @@ def test_preconditioner_scale_changes_iterations_not_the_answer(with_fixed):
         if with_fixed:
             assert rel_err(info["fixed_forces"], infd["fixed_forces"]) <= 1e-6
         its[c] = info["iterations"]
-    assert its[None] < its[1.0]
+    assert len(set(its.values())) > 1
+
+
+@pytest.mark.mpi
+def test_default_preconditioner_scale_beats_the_self_mobility():
+    # c = 1 (M_inf ~ I, the self mobility) overstates the relative mobility of near-contact
+    # pairs in a crowd; the defaults (c = 0.05, c_f = 0.2) need fewer iterations: measured
+    # 26 against 36 on 1 and 2 ranks (1000 spheres, phi 0.3, K alone, tol 1e-4), 29 against
+    # 64 at N = 1e4 (PC_MOBILITY_SCALE)
+    n = 1000
+    L = (n * 4 / 3 * np.pi / 0.3) ** (1 / 3)
+    x = fb.random_hard_spheres(n, (L, L, L), seed=4)
+    its = {}
+    opts = PETSc.Options()
+    for c in (1.0, None):
+        if c is not None:
+            opts["fb_pc_mobility_scale"] = c
+            opts["fb_pc_fixed_scale"] = c
+        try:
+            s = TerminalVelocitySolver(PETSc.COMM_WORLD, x, Box((L, L, L)), None, tol=1e-4,
+                                       preconditioner="near_field")
+            V, info = s.solve(np.tile([0.0, 0.0, -1.0], (n, 1)), np.zeros(3))
+            s.destroy()
+        finally:
+            opts.delValue("fb_pc_mobility_scale")
+            opts.delValue("fb_pc_fixed_scale")
+        assert info["reason"].startswith("CONVERGED")
+        its[c] = info["iterations"]
+    assert its[None] <= 0.85 * its[1.0]
 
 
 def test_preconditioner_scale_must_be_positive():
