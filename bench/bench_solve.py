@@ -56,6 +56,7 @@ import fluidbed_mpi as fb                                        # noqa: E402
 from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
 from fluidbed_mpi.geometry import Box, image_pairs, wrap
 from fluidbed_mpi.lubrication import DEFAULT_LUB_CUTOFF, dense_lubrication
+from fluidbed_mpi.preconditioner_long_wave import LONG_WAVE_MODES        # noqa: E402
 from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
 
 
@@ -239,19 +240,19 @@ def table_scaling(args, comm, say):
         f"lub_cutoff = {DEFAULT_LUB_CUTOFF}, near-contact fraction {args.fraction}, gaps "
         f"log-uniform 1e-4..1e-1, {size} rank(s))")
     say("preconditioners (--pcs): near = K only; near+lw = K with the long-wave correction "
-        "(n2 = 4); two-level = FGMRES over an inner GMRES with the far field at inner_far_tol "
-        "(with the long-wave correction, n2 = 4; two-level-lwK: n2 = K, 0 = off); auto = the default choice.  iterations: outer "
+        f"(n2 = {LONG_WAVE_MODES}); two-level = FGMRES over an inner GMRES with the far field at "
+        f"inner_far_tol (with the long-wave correction, n2 = {LONG_WAVE_MODES}; two-level-lwK: "
+        "n2 = K, 0 = off); auto = the default choice.  iterations: outer "
         "(inner in brackets); dV: relative difference of V to the first row of the same N.")
     say("| N | ranks | moved | min gap | pairs gap<1e-2 | preconditioner | iterations | setup s | "
         "1st solve s | re-solve s | dV | peak MB (sum of ranks) |")
     say("|---|---|---|---|---|---|---|---|---|---|---|---|")
     choices = {"near": dict(preconditioner="near_field", long_wave_modes=0),
-               "near+lw": dict(preconditioner="near_field", long_wave_modes=4),
-               "two-level": dict(preconditioner="two_level", long_wave_modes=4),
-               "two-level-lw0": dict(preconditioner="two_level", long_wave_modes=0),
-               "two-level-lw1": dict(preconditioner="two_level", long_wave_modes=1),
-               "two-level-lw2": dict(preconditioner="two_level", long_wave_modes=2),
+               "near+lw": dict(preconditioner="near_field", long_wave_modes=LONG_WAVE_MODES),
+               "two-level": dict(preconditioner="two_level", long_wave_modes=LONG_WAVE_MODES),
                "auto": {}}
+    for n2 in range(5):
+        choices[f"two-level-lw{n2}"] = dict(preconditioner="two_level", long_wave_modes=n2)
     for N in sizes:
         box = cubic_box(N, args.phi)
         x, moved = near_contact_configuration(N, box, seed=11, fraction=args.fraction)
@@ -528,8 +529,8 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="*", default=[1000, 3000, 10000, 30000])
     ap.add_argument("--large", action="store_true", help="add N = 100000 to table 1")
     ap.add_argument("--pcs", nargs="+", default=["near", "near+lw", "two-level", "auto"],
-                    choices=["near", "near+lw", "two-level", "two-level-lw0", "two-level-lw1",
-                             "two-level-lw2", "auto"],
+                    choices=["near", "near+lw", "two-level", "auto"]
+                    + [f"two-level-lw{n2}" for n2 in range(5)],
                     help="preconditioners compared in table 1")
     ap.add_argument("--phi", type=float, default=0.3)
     ap.add_argument("--tol", type=float, default=1e-4)

@@ -23,7 +23,7 @@ normal to k) of every wave vector in half of k-space with 0 < |k| <= k_cut, and 
 
 with W = B^T Q precomputed (W^T y = Q^T B y) a preconditioner apply costs one K^-1 and two
 thin dense products with W and Z.  Set-up: K^-1 and B^T on the n_c columns of Q.  k_cut = 2 pi sqrt(n2) / L_max: the modes of wave
-length >= L_max / sqrt(n2) (n2 = `modes`, 4 by default: n_c = 64 in a cube).
+length >= L_max / sqrt(n2) (n2 = `modes`, LONG_WAVE_MODES = 3 by default: n_c = 52 in a cube).
 
 Measured (bench/bench_solve.py configuration, phi 0.3, tol 1e-4, 2 ranks, GMRES iterations
 without / with the correction at n2 = 4): N = 1e4: 32 / 29; N = 1e5: 51 / 32.  Inside the
@@ -39,8 +39,12 @@ import numpy as np
 
 from .errors import InputError
 
-#: default n2: the modes of wave length >= L_max / 2
-LONG_WAVE_MODES = 4
+#: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube).  Measured
+#: (session 6, N = 1e5, phi 0.3, tol 1e-4, 2 ranks, /tmp timeline of one solve, runs
+#: interleaved): two-level 5 (36) iterations, 8.8-9.2 s over 5 runs at n2 = 3, 5 (35) 9.2-10.9 s
+#: at n2 = 4 (64 columns), 5 (41) 8.9-10.1 s at n2 = 2; K alone 31 / 30 iterations, 18.1 / 19.4 s
+#: at n2 = 3 / 4
+LONG_WAVE_MODES = 3
 
 
 def long_wave_vectors(box_lengths, n2: float) -> np.ndarray:

@@ -120,14 +120,15 @@ INNER_MAX_IT = 100
 #: two-level / K alone, of 10400 spheres 2.18 / 2.62 s (bench_dynamics.py --parts B); cold
 #: solves: N = 1e3 0.21 / 0.28 s, 1e4 1.6 / 3.0 s, 1e5 16.9 / 51 s.
 TWO_LEVEL_MIN_N = 1000
-#: ... and the long-wave correction (preconditioner_long_wave, n2 = 4: 64 modes in a cube) from
+#: ... and the long-wave correction (preconditioner_long_wave, n2 = LONG_WAVE_MODES) from
 #: LONG_WAVE_MIN_N spheres on, with K alone and in the two-level solve.  Measured (2 ranks, phi 0.3,
 #: tol 1e-4, bench/bench_solve.py configuration, session 5 with the correction's apply free of B
 #: products): two-level outer (inner) iterations and first-solve seconds, without / with --
 #: N = 1e4 5 (39) 0.88-1.10 s / 5 (33) 0.78-1.12 s; N = 3e4 5 (45) 2.92-3.02 s / 5 (38)
 #: 3.14-3.66 s (its set-up, 0.8 s, eats the gain); N = 1e5 5 (63) 14.8-15.6 s / 5 (38)
 #: 10.9 s (set-up 2.6 s).  K alone at N = 1e5: 51 -> 32 iterations.  With n2 = 1 / 2 (12 / 36
-#: modes) at N = 1e5: 5 (49) 14.4 s / 5 (43) 11.7 s.
+#: modes) at N = 1e5: 5 (49) 14.4 s / 5 (43) 11.7 s.  (Those were n2 = 4; session 6 made n2 = 3
+#: the default, see LONG_WAVE_MODES.)
 LONG_WAVE_MIN_N = 50000
 #: up to this many spheres one neighbour search (to the largest cut-off) serves R_lub and the
 #: real-space far fields (full-row MATMPIBAIJ from the shared list); beyond, each operator
@@ -507,7 +508,7 @@ class TerminalVelocitySolver:
         """B^T Q = P_m R_lub Q - P_f Q for the long-wave modes Q (3 n_local, n_c), row-major:
         one compiled pass over R_lub's kept block rows for all columns
         (`preconditioner_long_wave.lubrication_times_modes`), then the rows are dropped.
-        Measured at N = 1e5, 64 columns, 2 ranks: 0.2 s against 1.2 s for 64 products."""
+        Measured at N = 1e5, 64 columns, 2 ranks: 0.5-0.7 s against 1.1-1.7 s for 64 products."""
         W = lubrication_times_modes(self._rlub_rows, self._positions, self.layout.perm,
                                     self.box.L, self.long_wave_modes)
         self._rlub_rows = self._positions = None
