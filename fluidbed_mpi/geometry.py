@@ -146,9 +146,22 @@ def minimum_image(dr: np.ndarray, box: Box) -> np.ndarray:
 # cell-list image-pair search (compiled)
 # ----------------------------------------------------------------------------
 
-def _cell_geometry(L: np.ndarray, cutoff: float):
-    """Cells per axis (each >= cutoff wide) and offset range D per axis."""
-    nc = np.maximum(1, np.floor(L / cutoff)).astype(np.int64)
+#: the search uses cells of half the cut-off (a 5 x 5 x 5 block of them, 15.6 rc^3, instead of
+#: 3 x 3 x 3 cells of side rc, 27 rc^3, is visited per sphere) once a half cell holds this many
+#: spheres on average; below, the per-cell overhead wins.  Measured at N = 1e5, phi 0.3, 5e4
+#: rows (one process, machine busy): cut-off 8.3 (5.2 spheres a half cell) 0.73 s against
+#: 1.0-1.8 s; cut-off 4 (0.57 a half cell) 0.33 s against 0.22 s.
+FINE_CELL_MIN_OCCUPANCY = 2.0
+
+
+def _cell_geometry(L: np.ndarray, cutoff: float, n_points: int = 0):
+    """Cells per axis (each >= cutoff wide, or >= cutoff / 2 when that holds enough of the
+    n_points spheres: FINE_CELL_MIN_OCCUPANCY) and offset range D per axis."""
+    L = np.asarray(L, dtype=float)
+    per_cutoff = 1
+    if n_points and n_points / float(np.prod(L)) * (0.5 * cutoff) ** 3 >= FINE_CELL_MIN_OCCUPANCY:
+        per_cutoff = 2
+    nc = np.maximum(1, np.floor(L * per_cutoff / cutoff)).astype(np.int64)
     # cap the cell count so memory stays O(N) for tiny cut-offs in big boxes
     while np.prod(nc) > 8 * 10**7:
         nc = np.maximum(1, nc // 2)
@@ -182,9 +195,11 @@ def _build_cells(x, L, nc):
 
 @numba.njit(cache=True)
 def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_i, out_j, out_r):
-    """Visit every image pair of rows[k] within cutoff; count or fill."""
+    """Visit every image pair of rows[k] within cutoff; count, or fill the out arrays (never
+    beyond their length: the caller compares the returned count with it)."""
     rc2 = cutoff * cutoff
     npair = 0
+    cap = out_i.shape[0]
     for kk in range(rows.shape[0]):
         i = rows[kk]
         xi0 = x[i, 0]
@@ -213,7 +228,7 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
                             r2 = (x[j, 2] - xi2) + s2 * L[2]
                             rr = r0 * r0 + r1 * r1 + r2 * r2
                             if rr < rc2:
-                                if not count_only:
+                                if not count_only and npair < cap:
                                     out_i[npair] = i
                                     out_j[npair] = j
                                     out_r[npair, 0] = r0
@@ -282,7 +297,7 @@ def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, grou
     L = box.L
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     group = np.ascontiguousarray(group, dtype=np.int64)
-    nc, D = _cell_geometry(L, float(cutoff))
+    nc, D = _cell_geometry(L, float(cutoff), x.shape[0])
     head, nxt, cell_of = _build_cells(x, L, nc)
     n_groups = int(group.max()) + 1 if group.size else 1
     out = np.zeros((rows.size, n_groups * (1 if upper_by is None else 2)), np.int64)
@@ -291,7 +306,7 @@ def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, grou
     return out
 
 
-def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
+def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None, n_pairs=None):
     """All periodic image pairs closer than ``cutoff``.
 
     Parameters
@@ -300,6 +315,8 @@ def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
     box : Box
     cutoff : float, centre distance (a); any value > 0, also larger than the box.
     rows : (n,) int64 array of sphere indices whose pairs are wanted (default all).
+    n_pairs : optional number of pairs, known from `image_pair_counts` (same positions,
+        cut-off and rows): saves the counting pass of the search.
 
     Returns
     -------
@@ -313,16 +330,21 @@ def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None):
     if rows is None:
         rows = np.arange(x.shape[0], dtype=np.int64)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
-    nc, D = _cell_geometry(L, float(cutoff))
+    nc, D = _cell_geometry(L, float(cutoff), x.shape[0])
     head, nxt, cell_of = _build_cells(x, L, nc)
-    dummy_i = np.empty(0, np.int64)
-    dummy_r = np.empty((0, 3), np.float64)
-    n = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, True,
-                     dummy_i, dummy_i, dummy_r)
+    if n_pairs is None:
+        dummy_i = np.empty(0, np.int64)
+        dummy_r = np.empty((0, 3), np.float64)
+        n = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, True,
+                         dummy_i, dummy_i, dummy_r)
+    else:
+        n = int(n_pairs)
     pi = np.empty(n, np.int64)
     pj = np.empty(n, np.int64)
     pr = np.empty((n, 3), np.float64)
-    _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, False, pi, pj, pr)
+    found = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, False, pi, pj, pr)
+    if found != n:
+        raise ValueError(f"image_pairs: n_pairs = {n} given, {found} pairs found")
     return pi, pj, pr
 
 

@@ -25,12 +25,18 @@ def brute_force_pairs(x, L, rc):
     return out
 
 
-@pytest.mark.parametrize("L,rc", [((10.0, 10.0, 10.0), 3.0), ((34.0, 2.0, 20.0), 5.5),
-                                  ((3.0, 4.0, 5.0), 7.0), ((6.0, 6.0, 6.0), 2.9)])
-def test_image_pairs_match_brute_force(L, rc):
+@pytest.mark.parametrize("L,rc,n", [((10.0, 10.0, 10.0), 3.0, 12), ((34.0, 2.0, 20.0), 5.5, 12),
+                                    ((3.0, 4.0, 5.0), 7.0, 12), ((6.0, 6.0, 6.0), 2.9, 12),
+                                    # dense enough for cells of half the cut-off
+                                    # (FINE_CELL_MIN_OCCUPANCY), also with Ly < cut-off
+                                    ((8.0, 8.0, 8.0), 6.0, 60), ((20.0, 2.0, 10.0), 7.0, 60)])
+def test_image_pairs_match_brute_force(L, rc, n):
+    from fluidbed_mpi.geometry import _cell_geometry
     box = Box(L)
     rng = np.random.default_rng(0)
-    x = rng.random((12, 3)) * box.L
+    x = rng.random((n, 3)) * box.L
+    nc, D = _cell_geometry(box.L, rc, n)
+    assert (D.max() == 2 and nc.max() > 1) == (n == 60) or nc.min() == 1
     i, j, r = image_pairs(x, box, rc)
     shifts = np.round((x[i] + r - x[j]) / box.L).astype(int)
     got = {(a, b, *s) for a, b, s in zip(i.tolist(), j.tolist(), shifts.tolist())}
@@ -71,6 +77,36 @@ def test_layout_round_trip():
     size, rank = comm.getSize(), comm.getRank()
     xs = x[lay.owned, 0]
     assert np.all((xs >= rank * 20.0 / size) & (xs < (rank + 1) * 20.0 / size + 1e-12))
+
+
+def test_image_pairs_with_a_known_count():
+    # the chunked assembly passes the count from image_pair_counts and skips the counting pass
+    from fluidbed_mpi.geometry import image_pair_counts
+    box = Box((9.0, 7.0, 11.0))
+    x = np.random.default_rng(4).random((50, 3)) * box.L
+    rows = np.arange(10, 40)
+    n = int(image_pair_counts(x, box, 4.5, rows, np.zeros(50, np.int64)).sum())
+    a, b = image_pairs(x, box, 4.5, rows=rows), image_pairs(x, box, 4.5, rows=rows, n_pairs=n)
+    assert all(np.array_equal(u, v) for u, v in zip(a, b))
+    with pytest.raises(ValueError, match="n_pairs"):
+        image_pairs(x, box, 4.5, rows=rows, n_pairs=n - 1)
+
+
+def test_layout_is_in_spatial_order_within_each_rank():
+    # the sparse operators' rows follow space (distribution.spatial_order): consecutive spheres
+    # of a rank lie in the same or neighbouring cell columns
+    from fluidbed_mpi.distribution import SORT_CELL, spatial_order
+    L = (30.0, 20.0, 25.0)
+    x = fb.random_hard_spheres(300, L, seed=2)
+    lay = ParticleLayout.from_positions(PETSc.COMM_SELF, x, L)
+    assert np.array_equal(lay.owned, np.arange(300)[spatial_order(x, L)])
+    width = np.array(L[:2]) / np.floor(np.array(L[:2]) / SORT_CELL)     # cell columns ~SORT_CELL wide
+    col = np.floor(x[lay.owned, :2] / width).astype(int)
+    key = col[:, 0] * 1000 + col[:, 1]
+    assert np.all(np.diff(key) >= 0)                                  # columns in order
+    z = x[lay.owned, 2]
+    same = np.diff(key) == 0
+    assert np.all(np.diff(z)[same] >= 0)                              # z within a column
 
 
 def test_pairs_within_equals_a_search_at_the_smaller_cutoff():

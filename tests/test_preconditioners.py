@@ -253,11 +253,17 @@ def test_auto_choice_at_large_n():
         shell = TerminalVelocitySolver.__new__(TerminalVelocitySolver)
         shell.formulation, shell.lubrication, shell.ksp_prefix = "mobility", True, "fb_"
         shell.far_tol, _ = derived_tolerances(1e-4)
+        shell._ewald_overrides = {}
         shell._choose_preconditioner("auto", None, None, n, box)
         assert (shell.two_level, shell.long_wave_modes) == (two_level, lw), n
+        if two_level:                    # the rough inner far field runs in single precision
+            assert shell.inner_params.precision == "single"
     with options(fb_two_level=0):      # K alone keeps the correction at large N
         shell._choose_preconditioner("auto", None, None, LONG_WAVE_MIN_N, box)
         assert (shell.two_level, shell.long_wave_modes) == (False, float(LONG_WAVE_MODES))
+    shell._ewald_overrides = {"precision": "double"}     # a precision set by hand reaches it too
+    shell._choose_preconditioner("auto", None, None, LONG_WAVE_MIN_N, box)
+    assert shell.inner_params.precision == "double"
 
 
 def test_auto_choice_and_bad_values():
