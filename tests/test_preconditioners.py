@@ -103,6 +103,24 @@ def test_transposed_product_equals_numpy(n, order):
     assert np.allclose(got, W.T @ Z, rtol=0, atol=1e-12 * max(1, n))
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("m", [0, 3, 8, 7])
+def test_mode_products_equal_numpy(m, dtype):
+    # the correction's compiled thin products (four modes per pass, blocks of VECTOR_BLOCK
+    # entries; here neither m nor n a multiple), summed in float64 whatever the storage
+    from fluidbed_mpi.preconditioner_long_wave import VECTOR_BLOCK, modes_dot, subtract_modes
+    n = 2 * VECTOR_BLOCK + 37
+    rng = np.random.default_rng(m)
+    WT = rng.normal(size=(m, n)).astype(dtype)
+    y = rng.normal(size=n)
+    c = rng.normal(size=m)
+    ref_t = WT.astype(float) @ y
+    assert np.allclose(modes_dot(WT, y), ref_t, rtol=0, atol=1e-12 * n)
+    z = y.copy()
+    subtract_modes(WT, c, z)
+    assert np.allclose(z, y - WT.astype(float).T @ c, rtol=0, atol=1e-12 * max(m, 1))
+
+
 def test_long_wave_correction_is_the_woodbury_inverse():
     # one rank, ASM with one subdomain and an exact LU: K^-1 is exact, so the corrected
     # preconditioner must equal (K + Q S Q^T B)^-1 to round-off (B = R_lub P_m - P_f)
