@@ -205,12 +205,11 @@ def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldPa
     bounds = _chunk_bounds(per_row, CHUNK_PAIRS)
     shift = self_term(params.xi)
     for a, b in zip(bounds[:-1], bounds[1:]):
-        # the counts give the chunk's pair total (no counting pass); of its pairs only the
-        # upper triangle (partner's matrix index >= the row's) is stored: the others are not
-        # evaluated at all (the owner of the partner stores them)
-        pi, pj, r = image_pairs(positions, box, rc, rows=owned[a:b], n_pairs=int(per_row[a:b].sum()))
-        up = layout.iperm[pj] >= layout.iperm[pi]
-        pi, pj, r = pi[up], pj[up], r[up]
+        # only the upper triangle (partner's matrix index >= the row's) is stored, so only its
+        # pairs are searched for and evaluated (the owner of the partner stores the others);
+        # the counts give their number (no counting pass)
+        pi, pj, r = image_pairs(positions, box, rc, rows=owned[a:b],
+                                n_pairs=int(counts[a:b, 2:].sum()), upper_by=layout.iperm)
         F, G = real_space_FG_pairs(np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
         csr = build_block_csr(layout, pi, pj, r, F, G, diag_shift=shift, rows=(a, b))
         del pi, pj, r, F, G

@@ -194,12 +194,15 @@ def _build_cells(x, L, nc):
 
 
 @numba.njit(cache=True)
-def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_i, out_j, out_r):
+def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_i, out_j, out_r,
+                 rank_of):
     """Visit every image pair of rows[k] within cutoff; count, or fill the out arrays (never
-    beyond their length: the caller compares the returned count with it)."""
+    beyond their length: the caller compares the returned count with it).  With rank_of (N,)
+    non-empty only the pairs with rank_of[j] >= rank_of[i] (the upper triangle)."""
     rc2 = cutoff * cutoff
     npair = 0
     cap = out_i.shape[0]
+    upper = rank_of.shape[0] > 0
     for kk in range(rows.shape[0]):
         i = rows[kk]
         xi0 = x[i, 0]
@@ -219,7 +222,8 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
                     s2 = (t2 - c2) // nc[2]
                     j = head[(c0 * nc[1] + c1) * nc[2] + c2]
                     while j >= 0:
-                        if not (j == i and s0 == 0 and s1 == 0 and s2 == 0):
+                        if not (j == i and s0 == 0 and s1 == 0 and s2 == 0) and not (
+                                upper and rank_of[j] < rank_of[i]):
                             # (x_j - x_i) first: the (j, i) pair then gets the
                             # bit-exact negative vector, so near-contact gaps (and
                             # lubrication blocks) are identical from both ends
@@ -306,7 +310,8 @@ def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, grou
     return out
 
 
-def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None, n_pairs=None):
+def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None, n_pairs=None,
+                upper_by=None):
     """All periodic image pairs closer than ``cutoff``.
 
     Parameters
@@ -317,6 +322,9 @@ def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None, n_pai
     rows : (n,) int64 array of sphere indices whose pairs are wanted (default all).
     n_pairs : optional number of pairs, known from `image_pair_counts` (same positions,
         cut-off and rows): saves the counting pass of the search.
+    upper_by : optional (N,) int64 order (the matrix index of each sphere): only the pairs
+        with upper_by[j] >= upper_by[i], the upper triangle a symmetric matrix stores (the
+        upper columns of `image_pair_counts` with the same ``upper_by`` count them).
 
     Returns
     -------
@@ -332,17 +340,20 @@ def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None, n_pai
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     nc, D = _cell_geometry(L, float(cutoff), x.shape[0])
     head, nxt, cell_of = _build_cells(x, L, nc)
+    rank_of = (np.zeros(0, np.int64) if upper_by is None
+               else np.ascontiguousarray(upper_by, dtype=np.int64))
     if n_pairs is None:
         dummy_i = np.empty(0, np.int64)
         dummy_r = np.empty((0, 3), np.float64)
         n = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, True,
-                         dummy_i, dummy_i, dummy_r)
+                         dummy_i, dummy_i, dummy_r, rank_of)
     else:
         n = int(n_pairs)
     pi = np.empty(n, np.int64)
     pj = np.empty(n, np.int64)
     pr = np.empty((n, 3), np.float64)
-    found = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, False, pi, pj, pr)
+    found = _pair_search(x, L, nc, D, float(cutoff), rows, head, nxt, cell_of, False, pi, pj, pr,
+                         rank_of)
     if found != n:
         raise ValueError(f"image_pairs: n_pairs = {n} given, {found} pairs found")
     return pi, pj, pr

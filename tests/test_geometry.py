@@ -90,6 +90,14 @@ def test_image_pairs_with_a_known_count():
     assert all(np.array_equal(u, v) for u, v in zip(a, b))
     with pytest.raises(ValueError, match="n_pairs"):
         image_pairs(x, box, 4.5, rows=rows, n_pairs=n - 1)
+    # the upper triangle only (the symmetric real-space assembly): the full search filtered,
+    # in the same order, counted by the upper columns of image_pair_counts
+    order = np.random.default_rng(5).permutation(50)
+    up = order[a[1]] >= order[a[0]]
+    c = image_pair_counts(x, box, 4.5, rows, np.zeros(50, np.int64), upper_by=order)
+    u = image_pairs(x, box, 4.5, rows=rows, n_pairs=int(c[:, 1].sum()), upper_by=order)
+    assert 0 < up.sum() < up.size
+    assert all(np.array_equal(w[up], v) for w, v in zip(a, u))
 
 
 def test_layout_is_in_spatial_order_within_each_rank():
