@@ -311,9 +311,9 @@ class TerminalVelocitySolver:
                           self.inner_params.real_cutoff if self.two_level else 0.0)
             pairs = image_pairs(positions, box, cut, rows=lay.owned)
             far_pairs = pairs if shared else None
-        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
         else:
             far_pairs = None
+        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
         self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
                                     pairs=far_pairs, recip=recip)
         self.minf = self.far.mat
