@@ -24,8 +24,8 @@ from petsc4py import PETSc
 
 from .block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
                            preallocated_block_matrix)
-from .ewald_parameters import EwaldParameters, self_term
 from .distribution import spatial_order
+from .ewald_parameters import EwaldParameters, self_term
 from .geometry import Box, image_pair_counts, image_pairs, pairs_within
 
 
@@ -129,10 +129,12 @@ def assemble_real_space_spatial(layout, positions: np.ndarray, box: Box, params:
     SpMV differs.
     """
     sl = spatial_layout(layout, positions, box)
-    loc = layout.iperm[sl.owned] - layout.start
-    if np.array_equal(loc, np.arange(loc.size)):
-        # the layout is in spatial order already (`ParticleLayout.from_positions`)
+    if np.array_equal(sl.perm, layout.perm):
+        # the layout is in spatial order already (`ParticleLayout.from_positions`).  Decided
+        # on the global order, which every rank holds, so all ranks take the same branch (a
+        # rank whose own spheres happen to be in order, e.g. one sphere, must still wrap)
         return assemble_real_space(layout, positions, box, params, prefix=prefix)
+    loc = layout.iperm[sl.owned] - layout.start
     inner = assemble_real_space(sl, positions, box, params, prefix=prefix)
     n = 3 * layout.n_global
     nl = 3 * layout.n_local

@@ -84,23 +84,31 @@ def test_spatially_ordered_real_space_matches_plain():
     C = assemble_real_operator(spatial, x, box, params)
     assert C.getType() != "python"
     C.destroy()
-    A = assemble_real_space(lay, x, box, params)
-    B = assemble_real_operator(lay, x, box, params)
-    try:
-        assert B.getType() == "python"
-        v, ya, yb = lay.create_vec(), lay.create_vec(), lay.create_vec()
-        v.setArray(lay.local_from_global(np.random.default_rng(0).standard_normal((300, 3))).reshape(-1))
-        A.mult(v, ya)
-        B.mult(v, yb)
-        d = float(np.max(np.abs(ya.getArray() - yb.getArray()))) if lay.n_local else 0.0
-        s = float(np.max(np.abs(ya.getArray()))) if lay.n_local else 0.0
-        # same blocks, summed in another order
-        assert MPI.COMM_WORLD.allreduce(d, op=MPI.MAX) <= 1e-13 * MPI.COMM_WORLD.allreduce(s, op=MPI.MAX)
-        for w in (v, ya, yb):
-            w.destroy()
-    finally:
-        A.destroy()
-        B.destroy()
+    # ... and a layout whose rank 0 alone is in spatial order (on 2 ranks): every rank must
+    # still take the wrapped path together
+    from fluidbed_mpi.distribution import spatial_order
+    sp = spatial_order(x, box.L)
+    shuffled = np.random.default_rng(1).permutation(300)
+    mixed = ParticleLayout(PETSc.COMM_WORLD, owner,
+                           np.concatenate([sp[owner[sp] == 0], shuffled[owner[shuffled] != 0]]))
+    for lay in ([lay, mixed] if spatial.size > 1 else [lay]):
+        A = assemble_real_space(lay, x, box, params)
+        B = assemble_real_operator(lay, x, box, params)
+        try:
+            assert B.getType() == "python"
+            v, ya, yb = lay.create_vec(), lay.create_vec(), lay.create_vec()
+            v.setArray(lay.local_from_global(np.random.default_rng(0).standard_normal((300, 3))).reshape(-1))
+            A.mult(v, ya)
+            B.mult(v, yb)
+            d = float(np.max(np.abs(ya.getArray() - yb.getArray()))) if lay.n_local else 0.0
+            s = float(np.max(np.abs(ya.getArray()))) if lay.n_local else 0.0
+            # same blocks, summed in another order
+            assert MPI.COMM_WORLD.allreduce(d, op=MPI.MAX) <= 1e-13 * MPI.COMM_WORLD.allreduce(s, op=MPI.MAX)
+            for w in (v, ya, yb):
+                w.destroy()
+        finally:
+            A.destroy()
+            B.destroy()
 
 
 def test_fast_fft_sizes():
