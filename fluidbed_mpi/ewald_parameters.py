@@ -59,9 +59,8 @@ Units: lengths in sphere radii a, xi in 1/a, k in 1/a.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.special import erfc
@@ -370,7 +369,7 @@ def _choose_cached(L3, n_particles, tol, xi, real_cutoff, grid, support, window,
                 window=window)
     if precision == "auto":
         precision = "single" if tol >= SINGLE_PRECISION_MIN_TOL else "double"
-    return dataclasses.replace(p, precision=precision)
+    return replace(p, precision=precision)
 
 
 def choose_parameters(box_lengths, n_particles: int, tol: float = 1e-6, *, xi=None, real_cutoff=None,

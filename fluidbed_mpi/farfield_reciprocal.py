@@ -403,7 +403,7 @@ class ReciprocalEwald:
         # faults (measured at N = 1e5, 192^3, 2 ranks: the first apply took 1.2 s against
         # 0.46 s for the next ones); the arrays live as long as the operator (reused by the
         # next configurations through `recip=`), so this is a set-up cost
-        for a in list(self._real_v) + list(self._spec_v) + list(getattr(self.fft, "buffers", [])):
+        for a in list(self._real_v) + list(self._spec_v) + list(self.fft.buffers):
             a.fill(0)
         self._ext_buf = np.empty(0, self.dtype)   # extended-slab buffer, grown as needed
         self._build_multiplier()

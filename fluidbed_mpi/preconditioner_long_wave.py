@@ -279,7 +279,7 @@ def lubrication_times_modes(csr, positions, perm, box_lengths, n2):
     ``csr`` (`lubrication.assemble_lubrication(..., return_csr=True)`: global PETSc block
     columns) and the analytic modes at every sphere the rows reach (positions (N, 3) global,
     perm: PETSc block index -> sphere).  Needs no communication: each rank evaluates the
-    modes at its rows' partner spheres, owned or not (`long_wave_modes` at their centres)."""
+    modes at its rows' partner spheres, owned or not (`long_wave_mode_rows` at their centres)."""
     indptr, indices, values = csr
     ucols, cols = np.unique(indices, return_inverse=True)
     Xu, _ = long_wave_mode_rows(np.asarray(positions, float)[perm[ucols]], box_lengths, n2)
@@ -334,8 +334,8 @@ class LongWaveCorrection:
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
         self.storage = np.dtype(storage)
-        self.ZT = None                   # (K^-1 Q)^T, (n_c, 3 n_local) float32
-        self.WT = None                   # (B^T Q)^T, (n_c, 3 n_local) float32
+        self.ZT = None                   # (K^-1 Q)^T, (n_c, 3 n_local) in `storage`
+        self.WT = None                   # (B^T Q)^T, (n_c, 3 n_local) in `storage`
         self.Einv = None
         self.setup_time = 0.0            # seconds of the set-up beyond K's own (setUp)
         self.setup_times = {}
@@ -366,8 +366,7 @@ class LongWaveCorrection:
         # kept in float32 for the applies: they read W and Z once each (2 x 77 MB a rank at
         # N = 1e5 in float64), memory-bound; the products still sum in float64, so the
         # preconditioner stays one fixed linear map (K_2 with Q, B^T Q rounded to float32)
-        # (stored transposed, one mode per contiguous row: a column-major (n, m) array's
-        # transpose is exactly that, so this is only the conversion)
+        # (stored transposed, one mode per contiguous row, as `modes_dot` reads them)
         self.ZT = np.ascontiguousarray(Z.T, dtype=self.storage)
         self.WT = np.ascontiguousarray(W.T, dtype=self.storage)
         del Z, W

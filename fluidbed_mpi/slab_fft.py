@@ -4,7 +4,8 @@ The reciprocal Ewald operator transforms three real fields (the force
 components) forward and three back per apply.  Three implementations share
 one interface (``real``, ``spec``: lists of the three local arrays;
 ``real_planes``: the owned x-planes; ``spec_slices``: the local spectral block;
-``forward()``, ``backward()``, ``destroy()``):
+``buffers``: any other work arrays, for the caller to touch once at set-up;
+``forward()``, ``backward()``, ``destroy()``), in float64 or float32 (``dtype``):
 
 * `SerialFFT`, one rank: one FFTW 3-D plan per component and direction.
 * `SlabFFT`, several ranks: real space in x-slabs, spectral space in y-slabs.
@@ -177,6 +178,7 @@ class SerialFFT:
                 self._bwd.append(b)
         self.real = [f.input_array for f in self._fwd]
         self.spec = [f.output_array for f in self._fwd]
+        self.buffers = []                          # no work arrays besides real and spec
 
     def forward(self):
         for f in self._fwd:
@@ -281,7 +283,7 @@ class SlabFFT:
             self._c2r[c](normalize=True)              # -> real (destroys the r2c output)
 
     def destroy(self):
-        self._r2c = self._c2r = self._fx = self._bx = self.real = self.spec = None
+        self._r2c = self._c2r = self._fx = self._bx = self.real = self.spec = self.buffers = None
 
 
 class PencilFFT:
@@ -299,6 +301,7 @@ class PencilFFT:
         # plain ndarray views for indexing (DistArray indexing is restricted)
         self.real = [np.asarray(a) for a in self._real]
         self.spec = [np.asarray(a) for a in self._spec]
+        self.buffers = []                          # mpi4py-fft's own work arrays are internal
 
     def forward(self):
         for r, s in zip(self._real, self._spec):
