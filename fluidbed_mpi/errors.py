@@ -33,3 +33,17 @@ class SolverError(RuntimeError):
         self.reason = reason
         self.iterations = iterations
         self.residual = residual
+
+
+# Exit statuses of the ``fluidbed`` command (``run``, ``resume``, ``sweep``, ...).  A
+# scheduler script or a campaign runner tells from them how a run ended; every status but 0
+# leaves a readable trajectory and, for 3-5 and EXIT_INTERRUPTED, a checkpoint of the last
+# good state, so ``fluidbed resume FILE`` can continue.
+EXIT_OK = 0            #: finished
+EXIT_FAILURE = 1       #: an unexpected error (a bug): traceback printed
+EXIT_INPUT = 2         #: bad input (scene, options, files): message names the field
+EXIT_SOLVER = 3        #: a terminal-velocity solve failed (SolverError) after every recovery
+EXIT_COLLISION = 4     #: the collision pass could not resolve a step (CollisionError)
+EXIT_NONFINITE = 5     #: the state became non-finite (NaN/inf): the run blew up
+EXIT_INTERRUPTED = 75  #: stopped on SIGTERM/SIGUSR1/SIGINT after checkpointing (EX_TEMPFAIL):
+#:                        resume to continue; a scheduler may requeue
