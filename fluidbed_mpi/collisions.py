@@ -45,17 +45,43 @@ import numpy as np
 
 from .geometry import Box, image_pairs, wrap
 
-__all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "collision_pairs",
-           "min_gap", "CONTACT"]
+__all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "project_overlaps",
+           "collision_pairs", "min_gap", "CONTACT", "CONTACT_GAP", "CONTACT_MODES"]
 
 #: contact centre distance of two unit spheres (a)
 CONTACT = 2.0
 #: in quasi-2D, pairs whose y separation exceeds this (a) are periodic y-images, never in contact
 _QUASI2D_DY = 1e-6
+#: ``resolve_collisions(contact=...)``: event-driven elastic collisions, or the non-overlap
+#: constraint of overdamped motion
+CONTACT_MODES = ("elastic", "constraint")
+#: surface gap (a) at which the constraint leaves two spheres it separated: a resting contact.
+#: Above round-off of the positions (~1e-14 a in a box of 100 a) by far, far below anything the
+#: hydrodynamics resolves (lubrication is evaluated at gaps down to 1e-12)
+CONTACT_GAP = 1e-6
+#: the elastic pass allows ELASTIC_EVENTS_BASE + ELASTIC_EVENTS_PER_SPHERE * N_m events per
+#: sub-step before it takes the cluster for jammed and falls back to the constraint; a
+#: fluidized bed needs far fewer (thesis cell: at most a few events per sphere and step)
+ELASTIC_EVENTS_BASE = 200
+ELASTIC_EVENTS_PER_SPHERE = 50
+#: sweeps the projection may take before it gives up (CollisionError)
+PROJECTION_MAX_SWEEPS = 40000
+#: sweeps removing approach velocities at contacts (converges geometrically; what is left
+#: only makes the next sub-step's projection do a little more: positions never overlap)
+_APPROACH_SWEEPS = 500
+#: a sphere may move this far (a) in the projection before the pair list is searched again
+_PROJECTION_DRIFT = 0.5
+#: over-relaxation of the projection's first phase (1: none; > 1 converges faster in tall
+#: stacks but overshoots: an isolated pair would end farther apart than the nearest
+#: configuration), and its sweeps before the second phase is tried
+_PROJECTION_OMEGA = 1.0
+_PROJECTION_PHASE1_SWEEPS = 20000
+_DEBUG = False
 
 
 class CollisionError(RuntimeError):
-    """The event loop did not finish (more events in one sub-step than ``max_events``)."""
+    """The hard-core constraint could not be resolved in one sub-step (the projection did not
+    converge)."""
 
 
 @dataclass
@@ -70,6 +96,10 @@ class CollisionResult:
     mobile : int -- mobile-mobile collisions
     fixed : int -- mobile-fixed collisions
     searches : int -- pair searches (1 unless a collision raised a speed above the bound)
+    mode : "elastic" (events) or "constraint" (overlap projection: St = 0, or a fallback)
+    fallback : the elastic pass found a jammed cluster and the constraint resolved the sub-step
+    corrections : pair corrections of the projection (0 in elastic mode)
+    sweeps : projection sweeps (0 in elastic mode)
     """
 
     positions: np.ndarray
@@ -78,6 +108,10 @@ class CollisionResult:
     mobile: int
     fixed: int
     searches: int
+    mode: str = "elastic"
+    fallback: bool = False
+    corrections: int = 0
+    sweeps: int = 0
 
     @property
     def total(self) -> int:
@@ -231,6 +265,130 @@ def _event_loop(p, w, cv, use_c, n_mobile, pi, pj, shift, adj_ptr, adj, h, vmax2
     return status
 
 
+@numba.njit(cache=True, inline="always")
+def _moved2(p, p0, a):
+    """Squared distance of sphere ``a`` from its position ``p0[a]``."""
+    d0 = p[a, 0] - p0[a, 0]
+    d1 = p[a, 1] - p0[a, 1]
+    d2 = p[a, 2] - p0[a, 2]
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+@numba.njit(cache=True)
+def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, max_sweeps,
+                      p0, drift_max, out):
+    """Gauss-Seidel projection of ``p`` (in place) onto ``|r_k| >= d_ok`` for every pair k.
+
+    A pair closer than ``d_ok`` is set to the centre distance ``target`` (slightly above
+    2) along its line of centres: a mobile-mobile pair moves half each way (the move
+    conserves the pair's centroid), a mobile-fixed pair moves the mobile sphere alone.  Sweeps
+    repeat until one finds no pair below ``d_ok`` (converged), ``max_sweeps`` are used, or a
+    sphere is more than ``drift_max`` from where the pair list was built (``p0``; the caller
+    then re-searches pairs).
+
+    ``omega`` > 1 over-relaxes each correction (projected SOR; 1 in use, see
+    _PROJECTION_OMEGA); the pairs are swept in ``order`` (bottom-up by the height of their lower
+    sphere, the direction in which a stack pressed into the fixed layer must be lifted: a stack
+    needs a number of sweeps that grows with its height).
+
+    Returns 0 converged, 1 re-search needed, 2 not converged.  out[0] += sweeps,
+    out[1] += corrections, out[2] = the largest overlap ``2 - |r|`` seen in the last sweep.
+    """
+    npair = pi.shape[0]
+    for sweep in range(max_sweeps):
+        worst = 0.0
+        for q in range(npair):
+            k = order[q]
+            i = pi[k]
+            j = pj[k]
+            r0 = p[j, 0] + shift[k, 0] - p[i, 0]
+            r1 = p[j, 1] + shift[k, 1] - p[i, 1]
+            r2 = p[j, 2] + shift[k, 2] - p[i, 2]
+            d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            if d >= d_ok:
+                continue
+            if d < 1e-12:               # coincident centres (never from a sub-step's move):
+                r2 = d = 1e-12          # separate them vertically
+            if 2.0 - d > worst:
+                worst = 2.0 - d
+            out[1] += 1
+            push = omega * (target - d) / d
+            if j < n_mobile:
+                hp = 0.5 * push
+                for c in range(3):
+                    rc = r0 if c == 0 else (r1 if c == 1 else r2)
+                    p[i, c] -= hp * rc
+                    p[j, c] += hp * rc
+                if _moved2(p, p0, j) > drift_max * drift_max:
+                    out[0] += sweep + 1
+                    out[2] = worst
+                    return 1
+            else:
+                for c in range(3):
+                    rc = r0 if c == 0 else (r1 if c == 1 else r2)
+                    p[i, c] -= push * rc
+            if _moved2(p, p0, i) > drift_max * drift_max:
+                out[0] += sweep + 1
+                out[2] = worst
+                return 1
+        out[2] = worst
+        if worst == 0.0:
+            out[0] += sweep + 1
+            return 0
+    out[0] += max_sweeps
+    return 2
+
+
+@numba.njit(cache=True)
+def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps):
+    """Perfectly inelastic normal contacts for the carried velocities ``cv`` (in place).
+
+    For every pair closer than ``contact`` (centre distance) whose carried velocities
+    approach along the line of centres n, the approaching normal component is removed: a
+    mobile pair gets the common normal velocity (momentum conserved, energy lost), a sphere on
+    a fixed one loses its normal velocity into it.  Gauss-Seidel sweeps until no contact
+    approaches (a pair's change can make a neighbour's contact approach again).
+    Returns the sweeps used (``max_sweeps + 1`` if not settled; the remainder is then left).
+    """
+    npair = pi.shape[0]
+    for sweep in range(max_sweeps):
+        changed = False
+        for k in range(npair):
+            i = pi[k]
+            j = pj[k]
+            r0 = p[j, 0] + shift[k, 0] - p[i, 0]
+            r1 = p[j, 1] + shift[k, 1] - p[i, 1]
+            r2 = p[j, 2] + shift[k, 2] - p[i, 2]
+            d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            if d >= contact:
+                continue
+            n0 = r0 / d
+            n1 = r1 / d
+            n2 = r2 / d
+            if j < n_mobile:
+                dn = ((cv[j, 0] - cv[i, 0]) * n0 + (cv[j, 1] - cv[i, 1]) * n1
+                      + (cv[j, 2] - cv[i, 2]) * n2)
+                if dn < -1e-15:
+                    h = 0.5 * dn
+                    cv[i, 0] += h * n0
+                    cv[i, 1] += h * n1
+                    cv[i, 2] += h * n2
+                    cv[j, 0] -= h * n0
+                    cv[j, 1] -= h * n1
+                    cv[j, 2] -= h * n2
+                    changed = True
+            else:
+                cn = cv[i, 0] * n0 + cv[i, 1] * n1 + cv[i, 2] * n2
+                if cn > 1e-15:
+                    cv[i, 0] -= cn * n0
+                    cv[i, 1] -= cn * n1
+                    cv[i, 2] -= cn * n2
+                    changed = True
+        if not changed:
+            return sweep + 1
+    return max_sweeps + 1
+
+
 def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
     """CSR list of the pairs of each mobile sphere (as i or as mobile j)."""
     ends = np.concatenate([pi, pj])
@@ -244,11 +402,101 @@ def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
     return adj_ptr, adj
 
 
+def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None = None, *,
+                     quasi2d: bool = False, carried: np.ndarray | None = None,
+                     max_sweeps: int = PROJECTION_MAX_SWEEPS):
+    """Nearest non-overlapping configuration to ``x_mobile`` (overdamped hard-core constraint).
+
+    The hard-core constraint of overdamped (St = 0) motion: the proposed end positions of a
+    sub-step are moved, pair by pair along the lines of centres, until no two spheres overlap
+    (Gauss-Seidel projection, as in the hard-sphere Brownian dynamics of Heyes & Melrose, J.
+    Non-Newt. Fluid Mech. 46 (1993) 1).  A pair found overlapping is set to the centre distance
+    ``2 + CONTACT_GAP`` (a resting contact, not a bounce); a mobile-mobile pair moves half each
+    way, so the projection conserves the pair's centroid; fixed spheres never move.  Each
+    correction only separates spheres, so, unlike a sequence of elastic bounces, the work is
+    bounded: a sweep costs O(pairs), and a jammed heap resting on the fixed layer converges in
+    a number of sweeps that grows with the number of stacked layers, not with the number of
+    contacts.
+
+    ``carried`` (N_m, 3), if given, gets perfectly inelastic normal contacts: every pair left in
+    contact (centre distance below ``2 + 2 CONTACT_GAP``) whose carried velocities approach
+    loses the approaching normal component (momentum of a mobile pair conserved, energy not),
+    in at most ``_APPROACH_SWEEPS`` Gauss-Seidel sweeps (in a jammed heap a small remainder
+    can be left: the next sub-step's projection takes care of it).
+
+    Returns ``(positions (N_m, 3) unwrapped, carried or None, corrections, sweeps)``.
+    Raises `CollisionError` if the projection has not converged in ``max_sweeps`` sweeps.
+    """
+    x0 = np.ascontiguousarray(x_mobile, dtype=np.float64)
+    nm = x0.shape[0]
+    xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
+    cv = None if carried is None else np.array(carried, dtype=np.float64, copy=True)
+    if quasi2d and cv is not None:
+        cv[:, 1] = 0.0
+    counts = np.zeros(3)
+    x = x0.copy()
+    cutoff = CONTACT + 2.0 * _PROJECTION_DRIFT + 2.0 * CONTACT_GAP
+    sweeps_left = int(max_sweeps)
+    # Two phases, the second entered when the first has not converged in its sweeps:
+    # 1. sweeps leaving separated pairs CONTACT_GAP apart;
+    # 2. plain sweeps to contact itself, accepting round-off overlaps (2e-12 a, as the input
+    #    checks do): a closed chain of contacts that fits its periodic box exactly (a row of 17
+    #    spheres in Lx = 34) cannot have every gap > 0, its gaps sum to zero.
+    phases = ((_PROJECTION_OMEGA, CONTACT + CONTACT_GAP, CONTACT, _PROJECTION_PHASE1_SWEEPS),
+              (1.0, CONTACT, CONTACT * (1.0 - 1e-12), sweeps_left))
+    phase = 0
+    omega, target, d_ok, phase_left = phases[0]
+    status = 0
+    while nm:
+        xw = wrap(x, box)
+        x_all = np.ascontiguousarray(np.vstack([xw, xf]))
+        pi, pj, shift = collision_pairs(x_all, nm, box, cutoff, quasi2d)
+        shift = np.ascontiguousarray(shift)
+        # pairs bottom-up by the height of their lower sphere
+        order = np.argsort(np.minimum(x_all[pi, 2], x_all[pj, 2] + shift[:, 2]),
+                           kind="stable").astype(np.int64)
+        p = x_all.copy()
+        used0 = counts[0]
+        status = _project_overlaps(p, nm, pi, pj, shift, order, omega, target, d_ok,
+                                   min(phase_left, sweeps_left), x_all, _PROJECTION_DRIFT,
+                                   counts)
+        used = int(counts[0] - used0)
+        sweeps_left -= used
+        phase_left -= used
+        x = x + (p[:nm] - xw)
+        if quasi2d:
+            x[:, 1] = x0[:, 1]
+        if status == 0 or sweeps_left <= 0:
+            break
+        if status == 2 or phase_left <= 0:
+            if _DEBUG:
+                print("phase", phase, "not converged after", int(counts[0]), "sweeps, worst", counts[2])
+            if phase == len(phases) - 1:
+                break
+            phase += 1
+            omega, target, d_ok, phase_left = phases[phase]
+    if status != 0:
+        raise CollisionError(
+            f"overlap projection: {int(counts[0])} sweeps did not separate every pair (largest "
+            f"overlap left {counts[2]:.3g} a); lower time.max_displacement or time.dt")
+    if cv is not None and nm:
+        xw = wrap(x, box)
+        x_all = np.ascontiguousarray(np.vstack([xw, xf]))
+        pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
+        c_all = np.ascontiguousarray(np.vstack([cv, np.zeros((xf.shape[0], 3))]))
+        _remove_approach(x_all, c_all, nm, pi, pj, np.ascontiguousarray(shift),
+                         CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS)
+        cv = c_all[:nm].copy()
+    if quasi2d:
+        x[:, 1] = x0[:, 1]
+    return x, cv, int(counts[1]), int(counts[0])
+
+
 def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, box: Box,
                        x_fixed: np.ndarray | None = None, *, quasi2d: bool = False,
-                       carried: np.ndarray | None = None,
+                       carried: np.ndarray | None = None, contact: str = "elastic",
                        max_events: int | None = None) -> CollisionResult:
-    """Move the mobile spheres ballistically for ``dt`` with elastic hard-core collisions.
+    """Move the mobile spheres along straight paths for ``dt`` without any overlap.
 
     Parameters
     ----------
@@ -262,21 +510,32 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
     quasi2d : motion in the x-z plane (y components of the velocities are ignored)
     carried : (N_m, 3) or None -- velocities that receive the same normal exchange/reflection
         at each collision (the physical U of the integrator)
-    max_events : limit on events in this pass (default ``1000 + 200 N_m``)
+    contact : ``"elastic"`` -- event-driven elastic collisions (inertial motion, St > 0); if a
+        jammed cluster needs more than ``max_events`` events, the sub-step is redone with the
+        constraint below and ``CollisionResult.fallback`` is set (counted by the simulation).
+        ``"constraint"`` -- overdamped motion (St = 0), where an elastic bounce has no
+        meaning: the end positions are projected onto the non-overlap set
+        (`project_overlaps`), contacts are kept at rest.
+    max_events : events allowed in the elastic pass (default ``ELASTIC_EVENTS_BASE +
+        ELASTIC_EVENTS_PER_SPHERE N_m``)
 
     Returns a `CollisionResult`; ``positions`` are start + displacement, not wrapped.
     """
+    if contact not in CONTACT_MODES:
+        raise ValueError(f"contact = {contact!r}: allowed values are {CONTACT_MODES}")
     x0 = np.ascontiguousarray(x_mobile, dtype=np.float64)
     nm = x0.shape[0]
     w = np.array(velocities, dtype=np.float64, copy=True).reshape(nm, 3)
-    cv = (np.zeros((nm, 3)) if carried is None else
-          np.array(carried, dtype=np.float64, copy=True).reshape(nm, 3))
     if quasi2d:
         w[:, 1] = 0.0
+    if contact == "constraint":
+        return _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, fallback=False)
+    cv = (np.zeros((nm, 3)) if carried is None else
+          np.array(carried, dtype=np.float64, copy=True).reshape(nm, 3))
     xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
     nf = xf.shape[0]
     if max_events is None:
-        max_events = 1000 + 200 * nm
+        max_events = ELASTIC_EVENTS_BASE + ELASTIC_EVENTS_PER_SPHERE * nm
     counts = np.zeros(3)
     x = x0.copy()
     t_left = float(dt)
@@ -294,19 +553,33 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
         p = x_all.copy()
         status = _event_loop(p, w_all, c_all, carried is not None, nm, pi, pj,
                              np.ascontiguousarray(shift), adj_ptr, adj, t_left,
-                             (vmax * (1.0 + 1e-12)) ** 2, int(max_events), counts)
+                             (vmax * (1.0 + 1e-12)) ** 2,
+                             max(1, int(max_events - counts[0] - counts[1])), counts)
         x = x + (p[:nm] - xw)
         w = w_all[:nm].copy()
         cv = c_all[:nm].copy()
         if status == 2:
-            raise CollisionError(
-                f"collision pass: more than {max_events} events in one sub-step of {dt!r} "
-                "a/U0 (a jammed cluster?); lower time.max_displacement or time.dt")
+            # a jammed cluster (resting contacts re-bouncing without end): redo the whole
+            # sub-step as a non-overlap constraint with resting contacts
+            w0 = np.array(velocities, dtype=np.float64, copy=True).reshape(nm, 3)
+            if quasi2d:
+                w0[:, 1] = 0.0
+            return _constrained(x0, w0, dt, box, x_fixed, quasi2d, carried, fallback=True)
         if status == 0:
             break
         t_left -= float(counts[2])
     return CollisionResult(positions=x, velocities=w, carried=None if carried is None else cv,
                            mobile=int(counts[0]), fixed=int(counts[1]), searches=searches)
+
+
+def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback):
+    """The sub-step as a non-overlap constraint: project ``x0 + w dt`` (`project_overlaps`)."""
+    x1, cv, corrections, sweeps = project_overlaps(x0 + w * dt, box, x_fixed,
+                                                   quasi2d=quasi2d, carried=carried)
+    wv = (x1 - x0) / dt if dt > 0.0 else np.zeros_like(x0)
+    return CollisionResult(positions=x1, velocities=wv, carried=cv, mobile=0, fixed=0,
+                           searches=1, mode="constraint", fallback=fallback,
+                           corrections=corrections, sweeps=sweeps)
 
 
 def min_gap(positions: np.ndarray, box: Box, fixed: np.ndarray | None = None,

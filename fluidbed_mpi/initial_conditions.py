@@ -22,15 +22,19 @@ Mobile spheres (``particles.init``)
     ``"file"``: a ``.npy`` array ``(n_mobile, 3)`` (mobile spheres only) or ``(n_total, 3)``
     (the fixed rows must then match the layer built from the scene); wrapped into the box.
     ``"settled"``: ``"random"``, then settled by the model itself at ``u_inf = 0`` and St = 0
-    (pure Stokesian dynamics, `settle`), as in the thesis, until the mean terminal speed is
-    below ``SETTLE_TOL``, the bed height is steady, or ``SETTLE_MAX_STEPS`` steps are done (a
-    bounded cost, logged).
+    (pure Stokesian dynamics, `settle_bed`), as in the thesis, until the mean terminal speed is
+    below ``SETTLE_TOL`` or ``SETTLE_MAX_STEPS`` steps are done (a bounded cost; how it ended
+    is logged and recorded); cached per scene (`settle_cache_dir`).
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import math
+import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +45,8 @@ from .geometry import Box, image_pairs, wrap
 from .packing import random_hard_spheres
 
 __all__ = ["initial_positions", "fixed_layer_positions", "mobile_positions", "settle",
-           "LATTICE_SPACING", "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT",
-           "SETTLE_MAX_DISPLACEMENT", "SETTLE_HEIGHT_TOL", "SETTLE_WINDOW"]
+           "settle_bed", "SettleResult", "settle_cache_dir", "settle_key", "LATTICE_SPACING",
+           "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT", "SETTLE_MAX_DISPLACEMENT"]
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +60,9 @@ SETTLE_MAX_STEPS = 200
 #: are exact at any step, and only the end state (a packed bed) matters, so both are coarse
 SETTLE_DT = 1.0
 SETTLE_MAX_DISPLACEMENT = 0.5
-#: "settled": also stop when the mean height of the mobile spheres changed by less than
-#: SETTLE_HEIGHT_TOL (a) over the last SETTLE_WINDOW steps: the bed has stopped compacting.
-#: (Elastic collisions keep every contact gap open by about the relative move of a step, so
-#: a bed resting on the fixed layer creeps down with mean |V| ~ 0.1 instead of reaching 1e-3:
-#: the load is carried only by lubrication.  The height criterion is what ends a real bed.)
-SETTLE_HEIGHT_TOL = 0.05
-SETTLE_WINDOW = 10
+#: "settled": version of the settling algorithm, part of the cache key (bump when the
+#: settled bed of a scene changes: 2 = the non-overlap constraint replaced elastic bounces)
+SETTLE_VERSION = 2
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
 SETTLE_MIN_TOL = 1e-3
 
@@ -225,14 +225,22 @@ def _from_file(scene: Scene, xf: np.ndarray) -> np.ndarray:
     return wrap(a, box)
 
 
-def mobile_positions(scene: Scene, comm=None) -> np.ndarray:
-    """Initial centres of the mobile spheres, ``(n_mobile, 3)`` float64 (see module doc)."""
+def mobile_positions(scene: Scene, comm=None, *, progress=None, settle_record=None
+                     ) -> np.ndarray:
+    """Initial centres of the mobile spheres, ``(n_mobile, 3)`` float64 (see module doc).
+
+    ``init = "settled"``: ``progress`` is passed to `settle_bed`; ``settle_record`` (a dict),
+    if given, receives `SettleResult.record`.
+    """
     xf = fixed_layer_positions(scene)
     init = scene.particles.init
     if init == "random" or init == "settled":
         xm = _random(scene, xf)
         if init == "settled" and scene.particles.n_mobile:
-            xm = settle(scene, xm, xf, comm)
+            res = settle_bed(scene, xm, xf, comm, progress=progress)
+            if settle_record is not None:
+                settle_record.update(res.record())
+            xm = res.positions
         return xm
     if init == "lattice":
         return _lattice(scene)
@@ -242,14 +250,16 @@ def mobile_positions(scene: Scene, comm=None) -> np.ndarray:
                      "file")
 
 
-def initial_positions(scene: Scene, comm=None) -> tuple[np.ndarray, np.ndarray]:
+def initial_positions(scene: Scene, comm=None, *, progress=None, settle_record=None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """``(positions (N_total, 3) float64, fixed (N_total,) bool)``: mobile first, then fixed.
 
-    Identical on every rank; ``comm`` is only used (collectively) by ``init = "settled"``.
+    Identical on every rank; ``comm`` is only used (collectively) by ``init = "settled"``
+    (``progress`` and ``settle_record`` as in `mobile_positions`).
     Raises `InputError` naming the field when the placement is impossible or overlaps.
     """
     xf = fixed_layer_positions(scene)
-    xm = mobile_positions(scene, comm)
+    xm = mobile_positions(scene, comm, progress=progress, settle_record=settle_record)
     x = np.ascontiguousarray(np.vstack([xm, xf]), dtype=np.float64)
     fixed = np.r_[np.zeros(xm.shape[0], bool), np.ones(xf.shape[0], bool)]
     box = Box(scene.box.size)
@@ -273,22 +283,138 @@ def _check_no_overlap(x: np.ndarray, fixed: np.ndarray, box: Box, scene: Scene) 
                             if scene.particles.init == "file" else ""))
 
 
-def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
-           max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL) -> np.ndarray:
+@dataclasses.dataclass
+class SettleResult:
+    """How a settling run ended (recorded in the trajectory's ``run_info_json``).
+
+    Attributes
+    ----------
+    positions : (N_mobile, 3) float64 -- settled centres (a)
+    status : str -- why it stopped (``converged: ...`` or ``step budget reached: ...``)
+    converged : bool -- mean terminal speed below the target
+    steps : int -- settling steps of ``SETTLE_DT`` (0 when read from the cache)
+    t : float -- settling time (a/U0)
+    mean_speed : float -- final (1/N) sum |V_a| (U0)
+    tol : float -- its target (U0)
+    height : float -- final mean height of the mobile spheres above the fixed layer (a)
+    solves : int -- resistance solves
+    wall_time : float -- seconds (of the run that settled it, also when cached)
+    cache_file : str -- where the settled bed is cached ("" when caching is off)
+    from_cache : bool -- this run read the bed from the cache instead of settling it
+    """
+
+    positions: np.ndarray
+    status: str
+    converged: bool
+    steps: int
+    t: float
+    mean_speed: float
+    tol: float
+    height: float
+    solves: int
+    wall_time: float
+    cache_file: str = ""
+    from_cache: bool = False
+
+    def record(self) -> dict:
+        """The JSON-serialisable outcome (everything but the positions)."""
+        d = dataclasses.asdict(self)
+        d.pop("positions")
+        return d
+
+
+def settle_cache_dir() -> Path | None:
+    """Folder of the settled-bed cache: ``$FLUIDBED_CACHE_DIR`` if set (``""`` or ``"off"``
+    turns caching off), else ``$XDG_CACHE_HOME/fluidbed_mpi/settled`` (``~/.cache/...``)."""
+    env = os.environ.get("FLUIDBED_CACHE_DIR")
+    if env is not None:
+        return None if env.strip() in ("", "off", "0") else Path(env) / "settled"
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "fluidbed_mpi" / "settled"
+
+
+def settle_key(scene: Scene, max_steps: int, tol: float) -> str:
+    """Hash of everything the settled bed depends on (and nothing it does not: u_inf, St, the
+    time section and the output are not used by the settling run)."""
+    d = scene.to_dict()
+    keyed = {"version": SETTLE_VERSION, "box": d["box"], "fixed_layer": d["fixed_layer"],
+             "particles": {k: v for k, v in d["particles"].items() if k not in ("init", "file")},
+             "physics": {k: d["physics"][k] for k in ("hydrodynamics", "lubrication", "motion",
+                                                      "gravity")},
+             "accuracy": d["accuracy"], "solver_method": d["solver"]["method"],
+             "settle": [SETTLE_DT, SETTLE_MAX_DISPLACEMENT, SETTLE_MIN_TOL, int(max_steps),
+                        float(tol)]}
+    text = json.dumps(keyed, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def _read_cache(path: Path, nm: int):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            x = np.array(z["positions"], np.float64)
+            rec = json.loads(str(z["record"]))
+        if x.shape == (nm, 3) and np.all(np.isfinite(x)):
+            return x, rec
+    except Exception as exc:   # a damaged cache entry is settled again, never trusted
+        log.warning("settled-bed cache %s unreadable (%s): settling again", path, exc)
+    return None
+
+
+def _write_cache(path: Path, res: "SettleResult") -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, positions=res.positions, record=json.dumps(res.record()))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:     # a cache is a convenience: a read-only home costs a re-settle
+        log.warning("settled-bed cache %s not written: %s", path, exc)
+
+
+def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
+               max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
+               progress=None, cache: bool = True) -> SettleResult:
     """Let the mobile spheres settle under gravity with the model itself (u_inf = 0, St = 0).
 
-    Pure Stokesian dynamics (exp1, U = V) with the scene's hydrodynamics, elastic collisions,
-    steps of ``SETTLE_DT`` split so that no sphere moves more than ``SETTLE_MAX_DISPLACEMENT``
-    per sub-step.  Stops when ``mean_a |V_a| < tol``, when the mean height has changed by less
-    than ``SETTLE_HEIGHT_TOL`` over ``SETTLE_WINDOW`` steps, or after ``max_steps`` steps; logs
-    one line either way.  Deterministic (no wall-clock budget), so all ranks stop together.
+    Pure Stokesian dynamics (exp1, U = V) with the scene's hydrodynamics; the hard core is the
+    non-overlap constraint of overdamped motion (`collisions.project_overlaps`: spheres come
+    to rest on each other, no bounces); steps of ``SETTLE_DT`` split so that no sphere moves
+    more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: the mean terminal speed
+    ``(1/N) sum_a |V_a|`` below ``tol`` (converged), else the step budget ``max_steps`` ends it
+    (status says so, ``converged`` False, a warning is logged).  Deterministic, so all ranks
+    stop together.
+
+    ``progress(dict)``, if given, is called on rank 0 after every step with ``step``,
+    ``max_steps``, ``t``, ``mean_speed``, ``tol``, ``height``.  With ``cache`` the settled bed
+    is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
+    gets rank 0's bytes), so the next run of the same scene does not settle again.
     """
     from .simulation import Simulation, State   # the dynamics drives the settling
 
     if comm is None:
         from petsc4py import PETSc
         comm = PETSc.COMM_WORLD
+    mcomm = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
+    rank0 = mcomm.Get_rank() == 0
     s = scene
+    nm = x_mobile.shape[0]
+    folder = settle_cache_dir() if cache else None
+    path = None if folder is None else folder / f"{settle_key(s, max_steps, tol)}.npz"
+    hit = None
+    if path is not None:
+        hit = _read_cache(path, nm) if (rank0 and path.exists()) else None
+        hit = mcomm.bcast(hit, root=0)
+    if hit is not None:
+        x, rec = hit
+        rec = dict(rec, cache_file=str(path), from_cache=True)
+        res = SettleResult(positions=x, **{k: rec[k] for k in rec if k != "positions"})
+        if rank0:
+            log.info("settled initial bed read from the cache %s (%s after %d steps)", path,
+                     res.status, res.steps)
+        return res
+    t_start = time.perf_counter()
     settle_scene = dataclasses.replace(
         s,
         physics=dataclasses.replace(s.physics, u_inf=0.0, stokes=0.0, collisions=True),
@@ -297,32 +423,44 @@ def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
                                  t_end=max(SETTLE_DT, max_steps * SETTLE_DT),
                                  max_displacement=SETTLE_MAX_DISPLACEMENT),
         particles=dataclasses.replace(s.particles, init="random"))
-    nm = x_mobile.shape[0]
     x = np.vstack([x_mobile, x_fixed])
     fixed = np.r_[np.zeros(nm, bool), np.ones(x_fixed.shape[0], bool)]
     state0 = State(step=0, t=0.0, positions=wrap(x, Box(s.box.size)), U=np.zeros((nm, 3)),
                    V=None, fixed=fixed)
     sim = Simulation(settle_scene, comm=comm, state=state0, log_steps=False)
-    mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
-    heights = [sim.height()]
-    steps = 0
-    status = "converged: mean |V| below target"
-    while mean_v >= tol:
-        if steps >= max_steps:
-            status = "step budget reached"
-            break
-        if (len(heights) > SETTLE_WINDOW
-                and abs(heights[-1] - heights[-1 - SETTLE_WINDOW]) < SETTLE_HEIGHT_TOL):
-            status = (f"bed height steady: changed < {SETTLE_HEIGHT_TOL:g} a over the last "
-                      f"{SETTLE_WINDOW} steps")
-            break
-        sim.step()
-        steps += 1
+    try:
         mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
-        heights.append(sim.height())
-    sim.close()
-    if _rank0(comm):
-        log.info("settled initial bed: %s after %d steps of %g a/U0 (t = %g), mean |V| = %.3e U0 "
-                 "(target %.1e), %d solves, mean height %.3f a", status, steps, SETTLE_DT,
-                 sim.state.t, mean_v, tol, sim.total_solves, float(sim.state.positions[:nm, 2].mean()))
-    return np.ascontiguousarray(sim.state.positions[:nm])
+        steps = 0
+        while mean_v >= tol and steps < max_steps:
+            sim.step()
+            steps += 1
+            mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
+            if progress is not None and rank0:
+                progress({"step": steps, "max_steps": int(max_steps), "t": sim.state.t,
+                          "mean_speed": mean_v, "tol": float(tol), "height": sim.height()})
+    finally:
+        sim.close()
+    converged = mean_v < tol
+    status = (f"converged: mean |V| = {mean_v:.3g} U0 below {tol:g}" if converged else
+              f"step budget reached: {max_steps} steps, mean |V| = {mean_v:.3g} U0 still above "
+              f"{tol:g}")
+    res = SettleResult(positions=np.ascontiguousarray(sim.state.positions[:nm]), status=status,
+                       converged=converged, steps=steps, t=float(sim.state.t),
+                       mean_speed=mean_v, tol=float(tol), height=float(sim.height()),
+                       solves=int(sim.total_solves),
+                       wall_time=float(mcomm.bcast(time.perf_counter() - t_start, root=0)),
+                       cache_file="" if path is None else str(path))
+    if rank0:
+        (log.info if converged else log.warning)(
+            "settled initial bed: %s after %d steps of %g a/U0 (t = %g), %d solves, mean height "
+            "%.3f a, %.1f s", status, steps, SETTLE_DT, res.t, res.solves, res.height,
+            res.wall_time)
+        if path is not None:
+            _write_cache(path, res)
+    return res
+
+
+def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
+           max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL) -> np.ndarray:
+    """The settled centres ``(N_mobile, 3)`` of `settle_bed` (uncached)."""
+    return settle_bed(scene, x_mobile, x_fixed, comm, max_steps, tol, cache=False).positions

@@ -169,6 +169,9 @@ class Simulation:
         self.stokes = float(ph.stokes)
         self.quasi2d = ph.motion == "quasi2d"
         self.collisions = bool(ph.collisions)
+        self.contact = "constraint" if self.stokes == 0.0 else "elastic"
+        self._contact_fallbacks = 0           # elastic sub-steps resolved by the constraint
+        self._contact_corrections = 0         # pair corrections of the constraint
         self.u_inf = np.array([0.0, 0.0, float(ph.u_inf)])
         self.total_solves = 0
         if scene.solver.options.strip():
@@ -319,8 +322,13 @@ class Simulation:
         return z0 + c * (z0 - self._guess_prev)
 
     def _collide(self, x0: np.ndarray, dx: np.ndarray, h: float, carried=None):
-        return resolve_collisions(x0, dx / h, h, self.box, self.x_fixed, quasi2d=self.quasi2d,
-                                  carried=carried)
+        # St = 0: no inertia, an elastic bounce means nothing; the hard core is a non-overlap
+        # constraint on the overdamped move (resting contacts stay at rest)
+        res = resolve_collisions(x0, dx / h, h, self.box, self.x_fixed, quasi2d=self.quasi2d,
+                                 carried=carried, contact=self.contact)
+        self._contact_fallbacks += int(res.fallback)
+        self._contact_corrections += res.corrections
+        return res
 
     def _velocity_field(self, x0: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """V(x) for the scheme's stage positions, which start from the sub-step start ``x0``."""
