@@ -22,8 +22,14 @@ reach the PETSc options database before any PETSc object is created (``petsc4py.
 PETSc is not yet initialised; otherwise, since importing this package already initialised it,
 they are inserted into the options database, which every ``setFromOptions()`` reads).
 
-Run under MPI as ``mpirun -n 4 fluidbed run thesis_cell``. Exit status: 0 success, 2 bad input
-(message on stderr, no traceback), 1 any other failure.
+Run under MPI as ``mpirun -n 4 fluidbed run thesis_cell``. Exit status (``errors.EXIT_*``): 0
+finished, 2 bad input (message on stderr, no traceback), 3 a solve failed, 4 the collision pass
+failed, 5 the state became non-finite (each: one message on rank 0, the last good state
+checkpointed, the trajectory's ``run_status`` says how it ended; ``--verbose`` adds the
+traceback), 75 stopped by SIGTERM/SIGUSR1/SIGINT after the current step, checkpointed (resume to
+continue), 1 an unexpected error (a bug: traceback).  A scene with ``particles.init =
+"settled"`` is settled first, as its own stage with its own progress lines; the settled bed is
+cached (``initial_conditions.settle_cache_dir``), so the next run of the scene starts at once.
 """
 
 from __future__ import annotations
@@ -312,38 +318,188 @@ def _final_outputs(scene: Any, path: Path, rank: int) -> None:
             _say(rank, f"plots failed: {type(exc).__name__}: {exc}")
 
 
+class RunStopped(Exception):
+    """A run ended early, cleanly: ``status`` is the exit status, ``message`` the one line
+    rank 0 prints (the trajectory's ``run_status`` says the same)."""
+
+    def __init__(self, status: int, message: str, cause: BaseException | None = None):
+        super().__init__(message)
+        self.status = status
+        self.message = message
+        self.cause = cause
+
+
+class StopRequest:
+    """SIGTERM, SIGUSR1 and SIGINT ask a run to stop at the end of its current step.
+
+    The handler only sets a flag; `requested` is collective (an allreduce, once per step), so
+    every rank stops after the same step, writes the same checkpoint and exits with
+    `EXIT_INTERRUPTED`.  Under ``mpirun`` send SIGUSR1 (Open MPI forwards it to every rank
+    and lets them run; its own SIGTERM handling kills the ranks about a second later); a
+    scheduler's pre-emption signal (Slurm ``--signal=USR1@120``, PBS ``qsig -s USR1``) is the
+    way to stop before a wall-time limit.  The previous handlers come back on `restore`.
+    """
+
+    SIGNALS = ("SIGTERM", "SIGUSR1", "SIGINT")
+
+    def __init__(self, comm: Any):
+        self.comm = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
+        self.signal_name: str | None = None
+        self._old: dict[int, Any] = {}
+        for name in self.SIGNALS:
+            sig = getattr(signal, name, None)
+            if sig is not None:
+                try:
+                    self._old[sig] = signal.signal(sig, self._handle)
+                except ValueError:       # not the main thread (e.g. an embedding caller)
+                    pass
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal_name is None:
+            self.signal_name = signal.Signals(signum).name
+
+    def requested(self) -> bool:
+        """True on every rank if any rank has received a stop signal (collective)."""
+        from mpi4py import MPI
+        local = 1 if self.signal_name is not None else 0
+        if self.comm.Get_size() == 1:
+            return bool(local)
+        return bool(self.comm.allreduce(local, op=MPI.MAX))
+
+    def name(self) -> str:
+        from mpi4py import MPI
+        names = self.comm.allgather(self.signal_name)
+        return next((n for n in names if n), "a signal")
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+
+
+def _settle_progress(rank: int) -> Any:
+    """Progress of the settling stage on rank 0: a line per step on a terminal, else one
+    every 10 steps (and the first)."""
+    if rank != 0:
+        return None
+    tty = sys.stdout.isatty()
+    t0 = time.perf_counter()
+
+    def show(d: dict) -> None:
+        line = (f"[{PROG}] settling: step {d['step']}/{d['max_steps']} (t = {d['t']:g} a/U0), "
+                f"mean |V| = {d['mean_speed']:.3g} U0 (stops below {d['tol']:g}), "
+                f"H = {d['height']:.2f} a, {_hms(time.perf_counter() - t0)}")
+        if tty:
+            print("\r" + line.ljust(110), end="", flush=True)
+        elif d["step"] == 1 or d["step"] % 10 == 0:
+            print(line, flush=True)
+    return show
+
+
+def _initial_state(scene: Any, comm: Any, rank: int) -> tuple[Any, dict]:
+    """The scene's initial state (settled first when the scene asks for it), and its record."""
+    import numpy as np
+
+    from .initial_conditions import initial_positions
+    from .simulation import State
+    record: dict = {}
+    if scene.particles.init == "settled":
+        _say(rank, "settling the bed first (u_inf = 0, St = 0; cached per scene)")
+    x, fixed = initial_positions(scene, comm, progress=_settle_progress(rank),
+                                 settle_record=record)
+    if record and rank == 0:
+        if sys.stdout.isatty():
+            print(flush=True)
+        _say(rank, f"settled: {record['status']} after {record['steps']} steps"
+                   + (f" (read from the cache {record['cache_file']})" if record["from_cache"]
+                      else (f", {record['wall_time']:.1f} s" + (
+                          f"; cached in {record['cache_file']}" if record["cache_file"] else ""))))
+    nm = int((~fixed).sum())
+    info = {"initial_condition": scene.particles.init}
+    if record:
+        info["settle"] = record
+    return State(0, 0.0, x, np.zeros((nm, 3)), None, fixed), info
+
+
 def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps: int | None,
               start_step: int, *, state: Any = None, resume: bool = False,
               overwrite: bool = False, verbose: bool = False) -> int:
-    """Writer + Simulation + final checkpoint, XDMF and plots. PETSc is initialised already."""
+    """Settle (if asked) + writer + Simulation + final checkpoint, XDMF and plots.
+
+    PETSc is initialised already.  An expected failure (SolverError, CollisionError, a
+    non-finite state) or a stop signal checkpoints the last good state, records how the run
+    ended in the trajectory's ``run_status`` and raises `RunStopped` with the exit status.
+    """
+    from .collisions import CollisionError
+    from .errors import (EXIT_COLLISION, EXIT_INTERRUPTED, EXIT_NONFINITE, EXIT_SOLVER,
+                         NonFiniteStateError, SolverError)
     from .output import TrajectoryWriter
     from .simulation import Simulation
 
     comm = PETSc.COMM_WORLD
     rank = comm.getRank()
     _setup_logging(rank, comm.getSize(), verbose)
-    total = n_steps if n_steps is not None else scene.time.n_steps - start_step
-    _say(rank, f"{'resuming' if resume else 'running'} {scene.n_total} spheres "
-               f"({scene.particles.n_mobile} mobile), {total} steps of dt = {scene.time.dt:g} "
-               f"a/U0 from step {start_step} on {comm.getSize()} rank(s) -> {path}")
-    progress = Progress(total, start_step, scene.time.dt, enabled=rank == 0)
-    with TrajectoryWriter(path, scene, comm, solver_info=_solver_info(scene, petsc_args, comm),
-                          resume=resume, overwrite=overwrite) as writer:
-        sim = Simulation(scene, comm, writer, state=state)
-        if not resume and sim.state.step % scene.output.every == 0:
-            # The initial configuration as frame 0 (the simulation writes after each step).
-            writer.write_step(sim.state, None)
-        try:
-            final = sim.run(n_steps=n_steps, callback=progress)
-        finally:
-            close = getattr(sim, "close", None)     # frees the FFT plans kept for the run
-            if close is not None:
-                close()
-        if final is not None and writer.last_checkpoint_step != int(final.step):
-            writer.write_checkpoint(final)  # so that resume starts from the very end
-    progress.finish()
-    _final_outputs(scene, path, rank)
-    return 0
+    stop = StopRequest(comm)
+    try:
+        run_info: dict = {}
+        if state is None:
+            state, run_info = _initial_state(scene, comm, rank)
+        total = n_steps if n_steps is not None else scene.time.n_steps - start_step
+        _say(rank, f"{'resuming' if resume else 'running'} {scene.n_total} spheres "
+                   f"({scene.particles.n_mobile} mobile), {total} steps of dt = "
+                   f"{scene.time.dt:g} a/U0 from step {start_step} on {comm.getSize()} rank(s) "
+                   f"-> {path}")
+        progress = Progress(total, start_step, scene.time.dt, enabled=rank == 0)
+        with TrajectoryWriter(path, scene, comm, solver_info=_solver_info(scene, petsc_args, comm),
+                              resume=resume, overwrite=overwrite,
+                              run_info=None if resume else run_info) as writer:
+            sim = None
+            try:
+                sim = Simulation(scene, comm, writer, state=state)
+                if not resume and sim.state.step % scene.output.every == 0:
+                    # The initial configuration as frame 0 (the simulation writes after each step).
+                    writer.write_step(sim.state, None)
+
+                def after_step(st: Any, stats: Any) -> bool:
+                    progress(st)
+                    return stop.requested()
+                final = sim.run(n_steps=n_steps, callback=after_step)
+            except (SolverError, CollisionError, NonFiniteStateError) as exc:
+                good = sim.state if sim is not None else None
+                code = (EXIT_SOLVER if isinstance(exc, SolverError) else
+                        EXIT_COLLISION if isinstance(exc, CollisionError) else EXIT_NONFINITE)
+                where = "in the initial solve" if good is None or sim is None else (
+                    f"in step {int(good.step) + 1} (t = {float(good.t):g} a/U0)")
+                saved = ""
+                if good is not None and good.V is not None:
+                    if writer.last_checkpoint_step != int(good.step):
+                        writer.write_checkpoint(good)
+                    saved = (f"; the last good state (step {int(good.step)}) is checkpointed: "
+                             f"`{PROG} resume {path}` continues from it")
+                msg = f"run failed {where}: {type(exc).__name__}: {exc}{saved}"
+                writer.set_status("failed: " + msg)
+                raise RunStopped(code, msg, exc) from exc
+            finally:
+                if sim is not None:
+                    sim.close()                # frees the FFT plans kept for the run
+            if writer.last_checkpoint_step != int(final.step):
+                writer.write_checkpoint(final)  # so that resume starts from the very end
+            stopped = final.step < start_step + total and stop.requested()
+            if stopped:
+                msg = (f"stopped by {stop.name()} after step {int(final.step)} (t = "
+                       f"{float(final.t):g} a/U0), checkpointed: `{PROG} resume {path}` "
+                       "continues")
+                writer.set_status("stopped: " + msg)
+            else:
+                writer.set_status(f"finished: step {int(final.step)}, t = {float(final.t):g} "
+                                  "a/U0")
+        progress.finish()
+        if stopped:
+            raise RunStopped(EXIT_INTERRUPTED, msg)
+        _final_outputs(scene, path, rank)
+        return 0
+    finally:
+        stop.restore()
 
 
 def _cmd_run(args: argparse.Namespace, petsc_args: list[str]) -> int:
@@ -474,6 +630,15 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _world_rank() -> int:
+    """This process's rank in MPI_COMM_WORLD (0 without MPI initialised)."""
+    try:
+        from mpi4py import MPI
+        return MPI.COMM_WORLD.Get_rank() if MPI.Is_initialized() else 0
+    except ImportError:
+        return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fluidbed`` console script; returns the exit status."""
     parser = build_parser()
@@ -491,8 +656,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGPIPE, signal.SIG_DFL)
         return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes}[args.command](args)
     except InputError as exc:  # includes ConfigError: a message, not a traceback
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        if _world_rank() == 0:     # every rank raises it together: say it once
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except RunStopped as exc:   # an expected end: one message, the traceback with --verbose
+        if _world_rank() == 0:
+            print(f"{PROG}: {exc.message}", file=sys.stderr, flush=True)
+            if getattr(args, "verbose", False) and exc.cause is not None:
+                import traceback
+                traceback.print_exception(exc.cause, file=sys.stderr)
+        return exc.status
 
 
 if __name__ == "__main__":

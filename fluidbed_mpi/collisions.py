@@ -55,10 +55,14 @@ _QUASI2D_DY = 1e-6
 #: ``resolve_collisions(contact=...)``: event-driven elastic collisions, or the non-overlap
 #: constraint of overdamped motion
 CONTACT_MODES = ("elastic", "constraint")
-#: surface gap (a) at which the constraint leaves two spheres it separated: a resting contact.
-#: Above round-off of the positions (~1e-14 a in a box of 100 a) by far, far below anything the
-#: hydrodynamics resolves (lubrication is evaluated at gaps down to 1e-12)
-CONTACT_GAP = 1e-6
+#: surface gap (a) at which the constraint leaves two spheres it separated: a resting contact
+#: (a roughness scale).  The constraint accepts a pair at CONTACT_GAP / 2 or more.  Why not
+#: ~0: a settled bed then has hundreds of contacts at gaps ~1e-9..1e-12, where the lubrication
+#: resistance (~1/gap) makes the terminal-velocity solve break down (measured: a jammed heap
+#: of 120 spheres, GMRES DIVERGED_BREAKDOWN with contacts at 1e-9; the default thesis cell's
+#: settling broke down after ~100 steps with CONTACT_GAP = 1e-6).  1e-2 a is the order of the
+#: surface roughness of real particles, and of the gaps the elastic dynamics leaves
+CONTACT_GAP = 1e-2
 #: the elastic pass allows ELASTIC_EVENTS_BASE + ELASTIC_EVENTS_PER_SPHERE * N_m events per
 #: sub-step before it takes the cluster for jammed and falls back to the constraint; a
 #: fluidized bed needs far fewer (thesis cell: at most a few events per sphere and step)
@@ -438,11 +442,13 @@ def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None 
     cutoff = CONTACT + 2.0 * _PROJECTION_DRIFT + 2.0 * CONTACT_GAP
     sweeps_left = int(max_sweeps)
     # Two phases, the second entered when the first has not converged in its sweeps:
-    # 1. sweeps leaving separated pairs CONTACT_GAP apart;
+    # 1. sweeps until every pair is at least CONTACT_GAP / 2 apart (a pair below that is set
+    #    CONTACT_GAP apart);
     # 2. plain sweeps to contact itself, accepting round-off overlaps (2e-12 a, as the input
     #    checks do): a closed chain of contacts that fits its periodic box exactly (a row of 17
     #    spheres in Lx = 34) cannot have every gap > 0, its gaps sum to zero.
-    phases = ((_PROJECTION_OMEGA, CONTACT + CONTACT_GAP, CONTACT, _PROJECTION_PHASE1_SWEEPS),
+    phases = ((_PROJECTION_OMEGA, CONTACT + CONTACT_GAP, CONTACT + 0.5 * CONTACT_GAP,
+               _PROJECTION_PHASE1_SWEEPS),
               (1.0, CONTACT, CONTACT * (1.0 - 1e-12), sweeps_left))
     phase = 0
     omega, target, d_ok, phase_left = phases[0]
@@ -573,7 +579,24 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
 
 
 def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback):
-    """The sub-step as a non-overlap constraint: project ``x0 + w dt`` (`project_overlaps`)."""
+    """The sub-step as a non-overlap constraint.
+
+    First the velocity level: at every contact present at the start (centre distance below
+    ``2 + 2 CONTACT_GAP``) the approaching normal part of the chord velocities ``w`` is
+    removed (`_remove_approach`), so a sphere resting on others slides but does not push into
+    them (otherwise it would sink into the contact band and be pushed back every sub-step, a
+    jiggle of ~CONTACT_GAP per step); then the positions ``x0 + w dt`` are projected onto the
+    non-overlap set (`project_overlaps`), which catches the contacts made during the sub-step.
+    """
+    nm = x0.shape[0]
+    if nm:
+        xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
+        x_all = np.ascontiguousarray(np.vstack([wrap(x0, box), xf]))
+        pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
+        w_all = np.ascontiguousarray(np.vstack([w, np.zeros((xf.shape[0], 3))]))
+        _remove_approach(x_all, w_all, nm, pi, pj, np.ascontiguousarray(shift),
+                         CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS)
+        w = w_all[:nm].copy()
     x1, cv, corrections, sweeps = project_overlaps(x0 + w * dt, box, x_fixed,
                                                    quasi2d=quasi2d, carried=carried)
     wv = (x1 - x0) / dt if dt > 0.0 else np.zeros_like(x0)

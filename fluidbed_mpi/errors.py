@@ -47,3 +47,7 @@ EXIT_COLLISION = 4     #: the collision pass could not resolve a step (Collision
 EXIT_NONFINITE = 5     #: the state became non-finite (NaN/inf): the run blew up
 EXIT_INTERRUPTED = 75  #: stopped on SIGTERM/SIGUSR1/SIGINT after checkpointing (EX_TEMPFAIL):
 #:                        resume to continue; a scheduler may requeue
+
+
+class NonFiniteStateError(RuntimeError):
+    """The dynamics produced a non-finite position or velocity (the run blew up)."""

@@ -52,17 +52,21 @@ log = logging.getLogger(__name__)
 
 #: centre spacing of the "lattice" initial placement (a): a gap of 0.2 a between neighbours
 LATTICE_SPACING = 2.2
-#: "settled": stop when the mean terminal speed (1/N) sum |V_a| drops below this (U0)
+#: "settled": stop when the mean speed (1/N) sum |dx_a|/dt of a step drops below this (U0)
 SETTLE_TOL = 1e-3
 #: "settled": at most this many settling steps of SETTLE_DT (the bound on its cost)
-SETTLE_MAX_STEPS = 200
+SETTLE_MAX_STEPS = 500
 #: "settled": step (a/U0) and largest move per sub-step (a) of the settling run; collisions
 #: are exact at any step, and only the end state (a packed bed) matters, so both are coarse
 SETTLE_DT = 1.0
 SETTLE_MAX_DISPLACEMENT = 0.5
 #: "settled": version of the settling algorithm, part of the cache key (bump when the
-#: settled bed of a scene changes: 2 = the non-overlap constraint replaced elastic bounces)
-SETTLE_VERSION = 2
+#: settled bed of a scene changes: 2 = the non-overlap constraint replaced elastic bounces,
+#: 3 = the criterion is the constrained motion's speed)
+SETTLE_VERSION = 3
+#: modules whose source is part of the cache key
+_SETTLE_CODE = ("initial_conditions.py", "collisions.py", "simulation.py", "integrator.py",
+                "lubrication.py", "resistance_functions.py", "resistance_solve.py")
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
 SETTLE_MIN_TOL = 1e-3
 
@@ -294,7 +298,8 @@ class SettleResult:
     converged : bool -- mean terminal speed below the target
     steps : int -- settling steps of ``SETTLE_DT`` (0 when read from the cache)
     t : float -- settling time (a/U0)
-    mean_speed : float -- final (1/N) sum |V_a| (U0)
+    mean_speed : float -- final mean speed (1/N) sum |dx_a| / dt of the constrained motion over
+        the last step (U0; before the first step: (1/N) sum |V_a|)
     tol : float -- its target (U0)
     height : float -- final mean height of the mobile spheres above the fixed layer (a)
     solves : int -- resistance solves
@@ -344,8 +349,11 @@ def settle_key(scene: Scene, max_steps: int, tol: float) -> str:
              "accuracy": d["accuracy"], "solver_method": d["solver"]["method"],
              "settle": [SETTLE_DT, SETTLE_MAX_DISPLACEMENT, SETTLE_MIN_TOL, int(max_steps),
                         float(tol)]}
-    text = json.dumps(keyed, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:24]
+    # and the code that moves the spheres: an edit of these modules settles anew
+    h = hashlib.sha256(json.dumps(keyed, sort_keys=True, default=str).encode())
+    for mod in _SETTLE_CODE:
+        h.update(Path(__file__).with_name(mod).read_bytes())
+    return h.hexdigest()[:24]
 
 
 def _read_cache(path: Path, nm: int):
@@ -428,21 +436,28 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=Non
     state0 = State(step=0, t=0.0, positions=wrap(x, Box(s.box.size)), U=np.zeros((nm, 3)),
                    V=None, fixed=fixed)
     sim = Simulation(settle_scene, comm=comm, state=state0, log_steps=False)
+    box = Box(s.box.size)
     try:
+        # The criterion is the speed the spheres actually move at, (1/N) sum |dx_a| / dt over a
+        # step (minimum image), not |V|: a sphere resting on others under the constraint keeps a
+        # terminal velocity into its contact (V ~ gap/lubrication) that the constraint cancels.
         mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
         steps = 0
         while mean_v >= tol and steps < max_steps:
+            x_before = sim.state.positions[:nm].copy()
             sim.step()
             steps += 1
-            mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
+            dx = sim.state.positions[:nm] - x_before
+            dx -= box.L * np.round(dx / box.L)
+            mean_v = float(np.mean(np.linalg.norm(dx, axis=1))) / SETTLE_DT
             if progress is not None and rank0:
                 progress({"step": steps, "max_steps": int(max_steps), "t": sim.state.t,
                           "mean_speed": mean_v, "tol": float(tol), "height": sim.height()})
     finally:
         sim.close()
     converged = mean_v < tol
-    status = (f"converged: mean |V| = {mean_v:.3g} U0 below {tol:g}" if converged else
-              f"step budget reached: {max_steps} steps, mean |V| = {mean_v:.3g} U0 still above "
+    status = (f"converged: mean speed {mean_v:.3g} U0 below {tol:g}" if converged else
+              f"step budget reached: {max_steps} steps, mean speed {mean_v:.3g} U0 still above "
               f"{tol:g}")
     res = SettleResult(positions=np.ascontiguousarray(sim.state.positions[:nm]), status=status,
                        converged=converged, steps=steps, t=float(sim.state.t),

@@ -21,8 +21,11 @@ Trajectory layout (T frames, N spheres of which M = N_mobile are mobile)::
     /E /H /iterations /residual /solves /wall_time /collisions /min_gap   (T,) per-frame
                                      step statistics (``StepStats``), units in each ``units``
     /fixed       (N,) bool           True for the fixed spheres (the distributor)
+    /run_status  () S1024            how the run stands or ended (running, finished, stopped,
+                                     failed: see TrajectoryWriter.set_status)
     attributes   format, format_version, code_version, run_id, scene_toml, scene_json,
-                 solver_info_json, units_*, n_total, n_mobile, n_fixed, box, created, ...
+                 solver_info_json, run_info_json (settling record), units_*, n_total,
+                 n_mobile, n_fixed, box, created, ...
 
 Every dataset carries ``units`` and ``description`` attributes. All frame datasets are chunked
 and extendible along time (``maxshape=(None, ...)``). A reader should take the number of frames
@@ -115,6 +118,8 @@ FORMAT: str = "fluidbed_mpi trajectory"
 CHECKPOINT_FORMAT: str = "fluidbed_mpi checkpoint"
 #: Layout version of both files; bumped on any incompatible change.
 FORMAT_VERSION: int = 1
+#: Bytes kept of the ``/run_status`` string.
+STATUS_LENGTH: int = 1024
 
 #: The unit system, stored as ``units_<quantity>`` attributes in every file.
 UNITS: dict[str, str] = {
@@ -461,6 +466,17 @@ class Trajectory:
         return np.flatnonzero(~self.fixed)
 
     @property
+    def run_status(self) -> str:
+        """How the run stands or ended (``/run_status``; "" for a file older than it):
+        "running" while its writer runs, or if the writer was killed (see `closed_cleanly`)."""
+        if "run_status" not in self.file:
+            return ""
+        ds = self.file["run_status"]
+        if self.file.swmr_mode:
+            ds.refresh()
+        return bytes(ds[()]).decode("utf-8", "replace")
+
+    @property
     def closed_cleanly(self) -> bool:
         """False while the writer runs, or if it was killed (HDF5 write flags still set)."""
         return _write_flags(self.path) == 0
@@ -707,6 +723,8 @@ class TrajectoryWriter:
             every method; rank 0 writes.
         solver_info: solver parameters to record (JSON-serialisable; NumPy values and
             dataclasses are converted). Stored as the ``solver_info_json`` attribute.
+        run_info: how the run's initial state was made (e.g. the settling record), stored as
+            the ``run_info_json`` attribute of a new file (a resumed file keeps its own).
         resume: continue an existing file from its checkpoint (frames after the checkpoint's
             step are dropped; the scene may differ only in ``time.t_end`` and ``output.*``).
         overwrite: replace an existing file (and delete its checkpoint). Without it an
@@ -719,7 +737,7 @@ class TrajectoryWriter:
 
     def __init__(self, path: str | os.PathLike[str], scene: Scene, comm: Any = None, *,
                  solver_info: Mapping[str, Any] | None = None, resume: bool = False,
-                 overwrite: bool = False):
+                 overwrite: bool = False, run_info: Mapping[str, Any] | None = None):
         if not isinstance(scene, Scene):
             raise InputError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.path = Path(path)
@@ -731,6 +749,7 @@ class TrajectoryWriter:
         self._n_total = scene.n_total
         self._n_mobile = scene.particles.n_mobile
         self._solver_info = _dumps(dict(solver_info or {}))
+        self._run_info = None if run_info is None else _dumps(dict(run_info))
         self._f: h5py.File | None = None
         self._fixed: np.ndarray | None = None
         self._closed = False
@@ -859,6 +878,9 @@ class TrajectoryWriter:
             ds.attrs["unit_system"] = _UNIT_SYSTEM
             ds.attrs["description"] = ("True for the fixed spheres (the distributor); rows of "
                                        "U and V are the spheres with fixed == False, in order")
+            _create_status(f, "running")
+            if self._run_info is not None:
+                f.attrs["run_info_json"] = self._run_info
             f["time"].make_scale("time")
             f["step"].make_scale("step")
             for name in _FRAME_DATASETS:
@@ -957,6 +979,10 @@ class TrajectoryWriter:
                         "code_version": _code_version()})
         self._header(f)
         f.attrs["resumes_json"] = _dumps(resumes)
+        if "run_status" not in f:          # a file written before run_status existed
+            _create_status(f, "")
+        f["run_status"][()] = _status_bytes(f"running (resumed from the checkpoint at step "
+                                            f"{ck_step})")
         return {"run_id": run_id, "n_frames": keep,
                 "last_step": int(steps[keep - 1]) if keep else None, "checkpoint_step": ck_step}
 
@@ -1110,6 +1136,21 @@ class TrajectoryWriter:
 
     # -- lifetime -------------------------------------------------------------------------
 
+    def set_status(self, text: str) -> None:
+        """Record how the run stands or ended in the ``/run_status`` dataset (collective).
+
+        ``running`` while it runs; ``finished ...``, ``stopped ...`` (signal, checkpointed) or
+        ``failed ...`` (the error, and the step of the last good checkpoint) at the end.  At
+        most ``STATUS_LENGTH`` bytes are kept.  Flushed at once, so a reader sees it.
+        """
+        self._require_open()
+
+        def _write() -> None:
+            self._f["run_status"][()] = _status_bytes(text)
+            self._f.flush()
+
+        self._on_root(_write)
+
     def _require_open(self) -> None:
         if self._closed or self._f is None:
             raise RuntimeError(f"TrajectoryWriter({str(self.path)!r}) is closed")
@@ -1132,6 +1173,19 @@ class TrajectoryWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _status_bytes(text: str) -> bytes:
+    return str(text).encode("utf-8")[:STATUS_LENGTH]
+
+
+def _create_status(f: h5py.File, text: str) -> None:
+    """The fixed-length ``/run_status`` string (made before SWMR starts: no object may be
+    created afterwards, but a dataset's value may be rewritten)."""
+    ds = f.create_dataset("run_status", shape=(), dtype=f"S{STATUS_LENGTH}")
+    ds[()] = _status_bytes(text)
+    ds.attrs["description"] = ("how the run stands or ended: running, finished, stopped (signal; "
+                               "checkpointed), failed (error; last good state checkpointed)")
 
 
 def _put_field(g: h5py.Group, name: str, v: Any) -> None:

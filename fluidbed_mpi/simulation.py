@@ -36,7 +36,7 @@ from petsc4py import PETSc
 from . import integrator
 from .collisions import min_gap, resolve_collisions
 from .config import Scene
-from .errors import InputError
+from .errors import InputError, NonFiniteStateError
 from .geometry import Box, validate_positions, wrap
 from .lubrication import DEFAULT_LUB_CUTOFF
 from .resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
@@ -114,6 +114,9 @@ class StepStats:
     min_gap : smallest surface gap (a) after the step (inf when no pair is within 2 a)
     substeps : sub-steps the step was split into
     collisions_fixed : the mobile-fixed part of ``collisions``
+    contact_fallbacks : sub-steps whose elastic pass found a jammed cluster and fell back to
+        the non-overlap constraint (`collisions.resolve_collisions`)
+    contact_corrections : pair corrections of the constraint (St = 0 motion and fallbacks)
     """
 
     step: int
@@ -128,6 +131,8 @@ class StepStats:
     min_gap: float
     substeps: int = 1
     collisions_fixed: int = 0
+    contact_fallbacks: int = 0
+    contact_corrections: int = 0
 
 
 def _mpi(comm):
@@ -351,6 +356,7 @@ class Simulation:
         st = self.state
         self._its, self._res = 0, float("nan")
         solves0 = self.total_solves
+        fb0, corr0 = self._contact_fallbacks, self._contact_corrections
         x = np.ascontiguousarray(st.positions[self.mobile])
         U, V = st.U, st.V
         n = integrator.substeps(U, V, tm.dt, self.stokes, tm.max_displacement, tm.scheme)
@@ -381,6 +387,13 @@ class Simulation:
             # the history of both the warm start and exp2ab: this sub-step's start values
             self._guess_prev, self._V_prev, self._prev_h = z0, V_start, h
         positions = self._full(x)
+        if not (np.all(np.isfinite(positions)) and np.all(np.isfinite(U))
+                and np.all(np.isfinite(V))):
+            # every rank holds the same state, so every rank raises here together
+            raise NonFiniteStateError(
+                f"step {st.step + 1} (t = {(st.step + 1) * tm.dt:g}): the state became "
+                "non-finite (NaN/inf); the last finite state is that of step "
+                f"{st.step}; lower time.dt or time.max_displacement")
         # t from the step count: accumulating t + dt drifts (4.999999999999998 after 50 steps)
         self.state = State(st.step + 1, (st.step + 1) * tm.dt, positions, U, V, self.fixed,
                            solver_guess=self._guess, solver_guess_prev=self._guess_prev,
@@ -390,7 +403,8 @@ class Simulation:
             iterations=self._its, residual=self._res, solves=self.total_solves - solves0,
             wall_time=time.perf_counter() - t_start, collisions=n_mm + n_mf,
             min_gap=min_gap(positions, self.box, self.fixed, self.quasi2d), substeps=n,
-            collisions_fixed=n_mf)
+            collisions_fixed=n_mf, contact_fallbacks=self._contact_fallbacks - fb0,
+            contact_corrections=self._contact_corrections - corr0)
         out = sc.output
         if self.writer is not None:
             if self.state.step % out.every == 0:
@@ -399,8 +413,9 @@ class Simulation:
                 self.writer.write_checkpoint(self.state)
         if self.log_steps and self.rank == 0 and self.state.step % out.every == 0:
             log.info("step %d t %.4g E %.4g H %.4g its %d solves %d substeps %d collisions %d "
-                     "min gap %.3g wall %.3g s", stats.step, stats.t, stats.E, stats.H,
-                     stats.iterations, stats.solves, stats.substeps, stats.collisions,
+                     "contact fallbacks %d corrections %d min gap %.3g wall %.3g s", stats.step,
+                     stats.t, stats.E, stats.H, stats.iterations, stats.solves, stats.substeps,
+                     stats.collisions, stats.contact_fallbacks, stats.contact_corrections,
                      stats.min_gap, stats.wall_time)
         return stats
 
