@@ -56,6 +56,17 @@ PROG = "fluidbed"
 # Progress
 
 
+def _is_terminal(stream: Any) -> bool:
+    """A terminal a person watches: Open MPI gives rank 0 a pseudo-terminal even when mpirun's
+    output goes to a file, so under mpirun only ``FLUIDBED_PROGRESS=bar`` asks for the bar."""
+    import os
+    if os.environ.get("FLUIDBED_PROGRESS") in ("bar", "lines"):
+        return os.environ["FLUIDBED_PROGRESS"] == "bar"
+    if "OMPI_COMM_WORLD_SIZE" in os.environ or "PMI_SIZE" in os.environ:
+        return False
+    return bool(getattr(stream, "isatty", lambda: False)())
+
+
 def _hms(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "--:--:--"
@@ -83,7 +94,7 @@ class Progress:
         self.dt = float(dt)
         self.enabled = enabled
         self.stream = stream if stream is not None else sys.stdout
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.tty = _is_terminal(self.stream)
         self.width = width
         self._t0 = time.perf_counter()
         self._last_draw = -1.0
@@ -252,7 +263,7 @@ def _setup_logging(rank: int, size: int, verbose: bool) -> None:
     On a terminal the progress bar shows the run, so the per-step INFO lines of the simulation
     are kept for ``--verbose``; in a batch job (stdout not a terminal) they go to the log.
     """
-    informative = rank == 0 and (verbose or not sys.stdout.isatty())
+    informative = rank == 0 and (verbose or not _is_terminal(sys.stdout))
     logging.basicConfig(
         level=logging.INFO if informative else logging.WARNING,
         format=f"%(asctime)s [rank {rank}/{size}] %(name)s %(levelname)s: %(message)s")
@@ -382,12 +393,12 @@ def _settle_progress(rank: int) -> Any:
     every 10 steps (and the first)."""
     if rank != 0:
         return None
-    tty = sys.stdout.isatty()
+    tty = _is_terminal(sys.stdout)
     t0 = time.perf_counter()
 
     def show(d: dict) -> None:
         line = (f"[{PROG}] settling: step {d['step']}/{d['max_steps']} (t = {d['t']:g} a/U0), "
-                f"mean |V| = {d['mean_speed']:.3g} U0 (stops below {d['tol']:g}), "
+                f"mean speed {d['mean_speed']:.3g} U0 (stops below {d['tol']:g}), "
                 f"H = {d['height']:.2f} a, {_hms(time.perf_counter() - t0)}")
         if tty:
             print("\r" + line.ljust(110), end="", flush=True)
@@ -408,7 +419,7 @@ def _initial_state(scene: Any, comm: Any, rank: int) -> tuple[Any, dict]:
     x, fixed = initial_positions(scene, comm, progress=_settle_progress(rank),
                                  settle_record=record)
     if record and rank == 0:
-        if sys.stdout.isatty():
+        if _is_terminal(sys.stdout):
             print(flush=True)
         _say(rank, f"settled: {record['status']} after {record['steps']} steps"
                    + (f" (read from the cache {record['cache_file']})" if record["from_cache"]
@@ -553,8 +564,14 @@ def _cmd_info(args: argparse.Namespace) -> int:
     with open_trajectory(args.file) as tr:
         a, s, n = tr.attrs, tr.scene, tr.n_frames
         series = tr.series()
-        status = ("closed cleanly" if tr.closed_cleanly else
-                  "still being written, or its writer was killed (HDF5 write flags set)")
+        rs = tr.run_status
+        if tr.closed_cleanly:
+            status = rs or "closed cleanly"
+        elif rs.startswith("running"):
+            status = ("still being written, or its writer was killed (HDF5 write flags set; "
+                      "`fluidbed resume` recovers it from its checkpoint)")
+        else:
+            status = f"{rs} (HDF5 write flags still set)"
         try:
             ck = tr.checkpoint_info()
             ck_text = ("none" if ck is None else
@@ -580,6 +597,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
         else:
             out.append("frames:      0")
         out.append(f"checkpoint:  {ck_text}")
+        run_info = json.loads(a.get("run_info_json", "{}") or "{}")
+        if run_info.get("settle"):
+            st = run_info["settle"]
+            out.append(f"settling:    {st['status']} after {st['steps']} steps, mean height "
+                       f"{st['height']:.3f} a" + (" (read from the cache)" if st.get("from_cache")
+                                                   else f", {st['wall_time']:.1f} s"))
         resumes = json.loads(a.get("resumes_json", "[]"))
         if resumes:
             out.append("resumed:     " + "; ".join(

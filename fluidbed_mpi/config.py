@@ -323,6 +323,9 @@ class ParticlesConfig(_Section):
         region_z: optional ``(zmin, zmax)`` in a: centres of the mobile spheres are first placed
             with ``zmin <= z <= zmax``; requires ``0 <= zmin < zmax <= Lz``. Default: not set,
             the generator uses the whole box (keeping clear of the fixed layer).
+        settle_steps: with ``init = "settled"``: the settling stage's budget, steps of 1 a/U0
+            (int >= 1; default 500); it stops earlier when the bed is at rest
+            (`initial_conditions.settle_bed`).
 
     With ``physics.motion = "quasi2d"`` the generator places every initial position (mobile and,
     for the line layer, fixed) at ``y = Ly/2``; this is a generator concern, not checked here.
@@ -338,6 +341,9 @@ class ParticlesConfig(_Section):
     region_z: tuple[float, float] | None = _spec(
         None, "[zmin, zmax] of the initial placement of mobile sphere centres, a; "
               "0 <= zmin < zmax <= Lz", rule=_Range(lo=0.0))
+    settle_steps: int = _spec(500, "with init = \"settled\": at most this many settling steps "
+                                   "of 1 a/U0 (the stage stops earlier when the bed is at rest)",
+                              rule=_Range(lo=1))
 
     def _cross_check(self) -> None:
         if self.init == "file" and not self.file:

@@ -241,7 +241,8 @@ def mobile_positions(scene: Scene, comm=None, *, progress=None, settle_record=No
     if init == "random" or init == "settled":
         xm = _random(scene, xf)
         if init == "settled" and scene.particles.n_mobile:
-            res = settle_bed(scene, xm, xf, comm, progress=progress)
+            res = settle_bed(scene, xm, xf, comm, max_steps=scene.particles.settle_steps,
+                             progress=progress)
             if settle_record is not None:
                 settle_record.update(res.record())
             xm = res.positions
