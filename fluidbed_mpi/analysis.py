@@ -1,0 +1,868 @@
+"""Trajectory analysis of chapter 4 of the thesis: the observables of one run, with error bars.
+
+Pure functions on NumPy arrays (NumPy/SciPy only: no MPI, no PETSc), plus :func:`summarize`,
+which reads one trajectory file (``fluidbed_mpi.output.open_trajectory``) and applies them all.
+Definitions are the thesis's (K. Ichiki 1996, ch. 4; equation numbers (4.x) are the thesis's;
+``shared/docs/physics.md`` section 6).
+
+Units: length in the sphere radius a, velocity in U0, time in a/U0, so E in U0^2, H in a,
+D_p in a U0 (= a^2 / (a/U0)), mu_e = u_inf/D_p in 1/a (the thesis's dimensionless units).
+
+Every estimator returns an :class:`Estimate` (value, standard error, number of independent pieces
+behind it). Where the data cannot give a quantity (a run too short for a bubble period, a bed
+without a first E peak, NaN in the data), an :class:`~fluidbed_mpi.errors.InputError` names the
+quantity and the reason; no number is returned in its place.
+
+The quantities and the thesis's rules
+-------------------------------------
+* steady state: from the first minimum of E after its first peak (4.2.3, 4.3 intro);
+* E_bar (4.5), H_bar (4.7): time averages over the steady state; var(H) = <(H - H_bar)^2> (Fig 4.10);
+* T_bub: intervals between upward crossings of the steady-state mean of E (4.2.3);
+* U_bub: speed of the rising low-concentration band in the space-time map of the horizontally
+  averaged concentration profile (4.2.4);
+* D_p = int_0^inf <U(0).U(t)> dt = (1/2) sum_i D_ii(0) (4.9-4.11), D_ii the two-sided power spectrum;
+* mu_e = u_inf / D_p (4.13);
+* C4/C2^2 of U_x (4.15), the velocity histogram P(U_x / sigma) (Figs 4.28-4.29);
+* flow state dead / channelling / bubbling from E_bar and var(H) (Figs 4.1, 4.10).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from scipy import signal as _signal
+
+from .errors import InputError
+
+__all__ = [
+    "Estimate", "time_average", "time_variance", "steady_state_start", "bubble_period",
+    "concentration_map", "band_velocity", "bubble_rise_velocity", "self_diffusion",
+    "effective_viscosity", "fourth_cumulant_ratio", "non_gaussianity", "velocity_histogram",
+    "flow_state", "summarize", "DEAD_E", "BUBBLING_VAR_H",
+]
+
+#: flow_state: a bed whose steady-state E_bar is below this (U0^2) is "dead": the rms particle
+#: speed sqrt(E) is under 1 % of a lone sphere's settling speed (a bed at rest creeps only through
+#: solver noise and the slow compaction of the settled packing).
+DEAD_E = 1e-4
+
+#: flow_state: var(H) (a^2) above which a fluidized bed is "bubbling", below "channelling".
+#: A bubble of the thesis cell is a void a few diameters across; its passage lifts the bed above it
+#: by about its area over the cell width (~ 1 a) and H by a fraction of that, so std(H) ~ 1 a is the
+#: scale separating the two branches of Fig 4.10.  Provisional: to be calibrated on the St line.
+BUBBLING_VAR_H = 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# The result type and input checks
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """An estimated quantity: ``value`` +- ``stderr`` (one standard error), from ``n`` pieces.
+
+    ``n`` is the number of independent pieces (blocks, intervals, segments, fits) whose spread gave
+    ``stderr``; ``info`` holds the method's side results (cross-checks, choices made), JSON-ready.
+    """
+
+    value: float
+    stderr: float
+    n: int
+    info: Mapping[str, Any] = dataclasses.field(default_factory=dict, compare=False)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"value": float(self.value), "stderr": float(self.stderr), "n": int(self.n),
+                **({"info": dict(self.info)} if self.info else {})}
+
+    def __str__(self) -> str:
+        return f"{self.value:.5g} +- {self.stderr:.2g} (n = {self.n})"
+
+
+def _series(t: Any, y: Any, quantity: str, yname: str) -> tuple[np.ndarray, np.ndarray]:
+    """Check a time series: 1-D, same length, finite, t strictly increasing."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if t.ndim != 1 or y.shape[:1] != t.shape:
+        raise InputError(f"cannot estimate {quantity}: time has shape {t.shape} and {yname} "
+                         f"{y.shape}; expected (T,) and (T, ...)")
+    _finite(t, quantity, "time")
+    _finite(y, quantity, yname, t)
+    if t.size >= 2 and np.any(np.diff(t) <= 0):
+        raise InputError(f"cannot estimate {quantity}: time must increase strictly")
+    return t, y
+
+
+def _finite(a: np.ndarray, quantity: str, name: str, t: np.ndarray | None = None) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        frame = int(np.argwhere(bad)[0][0])
+        when = f" (t = {t[frame]:.6g} a/U0)" if t is not None and frame < t.size else ""
+        raise InputError(f"cannot estimate {quantity}: {name} is not finite (NaN or inf) at "
+                         f"frame {frame}{when}; the run blew up or the file is damaged")
+
+
+def _uniform_step(t: np.ndarray, quantity: str) -> float:
+    """The sampling interval of a uniformly sampled series (spectral estimators need one)."""
+    dt = np.diff(t)
+    step = float(np.median(dt))
+    if np.max(np.abs(dt - step)) > 1e-6 * step:
+        raise InputError(f"cannot estimate {quantity}: the frames are not equally spaced in time "
+                         f"(intervals {dt.min():.6g} .. {dt.max():.6g} a/U0); the power spectrum "
+                         "needs a uniform cadence")
+    return step
+
+
+def _after(t: np.ndarray, t0: float | None, quantity: str, min_frames: int) -> np.ndarray:
+    """Boolean mask of the frames at t >= t0 (all if t0 is None); at least ``min_frames``."""
+    mask = np.ones(t.shape, bool) if t0 is None else t >= t0
+    if int(mask.sum()) < min_frames:
+        raise InputError(f"cannot estimate {quantity}: {int(mask.sum())} frames at t >= t0 = "
+                         f"{t0:.6g} a/U0, at least {min_frames} needed; run longer")
+    return mask
+
+
+def _moving_average(y: np.ndarray, width: int) -> np.ndarray:
+    """Centred moving average over ``width`` samples (odd), shrinking at the ends."""
+    width = max(1, int(width) | 1)
+    if width == 1:
+        return y.copy()
+    kernel = np.ones(width)
+    num = np.convolve(y, kernel, mode="same")
+    den = np.convolve(np.ones_like(y), kernel, mode="same")
+    return num / den
+
+
+# ---------------------------------------------------------------------------------------------
+# Time averages (4.5), (4.7) and var(H) with block standard errors
+
+
+def _blocks(n: int, n_blocks: int) -> list[slice]:
+    edges = np.linspace(0, n, n_blocks + 1).round().astype(int)
+    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _n_blocks(t: np.ndarray, block_time: float | None, n_blocks: int | None, quantity: str) -> int:
+    if block_time is not None:
+        if not block_time > 0:
+            raise InputError(f"{quantity}: block_time = {block_time}: must be > 0 (a/U0)")
+        nb = int((t[-1] - t[0] + np.median(np.diff(t))) // block_time)
+    else:
+        nb = 8 if n_blocks is None else int(n_blocks)
+    nb = min(nb, t.size)
+    if nb < 2:
+        raise InputError(f"cannot estimate the error of {quantity}: the steady state "
+                         f"({t[-1] - t[0]:.6g} a/U0) holds fewer than 2 blocks of "
+                         f"{block_time:.6g} a/U0 (one bubble period); run longer")
+    return nb
+
+
+def time_average(t: Any, y: Any, t0: float | None = None, *, block_time: float | None = None,
+                 n_blocks: int | None = None, name: str = "the time average") -> Estimate:
+    """Steady-state time average (1/T) int_T y dt: E_bar (4.5), H_bar (4.7).
+
+    t: (T,) a/U0, uniformly sampled; y: (T,). Frames at t >= t0 are used; the average of the
+    samples equals the thesis's integral to O(dt). Standard error from block averaging: the frames
+    are cut into ``n_blocks`` (default 8) equal blocks, or into blocks of ``block_time`` (a/U0):
+    pass the bubble period, the longest correlation time of a bubbling bed, so that block means
+    are nearly independent; stderr = std(block means) / sqrt(blocks).
+    """
+    t, y = _series(t, y, name, "the series")
+    m = _after(t, t0, name, 4)
+    t, y = t[m], y[m]
+    nb = _n_blocks(t, block_time, n_blocks, name)
+    means = np.array([y[s].mean() for s in _blocks(t.size, nb)])
+    return Estimate(float(y.mean()), float(means.std(ddof=1) / math.sqrt(nb)), nb)
+
+
+def time_variance(t: Any, y: Any, t0: float | None = None, *, block_time: float | None = None,
+                  n_blocks: int | None = None, name: str = "var(H)") -> Estimate:
+    """Steady-state variance <(y - <y>)^2> over t >= t0 (var(H) of Fig 4.10), block stderr.
+
+    The value is the variance about the whole steady-state mean (ddof = 0, a time average); the
+    standard error is the spread of the block variances (each about the same global mean, so that
+    block-to-block changes of the mean count as variance) over sqrt(blocks). Blocks as in
+    :func:`time_average`.
+    """
+    t, y = _series(t, y, name, "the series")
+    m = _after(t, t0, name, 4)
+    t, y = t[m], y[m]
+    nb = _n_blocks(t, block_time, n_blocks, name)
+    d2 = (y - y.mean()) ** 2
+    per_block = np.array([d2[s].mean() for s in _blocks(t.size, nb)])
+    return Estimate(float(d2.mean()), float(per_block.std(ddof=1) / math.sqrt(nb)), nb)
+
+
+# ---------------------------------------------------------------------------------------------
+# Steady state and bubble period (4.2.3)
+
+
+def _smoothing_width(t: np.ndarray, smooth: float | None) -> int:
+    """Samples in the smoothing window: ``smooth`` a/U0, default 1 % of the run (>= 1 sample)."""
+    dt = float(np.median(np.diff(t)))
+    span = (t[-1] - t[0]) * 0.01 if smooth is None else float(smooth)
+    if span < 0:
+        raise InputError(f"smooth = {smooth}: must be >= 0 (a/U0)")
+    return max(1, int(round(span / dt)))
+
+
+def steady_state_start(t: Any, E: Any, *, smooth: float | None = None,
+                       prominence: float = 0.3) -> float:
+    """Start of the steady state: the first minimum of E after its first peak (thesis 4.2.3).
+
+    The thesis drops the initial transient (the settled bed lifted as a plug until the first
+    bubble bursts) by starting at "the time of the minimum after the first peak of E".
+
+    Robustness to noise (collisions make E jagged on the scale of a few frames):
+
+    * E is first smoothed by a centred moving average of ``smooth`` a/U0 (default 1 % of the run);
+    * a peak counts only if its topographic prominence exceeds ``prominence`` (default 0.3) times
+      the range of the smoothed E, so a wiggle is never "the first peak";
+    * the minimum is the lowest smoothed E between the first peak and the next such peak (or the
+      end of the run).
+
+    t: (T,) a/U0; E: (T,) U0^2, eq. (4.1). Returns t0 (a/U0). Raises InputError if E has no
+    prominent peak (a dead bed, or a run stopped before the first burst) or if the lowest value
+    after the peak is the last frame (the run ended before the minimum).
+    """
+    q = "the steady-state start (first minimum of E after its first peak)"
+    t, E = _series(t, E, q, "E")
+    if t.size < 5:
+        raise InputError(f"cannot estimate {q}: {t.size} frames; at least 5 needed")
+    Es = _moving_average(E, _smoothing_width(t, smooth))
+    span = float(Es.max() - Es.min())
+    if not span > 0:
+        raise InputError(f"cannot estimate {q}: E(t) is constant ({Es[0]:.3g} U0^2)")
+    peaks, _ = _signal.find_peaks(Es, prominence=prominence * span)
+    if peaks.size == 0:
+        raise InputError(f"cannot estimate {q}: E(t) has no peak of prominence >= "
+                         f"{prominence:g} x its range up to t = {t[-1]:.6g} a/U0 (a dead bed, "
+                         "or a run stopped before the first bubble burst); run longer")
+    p = int(peaks[0])
+    end = int(peaks[1]) if peaks.size > 1 else t.size
+    i = p + int(np.argmin(Es[p:end]))
+    if i >= t.size - 1:
+        raise InputError(f"cannot estimate {q}: after the first peak of E (t = {t[p]:.6g} a/U0) "
+                         f"E still falls at the end of the run (t = {t[-1]:.6g}); run longer")
+    return float(t[i])
+
+
+def _upward_crossings(t: np.ndarray, y: np.ndarray, level: float, hysteresis: float) -> np.ndarray:
+    """Times where y rises through ``level``, counting one only after y < level - hysteresis.
+
+    A Schmitt trigger: after a counted crossing the next one is armed only by a frame below
+    level - hysteresis. Candidate crossings are the frames i with y[i-1] < level <= y[i]; a
+    candidate is counted iff a "low" frame lies after the previous candidate. (This equals "after
+    the previous counted crossing": an uncounted candidate has no low frame since the one before
+    it, so, going back, the first low frame before a candidate always follows the last counted
+    one.) The crossing time is interpolated linearly between frames i-1 and i.
+    """
+    below = y < level
+    up = np.flatnonzero(below[:-1] & ~below[1:]) + 1
+    if up.size == 0:
+        return np.empty(0)
+    low = np.flatnonzero(y < level - hysteresis)
+    j = np.searchsorted(low, up, side="left") - 1             # last low frame before each candidate
+    last_low = np.where(j >= 0, low[np.maximum(j, 0)], -1)
+    previous = np.concatenate(([-1], up[:-1]))
+    up = up[last_low > previous]
+    i0, i1 = up - 1, up
+    frac = (level - y[i0]) / (y[i1] - y[i0])
+    return t[i0] + frac * (t[i1] - t[i0])
+
+
+def _spectral_period(t: np.ndarray, y: np.ndarray) -> float:
+    """Period (a/U0) of the highest peak of the Hann-windowed periodogram of y - mean(y)."""
+    dt = float(np.median(np.diff(t)))
+    x = (y - y.mean()) * np.hanning(y.size)
+    nfft = 8 * (1 << int(math.ceil(math.log2(max(y.size, 2)))))   # zero padding: fine peak grid
+    power = np.abs(np.fft.rfft(x, nfft)) ** 2
+    f = np.fft.rfftfreq(nfft, dt)
+    lo = int(np.searchsorted(f, 1.0 / (t[-1] - t[0])))        # periods longer than the record
+    k = lo + int(np.argmax(power[lo:]))                       # are not resolved
+    return float(1.0 / f[k]) if f[k] > 0 else float("inf")
+
+
+def bubble_period(t: Any, E: Any, t0: float | None = None, *, smooth: float | None = None,
+                  hysteresis: float = 0.5, min_intervals: int = 2) -> Estimate:
+    """Bubble period T_bub (a/U0): mean interval between upward crossings of mean E (thesis 4.2.3).
+
+    The thesis's rule: in the steady state (t >= t0, default :func:`steady_state_start`) take the
+    mean of E, find the times where E rises through it from below, and take their intervals.
+
+    Noise robustness: E is smoothed as in :func:`steady_state_start`, and a crossing counts only
+    after E has gone below mean - ``hysteresis`` x std(smoothed E) since the previous one (a
+    Schmitt trigger), so the jitter of E near its mean does not make extra crossings.
+
+    Value: the mean interval; stderr: std(intervals) / sqrt(n) with n intervals (intervals of
+    successive bubbles taken as independent, a renewal process; for a strictly periodic signal
+    with jitter in the crossing times this overestimates the error). ``info`` holds the crossing
+    times and the cross-check: the period of the highest peak of the periodogram of E (Hann
+    window) and whether it agrees with the crossing period within max(3 stderr, the spectral
+    resolution T_bub^2 / T_steady).
+
+    Raises InputError when fewer than ``min_intervals`` + 1 crossings are found (the run is too
+    short for a period, or E does not oscillate).
+    """
+    q = "the bubble period T_bub"
+    t, E = _series(t, E, q, "E")
+    if t0 is None:
+        t0 = steady_state_start(t, E, smooth=smooth)
+    m = _after(t, t0, q, 8)
+    ts, Es = t[m], _moving_average(E, _smoothing_width(t, smooth))[m]
+    level = float(Es.mean())
+    crossings = _upward_crossings(ts, Es, level, hysteresis * float(Es.std()))
+    if crossings.size < min_intervals + 1:
+        raise InputError(f"cannot estimate {q}: {crossings.size} upward crossing(s) of mean E "
+                         f"in the steady state t = {ts[0]:.6g} .. {ts[-1]:.6g} a/U0, at least "
+                         f"{min_intervals + 1} needed for {min_intervals} periods; run longer")
+    dT = np.diff(crossings)
+    value = float(dT.mean())
+    stderr = float(dT.std(ddof=1) / math.sqrt(dT.size))
+    spectral = _spectral_period(ts, Es)
+    resolution = value ** 2 / (ts[-1] - ts[0])
+    info = {"crossings": crossings.tolist(), "t0": float(t0), "mean_E": level,
+            "spectral_period": spectral,
+            "spectral_agrees": bool(abs(spectral - value) <= max(3 * stderr, resolution))}
+    return Estimate(value, stderr, int(dT.size), info)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bubble rise velocity (4.2.4): the concentration map and its rising band
+
+
+def concentration_map(z: Any, z_edges: Any, area: float) -> np.ndarray:
+    """Horizontally averaged number concentration c(z, t): spheres per unit volume in each slab.
+
+    z: (T, M) heights of the mobile centres (a); z_edges: (K+1,) increasing slab edges (a);
+    area: Lx Ly (a^2). Returns (T, K) in 1/a^3 (multiply by 4 pi/3 for the volume fraction).
+    sum_k c[t, k] (z_edges[k+1] - z_edges[k]) area = the spheres inside the edges at frame t.
+    """
+    z = np.asarray(z, dtype=float)
+    edges = np.asarray(z_edges, dtype=float)
+    if z.ndim != 2:
+        raise InputError(f"concentration map: z has shape {z.shape}; expected (T, M)")
+    if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
+        raise InputError("concentration map: z_edges must be >= 2 strictly increasing heights")
+    if not area > 0:
+        raise InputError(f"concentration map: area = {area}: must be > 0 (a^2)")
+    _finite(z, "the concentration map", "a sphere height")
+    k = np.searchsorted(edges, z, side="right") - 1                     # slab of each sphere
+    inside = (k >= 0) & (k < edges.size - 1)
+    frame = np.broadcast_to(np.arange(z.shape[0])[:, None], z.shape)
+    counts = np.zeros((z.shape[0], edges.size - 1))
+    np.add.at(counts, (frame[inside], k[inside]), 1.0)
+    return counts / (np.diff(edges)[None, :] * area)
+
+
+def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
+                  z_range: tuple[float, float] | None = None, block_time: float | None = None,
+                  max_lag: float | None = None, n_blocks: int | None = None) -> Estimate:
+    """Speed (U0) of the rising low-concentration band in a space-time map c(z, t) (thesis 4.2.4).
+
+    A bubble is a void rising through the bed: in the map of the horizontally averaged
+    concentration it is a band of low c whose slope dz/dt is its rise velocity. The slope is
+    measured by cross-correlation: with dc(z, t) = c(z, t) - <c(z)>_t, the band passes height z
+    a lag tau(z) = (z - z_ref) / U_bub after the reference height z_ref (the lowest height of
+    ``z_range``); tau(z) is the lag in [0, max_lag] that maximises the cross-correlation
+    sum_t dc(z_ref, t) dc(z, t + tau) (refined by a parabola through the three samples around the
+    maximum), and 1 / U_bub is the least-squares slope of tau against z.
+
+    Error: the reference times (the steady state less its last ``max_lag``, so that every lag
+    sums over a full block) are cut into blocks of ``block_time`` a/U0 (pass the bubble period:
+    about one band per block; default 4 blocks); each block gives one estimate; value and stderr
+    are the mean and the standard error of the block estimates (n = blocks).
+
+    t: (T,) a/U0, uniform; z_centres: (K,) a; c: (T, K). z_range (a): the heights where the band
+    is followed, default the bed itself: from the second slab to the highest slab whose mean
+    concentration is half the maximum (the bed surface; above it the map holds only splashes).
+    max_lag (a/U0): default 0.8 ``block_time`` (a lag of a whole period would find the next
+    bubble), or a fifth of the steady state; the band must cross ``z_range`` within it.
+    """
+    q = "the bubble rise velocity U_bub"
+    t, c = _series(t, c, q, "the concentration map")
+    zc = np.asarray(z_centres, dtype=float)
+    if c.ndim != 2 or c.shape[1] != zc.size:
+        raise InputError(f"cannot estimate {q}: the map has shape {c.shape}, expected (T, "
+                         f"{zc.size}) for {zc.size} heights")
+    m = _after(t, t0, q, 16)
+    t, c = t[m], c[m]
+    dt = _uniform_step(t, q)
+    mean_c = c.mean(axis=0)
+    if z_range is None:
+        dense = np.flatnonzero(mean_c >= 0.5 * mean_c.max())
+        sel = np.arange(1, dense.max() + 1) if dense.size else np.empty(0, int)
+    else:
+        sel = np.flatnonzero((zc >= z_range[0]) & (zc <= z_range[1]))
+    if sel.size < 3:
+        raise InputError(f"cannot estimate {q}: {sel.size} heights in the bed to follow the band "
+                         "(at least 3 needed; a thin bed or too coarse slabs)")
+    dc = c[:, sel] - mean_c[sel]
+    T_steady = float(t[-1] - t[0])
+    if block_time is not None and not block_time > 0:
+        raise InputError(f"{q}: block_time = {block_time}: must be > 0 (a/U0)")
+    lag_time = (0.8 * block_time if block_time is not None else 0.2 * T_steady) \
+        if max_lag is None else float(max_lag)
+    n_lag = int(round(lag_time / dt))
+    # reference times stop n_lag frames before the end, so every lag sums over a full block
+    n_ref = t.size - n_lag
+    nb = (int((n_ref * dt) // block_time) if block_time is not None else
+          (4 if n_blocks is None else int(n_blocks)))
+    if n_lag < 2 or nb < 2 or n_ref < 2 * nb:
+        raise InputError(f"cannot estimate {q}: the steady state ({T_steady:.6g} a/U0) holds "
+                         f"fewer than 2 blocks of reference times plus the lag range "
+                         f"{lag_time:.6g} a/U0 (blocks of {block_time} a/U0); run longer")
+    zs = zc[sel]
+    estimates = []
+    for b in _blocks(n_ref, nb):                      # a few blocks; the work is vectorised
+        ref = dc[b, 0]                                # (Lb,) the band at the reference height
+        # windows[k, j, n] = dc[b.start + k + n, j]: every lag k = 0..n_lag at once
+        win = np.lib.stride_tricks.sliding_window_view(
+            dc[b.start:b.stop + n_lag], ref.size, axis=0)[:n_lag + 1]
+        cc = win @ ref                                # (n_lag + 1, K) cross-correlation
+        k = np.argmax(cc, axis=0)
+        inner = (k > 0) & (k < n_lag)                 # parabola through the 3 samples at the max
+        kk = np.clip(k, 1, n_lag - 1)
+        cols = np.arange(cc.shape[1])
+        lo, mid, hi = cc[kk - 1, cols], cc[kk, cols], cc[kk + 1, cols]
+        den = lo - 2 * mid + hi
+        shift = np.where(inner & (den < 0), 0.5 * (lo - hi) / np.where(den < 0, den, -1.0), 0.0)
+        lags = (k + shift) * dt
+        slope = np.polyfit(zs, lags, 1)[0]           # a/U0 per a = 1 / U_bub
+        estimates.append(1.0 / slope if slope > 0 else np.nan)
+    est = np.asarray(estimates)
+    if not np.all(np.isfinite(est)):
+        raise InputError(f"cannot estimate {q}: in {int(np.sum(~np.isfinite(est)))} of {nb} "
+                         "blocks the low-concentration band does not rise (lag not increasing "
+                         "with height): no bubbles, or blocks shorter than a bubble passage")
+    return Estimate(float(est.mean()), float(est.std(ddof=1) / math.sqrt(nb)), nb,
+                    {"z_range": [float(zs[0]), float(zs[-1])], "block_estimates": est.tolist()})
+
+
+def bubble_rise_velocity(t: Any, z: Any, box: Sequence[float], t0: float | None = None, *,
+                         dz: float = 2.0, **kwargs: Any) -> Estimate:
+    """Bubble rise velocity U_bub (U0) from the sphere heights (thesis 4.2.4, Fig 4.14).
+
+    t: (T,) a/U0; z: (T, M) heights of the mobile centres (a); box: (Lx, Ly, Lz) (a). Builds the
+    horizontally averaged concentration map (:func:`concentration_map`, slabs of ``dz`` a, one
+    diameter by default: finer slabs hold too few spheres in a 34 a wide cell) and measures its
+    rising band (:func:`band_velocity`; keyword arguments go there).
+    """
+    Lx, Ly, Lz = (float(v) for v in box)
+    edges = np.arange(0.0, Lz + 0.5 * dz, dz)
+    c = concentration_map(z, edges, Lx * Ly)
+    return band_velocity(t, 0.5 * (edges[1:] + edges[:-1]), c, t0, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Self-diffusion (4.9-4.11) and effective viscosity (4.13)
+
+#: Welch's overlap correlation of the Hann window at 50 % overlap: sum w_n w_{n+L/2} / sum w_n^2
+#: = 1/6 (F. J. Harris, Proc. IEEE 66, 51 (1978), table 1); two overlapping segments' periodogram
+#: values are correlated by its square, 1/36, for a spectrum flat over the window's bandwidth.
+_HANN_OVERLAP_CORR = (1.0 / 6.0) ** 2
+
+
+def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence[int] | None = None,
+                   *, segment_time: float | None = None) -> Estimate:
+    """Self-diffusion coefficient D_p (a U0) from the zero-frequency velocity spectrum (4.9-4.11).
+
+    Thesis (4.9): D_ij(omega) = <U~_i(omega) U~_j(-omega)>_alpha, the two-sided power spectrum of
+    the particle velocities, and (4.11)
+        D_p = int_0^inf <U(0).U(t)>_alpha dt = (1/2) sum_i D_ii(0),
+    the sum running over the components that move (x and z in the quasi-2D cell: the thesis's
+    (1/2)(D_xx(0) + D_zz(0)); all three in 3D). Since D_ii(0) = 2 int_0^inf <U_i(0) U_i(t)> dt,
+    an Ornstein-Uhlenbeck velocity of variance s2 and correlation time tau per component gives
+    D_p = s2 tau per moving component (2 s2 tau in the quasi-2D cell). Note that D_p is the
+    thesis's sum over components, d times the usual per-axis diffusion coefficient.
+
+    Estimator (Welch): each particle's velocity, less the mean over all particles and frames (the
+    bed as a whole is held by the distributor, so this is a drift of order 1/T), is cut into
+    segments of ``segment_time`` a/U0 overlapping by half, each multiplied by a Hann window w;
+    the zero-frequency periodogram of one segment is dt |sum_n w_n U_n|^2 / sum_n w_n^2. Its
+    expectation is int C(tau) rho_w(tau) dtau with rho_w the window's normalised autocorrelation,
+    1 - O(tau^2/T_seg^2) for the smooth Hann window (against 1 - |tau|/T_seg for a rectangular
+    one), so the relative bias is O((tau_c / T_seg)^2) for a correlation time tau_c. The segment
+    must also be several bubble periods long (the bubbling makes the velocity correlation
+    oscillate at T_bub; shorter segments leak the bubble peak of the spectrum into omega = 0):
+    :func:`summarize` uses T_seg >= 3 T_bub where the run allows it. Default T_seg: a quarter of
+    the steady state (7 half-overlapping segments).
+
+    Sampling: the sampled spectrum at omega = 0 is sum_k S(2 pi k / dt) (aliasing); for an OU
+    velocity the relative error is (dt / tau_c)^2 / 12, so the frames must be at least as dense as
+    the velocity correlation time (``info`` reports tau_c = D_p / sum_i var(U_i) and this error).
+
+    Error: each segment's estimate is averaged over the particles (they are not independent of one
+    another in a bed, so the segments are the independent pieces); stderr = std(segments) /
+    sqrt(n) times sqrt(1 + 2 r (n - 1)/n), r = 1/36 the correlation of half-overlapping Hann
+    segments.
+
+    t: (T,) a/U0, uniform; U: (T, M, 3) U0; components: indices of the moving components
+    (default: those whose variance is above 1e-12 of the largest). Returns D_p in a U0.
+    """
+    q = "the self-diffusion coefficient D_p"
+    t, U = _series(t, U, q, "U")
+    if U.ndim != 3 or U.shape[2] != 3 or U.shape[1] == 0:
+        raise InputError(f"cannot estimate {q}: U has shape {U.shape}; expected (T, M, 3) with "
+                         "M >= 1 (the file holds no particle velocities)")
+    m = _after(t, t0, q, 16)
+    t, U = t[m], U[m]
+    dt = _uniform_step(t, q)
+    U = U - U.mean(axis=(0, 1))
+    var = (U ** 2).mean(axis=(0, 1))                               # (3,) per component
+    if components is None:
+        components = [i for i in range(3) if var[i] > 1e-12 * var.max()] if var.max() > 0 else []
+    comps = sorted(set(int(i) for i in components))
+    if not comps or any(i not in (0, 1, 2) for i in comps):
+        raise InputError(f"cannot estimate {q}: components = {list(components)}: need at least "
+                         "one of 0, 1, 2 (x, y, z), and the velocities must not all vanish")
+    T_steady = float(t[-1] - t[0] + dt)
+    seg_time = T_steady / 4.0 if segment_time is None else float(segment_time)
+    L = int(round(seg_time / dt))
+    if L < 8:
+        raise InputError(f"cannot estimate {q}: segment_time = {seg_time:.6g} a/U0 is under 8 "
+                         f"frames of {dt:.6g}")
+    hop = L // 2
+    n_seg = (t.size - L) // hop + 1 if t.size >= L else 0
+    if n_seg < 2:
+        raise InputError(f"cannot estimate {q}: the steady state ({T_steady:.6g} a/U0) holds "
+                         f"{n_seg} segment(s) of {seg_time:.6g} a/U0; at least 2 needed for an "
+                         "error; run longer or shorten segment_time")
+    w = np.hanning(L + 2)[1:-1]                       # Hann without its zero end points
+    norm = dt / float(np.sum(w ** 2))
+    Uc = U[:, :, comps]                               # (T, M, d)
+    starts = np.arange(n_seg) * hop
+    # windowed sums of every segment at once: (n_seg, M, d)
+    idx = starts[:, None] + np.arange(L)[None, :]
+    sums = np.einsum("l,slmd->smd", w, Uc[idx])
+    per_segment = 0.5 * norm * (sums ** 2).sum(axis=2).mean(axis=1)   # (1/2) sum_i D_ii(0)
+    value = float(per_segment.mean())
+    inflate = math.sqrt(1.0 + 2.0 * _HANN_OVERLAP_CORR * (n_seg - 1) / n_seg)
+    stderr = float(per_segment.std(ddof=1) / math.sqrt(n_seg) * inflate)
+    total_var = float(var[comps].sum())
+    tau_c = value / total_var if total_var > 0 else float("nan")
+    info = {"components": comps, "segment_time": L * dt, "segments": int(n_seg),
+            "frame_interval": dt, "correlation_time": tau_c,
+            "aliasing_error_estimate": (dt / tau_c) ** 2 / 12.0 if tau_c > 0 else float("nan")}
+    return Estimate(value, stderr, int(n_seg), info)
+
+
+def effective_viscosity(u_inf: float, D_p: Estimate) -> Estimate:
+    """Effective viscosity mu_e = u_inf / D_p (thesis 4.13; 1/a in the thesis's units).
+
+    The Einstein relation 1/zeta = D/kT (4.12) with the inflow velocity in the place of the
+    temperature. Error by first-order propagation, stderr(mu_e) = mu_e stderr(D_p) / D_p (good
+    while stderr(D_p) << D_p; ``info`` warns otherwise).
+    """
+    if not (np.isfinite(u_inf) and u_inf > 0):
+        raise InputError(f"cannot estimate mu_e: u_inf = {u_inf}: must be > 0 (U0)")
+    if not D_p.value > 0:
+        raise InputError(f"cannot estimate mu_e: D_p = {D_p.value:.3g} a U0 is not > 0 (a dead "
+                         "bed has an infinite effective viscosity)")
+    mu = u_inf / D_p.value
+    rel = D_p.stderr / D_p.value
+    info = {"first_order_error_reliable": bool(rel < 0.3)}
+    return Estimate(float(mu), float(mu * rel), D_p.n, info)
+
+
+# ---------------------------------------------------------------------------------------------
+# Velocity distribution (4.3.5): C4/C2^2 (4.15) and P(U_x / sigma)
+
+
+def fourth_cumulant_ratio(u: Any) -> float:
+    """C4 / C2^2 of a sample (thesis 4.15), no error bar; see :func:`non_gaussianity`.
+
+    C4 = <u^4> - 3 <u^2>^2 - 4 <u><u^3> + 12 <u>^2 <u^2> - 6 <u>^4 (4.15), the fourth cumulant in
+    raw moments, and C2 = <u^2> - <u>^2 the variance: the excess kurtosis. It is 0 for a Gaussian,
+    6 for the one-sided exponential p(u) = exp(-u) (the thesis's "exponential distribution") and
+    3 for the two-sided exponential p(u) = exp(-|u|)/2 (Laplace).
+    """
+    u = np.asarray(u, dtype=float).ravel()
+    m1, m2, m3, m4 = (float(np.mean(u ** k)) for k in (1, 2, 3, 4))
+    c4 = m4 - 3 * m2 ** 2 - 4 * m1 * m3 + 12 * m1 ** 2 * m2 - 6 * m1 ** 4
+    c2 = m2 - m1 ** 2
+    return c4 / c2 ** 2
+
+
+def non_gaussianity(u: Any, *, n_blocks: int = 10) -> Estimate:
+    """Non-Gaussianity C4/C2^2 of a velocity component (thesis 4.15; 0 Gaussian, 6 exponential).
+
+    u: (T,) or (T, M) samples (frames x particles, U0), pooled. The value is
+    :func:`fourth_cumulant_ratio` of all samples (evaluated about the raw moments exactly as
+    (4.15); the ratio is shift-invariant, so computing it on u - mean(u) is the same number with
+    less rounding). Standard error by the jackknife over ``n_blocks`` blocks of consecutive frames
+    (the ratio is non-linear; frames close in time are correlated, blocks much less).
+    """
+    q = "the non-Gaussianity C4/C2^2"
+    u = np.asarray(u, dtype=float)
+    _finite(u, q, "the velocity")
+    if u.ndim not in (1, 2) or u.shape[0] < 2 * n_blocks or n_blocks < 2:
+        raise InputError(f"cannot estimate {q}: {u.shape[0] if u.ndim else 0} frames for "
+                         f"{n_blocks} jackknife blocks (at least 2 frames per block)")
+    u = u - u.mean()
+    if not np.any(u):
+        raise InputError(f"cannot estimate {q}: the velocity is constant (C2 = 0)")
+    value = fourth_cumulant_ratio(u)
+    blocks = _blocks(u.shape[0], n_blocks)
+    # jackknife from block power sums: leave-one-block-out moments without re-summing
+    sums = np.array([[np.sum(u[b] ** k) for k in range(5)] for b in blocks])   # (nb, 5)
+    tot = sums.sum(axis=0)
+    loo = tot[None, :] - sums
+    mom = loo[:, 1:] / loo[:, :1]
+    m1, m2, m3, m4 = mom.T
+    c4 = m4 - 3 * m2 ** 2 - 4 * m1 * m3 + 12 * m1 ** 2 * m2 - 6 * m1 ** 4
+    jack = c4 / (m2 - m1 ** 2) ** 2
+    nb = len(blocks)
+    stderr = math.sqrt((nb - 1) / nb * float(np.sum((jack - jack.mean()) ** 2)))
+    return Estimate(float(value), stderr, nb)
+
+
+def velocity_histogram(u: Any, *, bins: int = 40, limit: float = 5.0) -> dict[str, Any]:
+    """P(U_x / sigma): histogram of a velocity component scaled by its standard deviation.
+
+    The thesis's Figs 4.28-4.29 (horizontal component: symmetric, unlike the vertical one whose
+    rise and fall differ). u: samples (U0). Returns ``sigma`` (U0), ``edges`` (bins + 1, in
+    units of sigma, from -limit to +limit) and ``density`` (a probability density in u/sigma:
+    sum density * width = the fraction of samples inside the edges), and ``outside`` (that
+    fraction's complement).
+    """
+    u = np.asarray(u, dtype=float).ravel()
+    _finite(u, "the velocity histogram", "the velocity")
+    u = u - u.mean()
+    sigma = float(u.std())
+    if not sigma > 0:
+        raise InputError("cannot estimate the velocity histogram: the velocity is constant")
+    edges = np.linspace(-limit, limit, bins + 1)
+    counts, _ = np.histogram(u / sigma, edges)
+    density = counts / (u.size * np.diff(edges))
+    return {"sigma": sigma, "edges": edges.tolist(), "density": density.tolist(),
+            "outside": float(1.0 - counts.sum() / u.size)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Flow state (Figs 4.1, 4.10)
+
+
+def flow_state(E_bar: float, var_H: float, *, dead_E: float = DEAD_E,
+               bubbling_var_H: float = BUBBLING_VAR_H) -> str:
+    """The flow state of a bed from its steady-state E_bar (U0^2) and var(H) (a^2).
+
+    The thesis's classification (Fig 4.1 with u_c from E_bar, Fig 4.10 for St_c):
+
+    * ``"dead"``: E_bar < ``dead_E`` (default :data:`DEAD_E` = 1e-4 U0^2): the bed does not move
+      (u_inf below the minimum fluidization velocity u_c, where E_bar vanishes, Fig 4.15);
+    * ``"bubbling"``: fluidized and var(H) > ``bubbling_var_H`` (default
+      :data:`BUBBLING_VAR_H` = 1 a^2): rising bubbles lift and drop the whole bed, so its centre
+      of mass H oscillates strongly (St > St_c in Fig 4.10);
+    * ``"channelling"``: fluidized with small var(H): the fluid escapes through a channel and H
+      hardly moves (St < St_c).
+    """
+    if not (np.isfinite(E_bar) and np.isfinite(var_H)):
+        raise InputError(f"cannot decide the flow state: E_bar = {E_bar}, var(H) = {var_H} "
+                         "must be finite")
+    if E_bar < dead_E:
+        return "dead"
+    return "bubbling" if var_H > bubbling_var_H else "channelling"
+
+
+# ---------------------------------------------------------------------------------------------
+# One trajectory: everything above
+
+
+def _moving_components(motion: str) -> list[int]:
+    """Velocity components that move: x, z in the quasi-2D cell (y is frozen), all in 3D."""
+    return [0, 2] if motion == "quasi2d" else [0, 1, 2]
+
+
+def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
+              bubbling_var_H: float = BUBBLING_VAR_H) -> dict[str, Any]:
+    """All the chapter-4 observables of one trajectory file, as a JSON-ready dict.
+
+    Reads ``/time``, ``/E``, ``/H``, ``/positions``, ``/U`` and ``/fixed`` through
+    :func:`fluidbed_mpi.output.open_trajectory`. Steps:
+
+    1. t0 = :func:`steady_state_start` (or the given ``t0``). If E has no first peak and its mean
+       over the second half of the run is below ``dead_E``, the bed is dead: t0 is the middle of
+       the run and the dynamic quantities are not estimated.
+    2. T_bub (:func:`bubble_period`); the averages E_bar (4.5), H_bar (4.7) and var(H) take blocks
+       of one T_bub for their errors (8 blocks without a period).
+    3. U_bub (:func:`bubble_rise_velocity`, blocks of T_bub), D_p (:func:`self_diffusion`, over
+       the moving components, segments of max(T_steady/4, 3 T_bub) where 1.5 segments fit the
+       steady state), mu_e (:func:`effective_viscosity`), C4/C2^2 and P(U_x/sigma) of the
+       horizontal velocity over all mobile spheres and steady frames.
+    4. H_rest: the mean height of the settled bed at rest, H of frame 0 when the scene's
+       ``particles.init`` is ``"settled"`` (frame 0 is the bed settled by the model at u_inf = 0,
+       before the inflow starts); otherwise not available, and no expansion is given.
+    5. flow_state from E_bar and var(H).
+
+    Each estimate is ``{"value", "stderr", "n", ...}`` (:meth:`Estimate.as_dict`); a quantity the
+    data cannot give is ``None``, with the reason under ``"not_estimated"`` (e.g. a period needs
+    three upward crossings of mean E). Caveats that leave a number usable but biased go to
+    ``"warnings"``. Raises InputError for a file that cannot be analysed at all: fewer than 5
+    frames, no mobile spheres, NaN in E, H, positions or U (naming the frame), or no steady state.
+    """
+    from .output import open_trajectory
+
+    with open_trajectory(path) as tr:
+        scene = tr.scene
+        # the frames complete now (a running job may add more while we read)
+        frames = slice(0, tr.n_frames)
+        t = tr.read("time", frames)
+        if t.size < 5:
+            raise InputError(f"cannot analyse {str(path)!r}: {t.size} frames, at least 5 needed")
+        E, H = tr.read("E", frames), tr.read("H", frames)
+        mobile = ~tr.fixed
+        if not mobile.any():
+            raise InputError(f"cannot analyse {str(path)!r}: no mobile spheres")
+        z = tr.read("positions", frames)[:, mobile, 2]
+        U = tr.read("U", frames)
+    for name, arr in (("E", E), ("H", H), ("positions", z), ("U", U)):
+        _finite(arr, f"the summary of {str(path)!r}", name, t)
+
+    out: dict[str, Any] = {
+        "file": str(path), "frames": int(t.size), "t_first": float(t[0]), "t_last": float(t[-1]),
+        "frame_interval": float(np.median(np.diff(t))),
+        "physics.stokes": float(scene.physics.stokes), "physics.u_inf": float(scene.physics.u_inf),
+        "physics.motion": scene.physics.motion, "seed": int(scene.particles.seed),
+        "n_mobile": int(mobile.sum()), "box": [float(v) for v in scene.box.size],
+        "units": {"length": "a", "velocity": "U0", "time": "a/U0", "E": "U0^2", "H": "a",
+                  "var_H": "a^2", "D_p": "a U0", "mu_e": "1/a"},
+        "not_estimated": {}, "warnings": [],
+    }
+    skipped: dict[str, str] = out["not_estimated"]
+
+    def attempt(key: str, fn: Any) -> Any:
+        try:
+            return fn()
+        except InputError as exc:
+            out[key] = None
+            skipped[key] = str(exc)
+            return None
+
+    dead = False
+    if t0 is None:
+        try:
+            t0 = steady_state_start(t, E)
+        except InputError:
+            half = t >= t[0] + 0.5 * (t[-1] - t[0])
+            if float(E[half].mean()) >= dead_E:
+                raise
+            dead, t0 = True, float(t[half][0])
+    out["t0"] = float(t0)
+    out["steady_time"] = float(t[-1] - t0)
+
+    T_bub = None if dead else attempt("T_bub", lambda: bubble_period(t, E, t0))
+    if dead:
+        for key in ("T_bub", "U_bub", "D_p", "mu_e"):
+            out[key] = None
+            skipped[key] = ("dead bed: E(t) has no first peak and its mean over the second half "
+                            f"of the run is below {dead_E:g} U0^2")
+    elif T_bub is not None:
+        out["T_bub"] = T_bub.as_dict()
+        if not T_bub.info.get("spectral_agrees", True):
+            out["warnings"].append(
+                f"T_bub: the crossing period {T_bub.value:.4g} and the spectral peak "
+                f"{T_bub.info['spectral_period']:.4g} a/U0 disagree")
+    blocks = {"block_time": T_bub.value} if T_bub is not None else {"n_blocks": 8}
+    E_bar = attempt("E_bar", lambda: time_average(t, E, t0, name="E_bar", **blocks))
+    H_bar = attempt("H_bar", lambda: time_average(t, H, t0, name="H_bar", **blocks))
+    var_H = attempt("var_H", lambda: time_variance(t, H, t0, name="var(H)", **blocks))
+    for key, est in (("E_bar", E_bar), ("H_bar", H_bar), ("var_H", var_H)):
+        if est is not None:
+            out[key] = est.as_dict()
+
+    if scene.particles.init == "settled" and t[0] == 0.0:
+        out["H_rest"] = float(H[0])
+        out["H_rest_source"] = "H of frame 0: the bed settled by the model at u_inf = 0"
+        if H_bar is not None:
+            out["expansion"] = Estimate(H_bar.value / H[0], H_bar.stderr / H[0], H_bar.n).as_dict()
+    else:
+        out["H_rest"] = out["expansion"] = None
+        skipped["H_rest"] = skipped["expansion"] = (
+            f"particles.init = {scene.particles.init!r} (or the file starts at t = {t[0]:g}): "
+            "frame 0 is not the settled bed at rest")
+
+    steady = t >= t0
+    moving = not dead and bool(np.any(U[steady]))
+    if not dead and not moving:
+        for key in ("D_p", "mu_e", "C4_C2sq", "velocity_histogram"):
+            out[key] = None
+            skipped[key] = "U is zero in every steady-state frame: the file holds no velocities"
+    if not dead and T_bub is not None:
+        U_bub = attempt("U_bub", lambda: bubble_rise_velocity(
+            t, z, scene.box.size, t0, block_time=T_bub.value))
+        if U_bub is not None:
+            out["U_bub"] = U_bub.as_dict()
+    elif not dead:
+        out["U_bub"] = None
+        skipped["U_bub"] = "needs the bubble period (blocks of one period): " + skipped["T_bub"]
+    if moving:
+        T_steady = float(t[-1] - t0)
+        seg = T_steady / 4.0
+        if T_bub is not None:
+            if 1.5 * 3.0 * T_bub.value <= T_steady:
+                seg = max(seg, 3.0 * T_bub.value)
+            else:
+                out["warnings"].append(
+                    f"D_p: segments of {seg:.4g} a/U0 are shorter than 3 bubble periods "
+                    f"({3 * T_bub.value:.4g}): the bubble peak of the spectrum leaks into "
+                    "omega = 0 and D_p is biased high; run longer (>= 4.5 T_bub of steady state)")
+        else:
+            out["warnings"].append(
+                f"D_p: segments of {seg:.4g} a/U0 without a bubble period to compare: the "
+                "zero-frequency limit is not checked against the bubbling time scale")
+        D_p = attempt("D_p", lambda: self_diffusion(
+            t, U, t0, _moving_components(scene.physics.motion), segment_time=seg))
+        if D_p is not None:
+            out["D_p"] = D_p.as_dict()
+            if D_p.info["aliasing_error_estimate"] > 0.02:
+                out["warnings"].append(
+                    f"D_p: frames every {D_p.info['frame_interval']:.3g} a/U0 against a velocity "
+                    f"correlation time of {D_p.info['correlation_time']:.3g}: aliasing error "
+                    f"~{100 * D_p.info['aliasing_error_estimate']:.0f} %; write frames more often")
+            mu = attempt("mu_e", lambda: effective_viscosity(scene.physics.u_inf, D_p))
+            if mu is not None:
+                out["mu_e"] = mu.as_dict()
+        else:
+            out["mu_e"] = None
+            skipped["mu_e"] = "needs D_p: " + skipped["D_p"]
+        ux = U[steady, :, 0]
+        c4 = attempt("C4_C2sq", lambda: non_gaussianity(ux))
+        if c4 is not None:
+            out["C4_C2sq"] = c4.as_dict()
+        hist = attempt("velocity_histogram", lambda: velocity_histogram(ux))
+        if hist is not None:
+            out["velocity_histogram"] = hist
+    elif dead:
+        for key in ("C4_C2sq", "velocity_histogram"):
+            out[key] = None
+            skipped[key] = "dead bed: the velocities are solver noise"
+
+    if E_bar is not None and var_H is not None:
+        out["flow_state"] = flow_state(E_bar.value, var_H.value, dead_E=dead_E,
+                                       bubbling_var_H=bubbling_var_H)
+    else:
+        out["flow_state"] = None
+        skipped["flow_state"] = "needs E_bar and var(H)"
+    return out
+
+
+def flatten_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
+    """One CSV row of a summary: ``key`` and ``key_err`` (and ``key_n``) for every estimate.
+
+    Scalars are kept, estimates become value / stderr / n columns, the histogram, lists and the
+    reasons are dropped (``None`` where not estimated).
+    """
+    row: dict[str, Any] = {}
+    for key, v in summary.items():
+        if key in ("velocity_histogram", "not_estimated", "warnings", "units", "box"):
+            continue
+        if isinstance(v, Mapping) and "value" in v:
+            row[key], row[key + "_err"], row[key + "_n"] = v["value"], v["stderr"], v["n"]
+        elif v is None and key in summary.get("not_estimated", {}):
+            row[key], row[key + "_err"], row[key + "_n"] = None, None, None
+        elif not isinstance(v, (Mapping, list)):
+            row[key] = v
+    return row
