@@ -41,7 +41,7 @@ __all__ = [
     "Estimate", "time_average", "time_variance", "steady_state_start", "bubble_period",
     "concentration_map", "band_velocity", "bubble_rise_velocity", "self_diffusion",
     "effective_viscosity", "fourth_cumulant_ratio", "non_gaussianity", "velocity_histogram",
-    "flow_state", "summarize", "DEAD_E", "BUBBLING_VAR_H",
+    "flow_state", "summarize", "flatten_summary", "DEAD_E", "BUBBLING_VAR_H", "SMOOTH_E",
 ]
 
 #: flow_state: a bed whose steady-state E_bar is below this (U0^2) is "dead": the rms particle
@@ -199,10 +199,17 @@ def time_variance(t: Any, y: Any, t0: float | None = None, *, block_time: float 
 # Steady state and bubble period (4.2.3)
 
 
+#: Default width (a/U0) of the moving average that smooths E(t) before its peaks and crossings
+#: are found: 2 a/U0 is above the collision-to-collision jitter of E and far below the shortest
+#: bubble period of the thesis (T_bub >= B_T ~ 30 a/U0, eq. 4.3), whose oscillation a 2 a/U0
+#: average damps by < 1 % (sinc(2/30)).
+SMOOTH_E = 2.0
+
+
 def _smoothing_width(t: np.ndarray, smooth: float | None) -> int:
-    """Samples in the smoothing window: ``smooth`` a/U0, default 1 % of the run (>= 1 sample)."""
+    """Samples in the smoothing window of ``smooth`` a/U0 (default SMOOTH_E; >= 1 sample)."""
     dt = float(np.median(np.diff(t)))
-    span = (t[-1] - t[0]) * 0.01 if smooth is None else float(smooth)
+    span = SMOOTH_E if smooth is None else float(smooth)
     if span < 0:
         raise InputError(f"smooth = {smooth}: must be >= 0 (a/U0)")
     return max(1, int(round(span / dt)))
@@ -217,11 +224,14 @@ def steady_state_start(t: Any, E: Any, *, smooth: float | None = None,
 
     Robustness to noise (collisions make E jagged on the scale of a few frames):
 
-    * E is first smoothed by a centred moving average of ``smooth`` a/U0 (default 1 % of the run);
+    * E is first smoothed by a centred moving average of ``smooth`` a/U0 (default
+      :data:`SMOOTH_E` = 2 a/U0);
     * a peak counts only if its topographic prominence exceeds ``prominence`` (default 0.3) times
       the range of the smoothed E, so a wiggle is never "the first peak";
     * the minimum is the lowest smoothed E between the first peak and the next such peak (or the
-      end of the run).
+      end of the run);
+    * a bed whose smoothed E stays below :data:`DEAD_E` has no peak at all (its E is solver noise,
+      whose wiggles would otherwise pass the relative prominence test).
 
     t: (T,) a/U0; E: (T,) U0^2, eq. (4.1). Returns t0 (a/U0). Raises InputError if E has no
     prominent peak (a dead bed, or a run stopped before the first burst) or if the lowest value
@@ -232,6 +242,9 @@ def steady_state_start(t: Any, E: Any, *, smooth: float | None = None,
     if t.size < 5:
         raise InputError(f"cannot estimate {q}: {t.size} frames; at least 5 needed")
     Es = _moving_average(E, _smoothing_width(t, smooth))
+    if Es.max() < DEAD_E:
+        raise InputError(f"cannot estimate {q}: E(t) stays below {DEAD_E:g} U0^2 (a dead bed: "
+                         "no burst, so no first peak)")
     span = float(Es.max() - Es.min())
     if not span > 0:
         raise InputError(f"cannot estimate {q}: E(t) is constant ({Es[0]:.3g} U0^2)")
@@ -296,9 +309,15 @@ def bubble_period(t: Any, E: Any, t0: float | None = None, *, smooth: float | No
     after E has gone below mean - ``hysteresis`` x std(smoothed E) since the previous one (a
     Schmitt trigger), so the jitter of E near its mean does not make extra crossings.
 
-    Value: the mean interval; stderr: std(intervals) / sqrt(n) with n intervals (intervals of
-    successive bubbles taken as independent, a renewal process; for a strictly periodic signal
-    with jitter in the crossing times this overestimates the error). ``info`` holds the crossing
+    Value: the mean interval. stderr: std(intervals) / sqrt(n) for n intervals, times
+    sqrt(1 + 2 rho) when the lag-1 correlation rho of successive intervals (estimated, corrected
+    for the small-sample bias of the estimate, capped at 1/2) is positive. Independent
+    bubble durations (a renewal process) make the intervals independent (r1 = 0) only if the
+    crossing falls at a fixed point of each cycle's own shape; a crossing inside a cycle of
+    varying length splits it between two intervals, which are then positively correlated, and the
+    plain std/sqrt(n) would be too small. Negative r1 (jitter of crossing times about a strict
+    period) is not used to shrink the error: the plain formula then overestimates it, which is
+    the safe side. ``info`` holds the crossing
     times and the cross-check: the period of the highest peak of the periodogram of E (Hann
     window) and whether it agrees with the crossing period within max(3 stderr, the spectral
     resolution T_bub^2 / T_steady).
@@ -321,9 +340,20 @@ def bubble_period(t: Any, E: Any, t0: float | None = None, *, smooth: float | No
     dT = np.diff(crossings)
     value = float(dT.mean())
     stderr = float(dT.std(ddof=1) / math.sqrt(dT.size))
+    r1 = 0.0
+    if dT.size >= 3 and dT.std() > 0:
+        d = dT - value
+        r1 = float(np.dot(d[:-1], d[1:]) / np.dot(d, d))
+        n = dT.size
+        # the sample lag-1 autocorrelation is biased low, E[r1] ~ rho - (1 + 4 rho)/n (mean
+        # estimated; Marriott & Pope, Biometrika 41, 390 (1954)); undo it, and cap at 1/2, the
+        # largest lag-1 correlation of intervals that share one cycle each (an MA(1) sequence)
+        rho = (n * r1 + 1.0) / (n - 4.0) if n > 4 else r1
+        stderr *= math.sqrt(1.0 + 2.0 * min(max(rho, 0.0), 0.5))
     spectral = _spectral_period(ts, Es)
     resolution = value ** 2 / (ts[-1] - ts[0])
     info = {"crossings": crossings.tolist(), "t0": float(t0), "mean_E": level,
+            "interval_lag1_correlation": r1,
             "spectral_period": spectral,
             "spectral_agrees": bool(abs(spectral - value) <= max(3 * stderr, resolution))}
     return Estimate(value, stderr, int(dT.size), info)
@@ -373,7 +403,9 @@ def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
     Error: the reference times (the steady state less its last ``max_lag``, so that every lag
     sums over a full block) are cut into blocks of ``block_time`` a/U0 (pass the bubble period:
     about one band per block; default 4 blocks); each block gives one estimate; value and stderr
-    are the mean and the standard error of the block estimates (n = blocks).
+    are the mean and the standard error of the block estimates (n = blocks used). A block counts
+    only if its lags lie on a rising straight line (R^2 >= 0.8) spanning at least 4 frames (the
+    band's passage must be resolved by the cadence); at least half the blocks (and 2) must count.
 
     t: (T,) a/U0, uniform; z_centres: (K,) a; c: (T, K). z_range (a): the heights where the band
     is followed, default the bed itself: from the second slab to the highest slab whose mean
@@ -415,7 +447,8 @@ def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
                          f"fewer than 2 blocks of reference times plus the lag range "
                          f"{lag_time:.6g} a/U0 (blocks of {block_time} a/U0); run longer")
     zs = zc[sel]
-    estimates = []
+    estimates: list[float] = []
+    quality: list[tuple[float, float]] = []
     for b in _blocks(n_ref, nb):                      # a few blocks; the work is vectorised
         ref = dc[b, 0]                                # (Lb,) the band at the reference height
         # windows[k, j, n] = dc[b.start + k + n, j]: every lag k = 0..n_lag at once
@@ -430,15 +463,29 @@ def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
         den = lo - 2 * mid + hi
         shift = np.where(inner & (den < 0), 0.5 * (lo - hi) / np.where(den < 0, den, -1.0), 0.0)
         lags = (k + shift) * dt
-        slope = np.polyfit(zs, lags, 1)[0]           # a/U0 per a = 1 / U_bub
-        estimates.append(1.0 / slope if slope > 0 else np.nan)
+        slope, icept = np.polyfit(zs, lags, 1)        # a/U0 per a = 1 / U_bub
+        resid = lags - (slope * zs + icept)
+        r2 = 1.0 - float(resid @ resid) / max(float(np.sum((lags - lags.mean()) ** 2)), 1e-300)
+        # a band followed through the bed: lags on a straight rising line (R^2 >= 0.8), spanning
+        # >= 4 frames so that the slope is resolved by the cadence
+        ok = slope > 0 and r2 >= 0.8 and slope * (zs[-1] - zs[0]) >= 4 * dt
+        estimates.append(1.0 / slope if ok else np.nan)
+        quality.append((float(r2), float(slope * (zs[-1] - zs[0]))))
     est = np.asarray(estimates)
-    if not np.all(np.isfinite(est)):
-        raise InputError(f"cannot estimate {q}: in {int(np.sum(~np.isfinite(est)))} of {nb} "
-                         "blocks the low-concentration band does not rise (lag not increasing "
-                         "with height): no bubbles, or blocks shorter than a bubble passage")
-    return Estimate(float(est.mean()), float(est.std(ddof=1) / math.sqrt(nb)), nb,
-                    {"z_range": [float(zs[0]), float(zs[-1])], "block_estimates": est.tolist()})
+    good = np.isfinite(est)
+    if good.sum() < max(2, (nb + 1) // 2):
+        r2s = ", ".join(f"{r:.2f}" for r, _ in quality)
+        spans = ", ".join(f"{w:.3g}" for _, w in quality)
+        raise InputError(
+            f"cannot estimate {q}: in {int(np.sum(~good))} of {nb} blocks the low-concentration "
+            "band does not rise along a straight line through the bed (lag against height: R^2 "
+            f"{r2s}, need >= 0.8; lag span {spans} a/U0, need > 0 and >= 4 frames of {dt:.3g}): "
+            "no bubbles, blocks shorter than a bubble passage, or frames too sparse")
+    est = est[good]
+    return Estimate(float(est.mean()), float(est.std(ddof=1) / math.sqrt(est.size)),
+                    int(est.size), {"z_range": [float(zs[0]), float(zs[-1])],
+                                    "block_estimates": est.tolist(),
+                                    "blocks_rejected": int(nb - est.size)})
 
 
 def bubble_rise_velocity(t: Any, z: Any, box: Sequence[float], t0: float | None = None, *,
@@ -716,7 +763,9 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
         mobile = ~tr.fixed
         if not mobile.any():
             raise InputError(f"cannot analyse {str(path)!r}: no mobile spheres")
-        z = tr.read("positions", frames)[:, mobile, 2]
+        # heights above the fixed layer, wrapped into [0, Lz) as the simulation measures H
+        z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
+        z = np.mod(tr.read("positions", frames)[:, mobile, 2] - z_ref, scene.box.size[2])
         U = tr.read("U", frames)
     for name, arr in (("E", E), ("H", H), ("positions", z), ("U", U)):
         _finite(arr, f"the summary of {str(path)!r}", name, t)

@@ -1,0 +1,390 @@
+"""Chapter-4 estimators (fluidbed_mpi.analysis) on synthetic signals with known answers.
+
+Each estimator is checked for its value against the known truth and for its error bar: over many
+independent synthetic realisations the 1-sigma (and 2-sigma) intervals must cover the truth at
+the normal rate, within a binomial band. With R realisations and true rate p the number covered
+is Binomial(R, p); the accepted band is p +- 3 sqrt(p (1 - p) / R) (a correct error bar fails it
+with probability ~0.3 %; an error bar 30 % too small or too large fails it almost surely at
+R = 100-200). Every random generator is seeded, so each test is deterministic.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from fluidbed_mpi import analysis as A
+from fluidbed_mpi.errors import InputError
+
+
+def coverage_band(p: float, R: int) -> tuple[float, float]:
+    half = 3.0 * math.sqrt(p * (1.0 - p) / R)
+    return p - half, p + half
+
+
+P1 = 0.6826894921370859    # P(|Z| < 1), Z standard normal
+P2 = 0.9544997361036416    # P(|Z| < 2)
+
+
+def check_coverage(values, errors, truth, *, dof=None):
+    """Fraction of |value - truth| < k stderr for k = 1, 2 inside the binomial band.
+
+    With few pieces behind each stderr (dof = n - 1) the studentised error follows Student's t,
+    whose 1- and 2-sigma rates are used instead of the normal ones.
+    """
+    values, errors = np.asarray(values), np.asarray(errors)
+    R = values.size
+    z = np.abs(values - truth) / errors
+    for k, p_normal in ((1, P1), (2, P2)):
+        p = p_normal if dof is None else float(2 * scipy.stats.t.cdf(k, dof) - 1)
+        lo, hi = coverage_band(p, R)
+        rate = float(np.mean(z < k))
+        assert lo <= rate <= hi, (k, rate, (lo, hi))
+
+
+# ---------------------------------------------------------------------------------------------
+# Ornstein-Uhlenbeck velocities: D_p (4.11)
+
+
+def ou_velocities(rng, T, M, dt, tau, s2, components=(0, 2)):
+    """(T, M, 3) exact AR(1) sampling of OU velocities (variance s2, correlation time tau)."""
+    a = math.exp(-dt / tau)
+    U = np.zeros((T, M, 3))
+    x = rng.standard_normal((M, len(components))) * math.sqrt(s2)
+    kick = math.sqrt(s2 * (1 - a * a))
+    noise = rng.standard_normal((T, M, len(components))) * kick
+    for n in range(T):               # time recursion of the synthetic signal (test set-up only)
+        x = a * x + noise[n]
+        U[n][:, list(components)] = x
+    return U
+
+
+def ou_dp_sampled(dt, tau, s2, d):
+    """D_p of the sampled OU velocity: (1/2) sum_i dt sum_k C(k dt) = (d/2) s2 dt coth(dt/2tau).
+
+    The continuous value is d s2 tau; sampling at dt adds the aliased spectrum (relative
+    (dt/tau)^2/12 for small dt/tau). The test compares with the exact sampled value.
+    """
+    return 0.5 * d * s2 * dt / math.tanh(dt / (2 * tau))
+
+
+def test_self_diffusion_ou_value_and_coverage():
+    # 100 realisations of M = 10 particles, 2 moving components, T = 1600 tau, segments of
+    # 80 tau (39 half-overlapping): the Hann-window bias 13 (tau/T_seg)^2 = 0.2 % is far below
+    # one stderr (~4 %).
+    dt, tau, s2, M, T = 0.5, 1.0, 0.04, 10, 3200
+    rng = np.random.default_rng(20261218)
+    t = np.arange(T) * dt
+    truth = ou_dp_sampled(dt, tau, s2, 2)
+    assert truth == pytest.approx(2 * s2 * tau, rel=0.025)   # the OU identity D_p = 2 s2 tau
+    vals, errs = [], []
+    U_all = ou_velocities(rng, T, 100 * M, dt, tau, s2)      # 100 realisations side by side
+    for r in range(100):
+        est = A.self_diffusion(t, U_all[:, r * M:(r + 1) * M], segment_time=80.0)
+        assert est.info["components"] == [0, 2] and est.n == 39
+        vals.append(est.value)
+        errs.append(est.stderr)
+    vals, errs = np.array(vals), np.array(errs)
+    # the mean of 100 estimates: within 3 standard errors of the mean (~0.4 % each)
+    assert abs(vals.mean() - truth) < 3 * vals.std(ddof=1) / 10
+    # the stated error bar is the real spread of the estimates (to the 10 % a 100-sample std has)
+    assert np.mean(errs) == pytest.approx(vals.std(ddof=1), rel=0.2)
+    check_coverage(vals, errs, truth, dof=38)
+
+
+def test_self_diffusion_3d_and_correlation_time():
+    # three moving components; the reported correlation time is D_p / sum var = tau (to the
+    # statistical error of a single run, a few %)
+    dt, tau, s2 = 0.25, 2.0, 1.0
+    rng = np.random.default_rng(5)
+    U = ou_velocities(rng, 8000, 16, dt, tau, s2, components=(0, 1, 2))
+    est = A.self_diffusion(np.arange(8000) * dt, U, segment_time=100.0)
+    truth = ou_dp_sampled(dt, tau, s2, 3)
+    assert est.info["components"] == [0, 1, 2]
+    assert abs(est.value - truth) < 4 * est.stderr
+    assert est.stderr < 0.05 * truth            # the test can tell a wrong D_p apart
+    assert est.info["correlation_time"] == pytest.approx(tau, rel=0.1)
+
+
+def test_self_diffusion_after_t0_and_bad_input():
+    dt = 0.5
+    rng = np.random.default_rng(1)
+    U = ou_velocities(rng, 1000, 4, dt, 1.0, 1.0)
+    t = np.arange(1000) * dt
+    # a huge transient before t0 must not enter the estimate
+    U[:500] *= 100.0
+    late = A.self_diffusion(t, U, t0=t[500], segment_time=50.0)
+    assert late.value < 10 * ou_dp_sampled(dt, 1.0, 1.0, 2)
+    with pytest.raises(InputError, match="D_p.*not finite.*frame 7"):
+        bad = U.copy()
+        bad[7, 0, 0] = np.nan
+        A.self_diffusion(t, bad)
+    with pytest.raises(InputError, match="D_p.*no particle velocities"):
+        A.self_diffusion(t, np.zeros((1000, 0, 3)))
+    with pytest.raises(InputError, match="D_p.*velocities must not all vanish"):
+        A.self_diffusion(t, np.zeros((1000, 3, 3)))
+    with pytest.raises(InputError, match="D_p.*segment"):
+        A.self_diffusion(t, U, segment_time=400.0)
+    with pytest.raises(InputError, match="D_p.*equally spaced"):
+        A.self_diffusion(t ** 1.01 + t, U)
+
+
+def test_effective_viscosity_propagation():
+    D = A.Estimate(0.5, 0.05, 7)
+    mu = A.effective_viscosity(0.3, D)
+    assert mu.value == pytest.approx(0.6, rel=1e-14)          # (4.13) u_inf / D_p
+    assert mu.stderr == pytest.approx(0.06, rel=1e-14)        # relative error carried over
+    assert mu.n == 7
+    with pytest.raises(InputError, match="mu_e.*D_p.*not > 0"):
+        A.effective_viscosity(0.3, A.Estimate(0.0, 0.1, 3))
+    with pytest.raises(InputError, match="mu_e.*u_inf"):
+        A.effective_viscosity(0.0, D)
+
+
+# ---------------------------------------------------------------------------------------------
+# E(t): steady-state start and bubble period (4.2.3)
+
+
+def transient_then_cycles(rng, periods, *, dt=0.5, shape="cosine", noise=0.02, t_start=80.0):
+    """E(t): a transient pulse (raised cosine of height 3 on [20, t_start] over E = 1), then cycles.
+
+    Cycle k lasts periods[k]. shape "cosine": E = 1 + (1 - cos(2 pi phase))/2, starting at its
+    minimum E = 1 where the pulse ends (so t_start is the first minimum after the first peak);
+    its upward crossing of the mean 1.5 is at phase 1/4, so each interval between crossings
+    takes 3/4 of one cycle and 1/4 of the next (positively correlated intervals). shape "sine":
+    E = 1.5 + sin(2 pi phase)/2, crossing its mean at each cycle start (intervals = the cycle
+    lengths, independent). White noise of std ``noise`` is added.
+    """
+    edges = t_start + np.concatenate(([0.0], np.cumsum(periods)))
+    t = np.arange(0.0, edges[-1], dt)
+    E = np.full(t.shape, 1.0)
+    pulse = (t >= 20) & (t < t_start)
+    E[pulse] += 3.0 * 0.5 * (1 - np.cos(2 * np.pi * (t[pulse] - 20) / (t_start - 20)))
+    k = np.searchsorted(edges, t, side="right") - 1
+    cyc = (k >= 0) & (k < len(periods))
+    phase = (t[cyc] - edges[k[cyc]]) / np.asarray(periods)[k[cyc]]
+    if shape == "sine":
+        E[cyc] += 0.5 + 0.5 * np.sin(2 * np.pi * phase)
+    else:
+        E[cyc] += 0.5 * (1 - np.cos(2 * np.pi * phase))
+    return t, E + noise * rng.standard_normal(t.shape)
+
+
+def test_steady_state_start_known_minimum():
+    rng = np.random.default_rng(3)
+    # cosine cycles start at their minimum E = 0.5 right where the pulse ends (t = 80), the first
+    # minimum after the first peak (t = 50). A moving average of width w moves a minimum between
+    # two monotone flanks by at most w/2 (at the smoothed minimum E(t - w/2) = E(t + w/2)).
+    t, E = transient_then_cycles(rng, [60.0] * 8)
+    assert abs(A.steady_state_start(t, E, smooth=4.0) - 80.0) <= 2.0 + 0.5   # w/2 + one frame
+    assert abs(A.steady_state_start(t, E) - 80.0) <= A.SMOOTH_E / 2 + 0.5
+    # no peak: a dead bed
+    with pytest.raises(InputError, match="steady-state start.*dead bed"):
+        A.steady_state_start(t, np.full(t.shape, 1e-6) + 1e-7 * rng.standard_normal(t.shape))
+    # stopped while E still falls after its peak
+    with pytest.raises(InputError, match="steady-state start.*still falls"):
+        A.steady_state_start(t[(t < 70)], E[(t < 70)])
+
+
+def test_bubble_period_exact_and_spectral_crosscheck():
+    rng = np.random.default_rng(4)
+    t, E = transient_then_cycles(rng, [75.0] * 12, shape="cosine")
+    est = A.bubble_period(t, E)
+    # strictly periodic cycles: every interval is 75 up to the noise jitter of a crossing
+    # (noise 0.02 over a slope pi/75 per a/U0 at the crossing: ~0.5 a/U0), so the mean of 11
+    # intervals is within 0.5 a/U0
+    assert est.n == 11
+    assert est.value == pytest.approx(75.0, abs=0.5)
+    assert est.info["spectral_agrees"]
+    assert est.info["spectral_period"] == pytest.approx(75.0, rel=0.03)   # resolution ~ 75/900
+
+
+@pytest.mark.parametrize("shape", ["sine", "cosine"])
+def test_bubble_period_coverage(shape):
+    # renewal process: cycle lengths 60 (1 + 0.15 xi), 20 cycles; the truth is the mean cycle
+    # length 60. "cosine" puts the crossing inside the cycle, making successive intervals
+    # correlated (r1 = 0.3): the lag-1 correction of the stderr is what keeps the coverage right.
+    rng = np.random.default_rng({"sine": 11, "cosine": 12}[shape])
+    vals, errs = [], []
+    for _ in range(150):
+        periods = 60.0 * (1 + 0.15 * rng.standard_normal(20))
+        t, E = transient_then_cycles(rng, periods, shape=shape)
+        est = A.bubble_period(t, E, t0=80.0)
+        vals.append(est.value)
+        errs.append(est.stderr)
+    # ~19 intervals per estimate; Student's t with 18 degrees of freedom
+    check_coverage(vals, errs, 60.0, dof=18)
+
+
+def test_bubble_period_too_short_and_nan():
+    rng = np.random.default_rng(6)
+    t, E = transient_then_cycles(rng, [60.0] * 12, shape="cosine")
+    short = t < 180                    # steady state 80 .. 180: crossings at 95, 155
+    with pytest.raises(InputError, match="bubble period T_bub: 2 upward crossing.*at least 3.*run longer"):
+        A.bubble_period(t[short], E[short], t0=80.0)
+    bad = E.copy()
+    bad[300] = np.nan
+    with pytest.raises(InputError, match="bubble period.*E is not finite.*frame 300"):
+        A.bubble_period(t, bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# Averages with block errors
+
+
+def test_time_average_and_variance_coverage():
+    # AR(1) series with correlation time 2 (frames 0.5): 8 blocks of 500 a/U0 are independent
+    rng = np.random.default_rng(8)
+    a = math.exp(-0.5 / 2.0)
+    T, R = 8000, 200
+    x = np.zeros((R, T))
+    noise = rng.standard_normal((R, T)) * math.sqrt(1 - a * a)
+    x[:, 0] = rng.standard_normal(R)
+    for n in range(1, T):
+        x[:, n] = a * x[:, n - 1] + noise[:, n]
+    t = np.arange(T) * 0.5
+    means = [A.time_average(t, 3.0 + x[r]) for r in range(R)]
+    check_coverage([m.value for m in means], [m.stderr for m in means], 3.0, dof=7)
+    vars_ = [A.time_variance(t, x[r]) for r in range(R)]
+    # variance 1 less the O(tau/T) bias of subtracting the sample mean (~1e-3, << stderr ~0.03)
+    check_coverage([v.value for v in vars_], [v.stderr for v in vars_], 1.0, dof=7)
+    with pytest.raises(InputError, match="E_bar.*fewer than 2 blocks"):
+        A.time_average(t, x[0], block_time=5000.0, name="E_bar")
+
+
+# ---------------------------------------------------------------------------------------------
+# Bubble rise velocity: concentration map and the rising band (4.2.4)
+
+
+def test_concentration_map_counts():
+    rng = np.random.default_rng(9)
+    z = rng.uniform(0, 40, (5, 300))
+    edges = np.arange(0.0, 42.0, 2.0)
+    c = A.concentration_map(z, edges, area=34.0 * 2.0)
+    # number in each slab recovered exactly (integer counts)
+    counts = np.stack([np.histogram(z[i], edges)[0] for i in range(5)])
+    assert np.array_equal(np.rint(c * 2.0 * 68.0).astype(int), counts)
+    assert np.allclose(c.sum(axis=1) * 2.0 * 68.0, 300.0)
+
+
+def rising_band_map(rng, U, period, t_end, *, dt=0.5, z_lo=4.0, z_hi=40.0, width=3.0,
+                    noise=0.004, c0=0.1, depth=0.05):
+    """c(z, t): bands of depth ``depth`` (Gaussian in z, width a) launched at z_lo every period
+    (random phase), rising at U through a bed of concentration c0, plus white noise."""
+    z = np.arange(1.0, 50.0, 2.0)
+    t = np.arange(0.0, t_end, dt)
+    c = np.full((t.size, z.size), c0)
+    phase = rng.uniform(0, period)
+    for t_k in np.arange(-2 * period + phase, t_end, period):   # a few dozen bands: set-up only
+        zb = z_lo + U * (t - t_k)
+        live = (zb > z_lo - 3 * width) & (zb < z_hi + 3 * width)
+        c[live] -= depth * np.exp(-0.5 * ((z[None, :] - zb[live, None]) / width) ** 2)
+    c[:, z > z_hi] = 0.002                       # above the bed surface: almost empty
+    return t, z, c + noise * rng.standard_normal(c.shape)
+
+
+def test_band_velocity_value_and_coverage():
+    U_true, period = 1.5, 60.0
+    rng = np.random.default_rng(10)
+    vals, errs = [], []
+    for _ in range(100):
+        t, z, c = rising_band_map(rng, U_true, period, 21 * period)
+        est = A.band_velocity(t, z, c, block_time=period)
+        vals.append(est.value)
+        errs.append(est.stderr)
+        # default height range: the bed (second slab to the surface at z_hi = 40)
+        assert est.info["z_range"] == [3.0, 39.0]
+    vals = np.array(vals)
+    assert abs(vals.mean() - U_true) < 3 * vals.std(ddof=1) / 10
+    check_coverage(vals, errs, U_true, dof=est.n - 1)
+
+
+def test_bubble_rise_velocity_from_positions():
+    # spheres placed by inverse-CDF sampling of a map with a rising band of speed 2: the whole
+    # path positions -> map -> band speed recovers it to a few % (Poisson noise of ~250 spheres)
+    rng = np.random.default_rng(12)
+    t, z, c = rising_band_map(rng, 2.0, 50.0, 600.0, noise=0.0, depth=0.08)
+    edges = np.concatenate((z - 1.0, [z[-1] + 1.0]))
+    cdf = np.concatenate((np.zeros((t.size, 1)), np.cumsum(c, axis=1)), axis=1)
+    cdf /= cdf[:, -1:]
+    u = rng.uniform(size=(t.size, 250))
+    zpos = np.stack([np.interp(u[i], cdf[i], edges) for i in range(t.size)])
+    est = A.bubble_rise_velocity(t, zpos, (34.0, 2.0, 100.0), block_time=50.0)
+    assert abs(est.value - 2.0) < max(3 * est.stderr, 0.05 * 2.0)
+    assert est.stderr < 0.2                    # informative enough for the check to bite
+
+
+def test_band_velocity_no_band():
+    rng = np.random.default_rng(13)
+    t = np.arange(0, 600, 0.5)
+    z = np.arange(1.0, 50.0, 2.0)
+    # a band falling at 1.5 (lag decreasing with height): no rising bubble
+    # the rising map played backwards: a band falling at 1.5 (lag decreasing with height)
+    _, _, c = rising_band_map(rng, 1.5, 60.0, 600.0)
+    with pytest.raises(InputError, match="bubble rise velocity.*does not rise along a straight line"):
+        A.band_velocity(t, z, c[::-1], block_time=60.0)
+    with pytest.raises(InputError, match="bubble rise velocity.*run longer"):
+        A.band_velocity(t[:200], z, c[:200], block_time=60.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Velocity distribution: C4/C2^2 (4.15)
+
+
+def test_fourth_cumulant_formula_against_scipy():
+    # (4.15) written in raw moments is the fourth cumulant: C4/C2^2 is the (biased, Fisher)
+    # excess kurtosis, for any sample, to rounding
+    rng = np.random.default_rng(14)
+    for u in (rng.standard_normal(50) + 3.0, rng.exponential(2.0, 37), rng.uniform(-1, 5, 20)):
+        assert A.fourth_cumulant_ratio(u) == pytest.approx(
+            scipy.stats.kurtosis(u, fisher=True, bias=True), rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("name, draw, truth", [
+    ("gauss", lambda r, n: r.normal(0.3, 2.0, n), 0.0),
+    ("exponential", lambda r, n: r.exponential(1.5, n), 6.0),     # the thesis's "6"
+    ("laplace", lambda r, n: r.laplace(0.0, 1.0, n), 3.0),        # two-sided exponential
+])
+def test_non_gaussianity_known_distributions(name, draw, truth):
+    rng = np.random.default_rng(15)
+    est = A.non_gaussianity(draw(rng, 1_000_000).reshape(10_000, 100))
+    # the jackknife stderr is honest (checked by coverage below for the Gaussian); 4 sigma
+    assert abs(est.value - truth) < 4 * est.stderr
+    # and small enough to tell 0, 3 and 6 apart by > 7 sigma (the exponential's heavy tail
+    # makes its sample kurtosis noisy: sd ~ sqrt(m8 / n) ~ 0.2 at n = 1e6)
+    assert est.stderr < 0.4
+
+
+def test_non_gaussianity_coverage_gaussian():
+    rng = np.random.default_rng(16)
+    ests = [A.non_gaussianity(rng.standard_normal((400, 20))) for _ in range(200)]
+    check_coverage([e.value for e in ests], [e.stderr for e in ests], 0.0, dof=9)
+
+
+def test_velocity_histogram_gaussian():
+    rng = np.random.default_rng(17)
+    h = A.velocity_histogram(rng.normal(0.5, 0.2, 200_000), bins=20, limit=4.0)
+    assert h["sigma"] == pytest.approx(0.2, rel=0.01)
+    edges, dens = np.array(h["edges"]), np.array(h["density"])
+    centre = 0.5 * (edges[1:] + edges[:-1])
+    expected = (scipy.stats.norm.cdf(edges[1:]) - scipy.stats.norm.cdf(edges[:-1])) / np.diff(edges)
+    # bins of 0.4 sigma hold >= 2000 samples near the centre: Poisson error < 3 %; 5 sigma
+    inner = np.abs(centre) < 2
+    err = np.sqrt(expected[inner] * np.diff(edges)[inner] * 200_000) / (200_000 * np.diff(edges)[inner])
+    assert np.all(np.abs(dens[inner] - expected[inner]) < 5 * err)
+    assert h["outside"] == pytest.approx(2 * scipy.stats.norm.sf(4.0), abs=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# Flow state
+
+
+def test_flow_state_rule():
+    assert A.flow_state(1e-6, 5.0) == "dead"
+    assert A.flow_state(0.05, 0.1) == "channelling"
+    assert A.flow_state(0.05, 4.0) == "bubbling"
+    assert A.flow_state(0.05, 0.5, bubbling_var_H=0.2) == "bubbling"
+    with pytest.raises(InputError, match="flow state"):
+        A.flow_state(float("nan"), 1.0)
