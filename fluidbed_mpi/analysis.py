@@ -41,7 +41,7 @@ __all__ = [
     "Estimate", "time_average", "time_variance", "steady_state_start", "bubble_period",
     "concentration_map", "band_velocity", "bubble_rise_velocity", "self_diffusion",
     "effective_viscosity", "fourth_cumulant_ratio", "non_gaussianity", "velocity_histogram",
-    "flow_state", "summarize", "flatten_summary", "DEAD_E", "BUBBLING_VAR_H", "SMOOTH_E",
+    "flow_state", "summarize", "flatten_summary", "format_summary", "DEAD_E", "BUBBLING_VAR_H", "SMOOTH_E",
 ]
 
 #: flow_state: a bed whose steady-state E_bar is below this (U0^2) is "dead": the rms particle
@@ -95,13 +95,15 @@ def _series(t: Any, y: Any, quantity: str, yname: str) -> tuple[np.ndarray, np.n
     return t, y
 
 
-def _finite(a: np.ndarray, quantity: str, name: str, t: np.ndarray | None = None) -> None:
+def _finite(a: np.ndarray, quantity: str, name: str, t: np.ndarray | None = None, *,
+            lead: str | None = None) -> None:
+    """InputError naming the first frame where ``a`` (frames along axis 0) is NaN or inf."""
     bad = ~np.isfinite(a)
     if bad.any():
         frame = int(np.argwhere(bad)[0][0])
         when = f" (t = {t[frame]:.6g} a/U0)" if t is not None and frame < t.size else ""
-        raise InputError(f"cannot estimate {quantity}: {name} is not finite (NaN or inf) at "
-                         f"frame {frame}{when}; the run blew up or the file is damaged")
+        raise InputError(f"{lead or 'cannot estimate ' + quantity}: {name} is not finite (NaN or "
+                         f"inf) at frame {frame}{when}; the run blew up or the file is damaged")
 
 
 def _uniform_step(t: np.ndarray, quantity: str) -> float:
@@ -768,7 +770,7 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
         z = np.mod(tr.read("positions", frames)[:, mobile, 2] - z_ref, scene.box.size[2])
         U = tr.read("U", frames)
     for name, arr in (("E", E), ("H", H), ("positions", z), ("U", U)):
-        _finite(arr, f"the summary of {str(path)!r}", name, t)
+        _finite(arr, "", name, t, lead=f"cannot analyse {str(path)!r}")
 
     out: dict[str, Any] = {
         "file": str(path), "frames": int(t.size), "t_first": float(t[0]), "t_last": float(t[-1]),
@@ -915,3 +917,58 @@ def flatten_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
         elif not isinstance(v, (Mapping, list)):
             row[key] = v
     return row
+
+
+#: The rows of :func:`format_summary`: key, label, units, the thesis's definition.
+_TABLE = (
+    ("E_bar", "mean kinetic energy E_bar", "U0^2", "(4.1), (4.5)"),
+    ("H_bar", "mean height H_bar", "a", "(4.2), (4.7)"),
+    ("var_H", "var(H)", "a^2", "Fig 4.10"),
+    ("expansion", "expansion H_bar / H_rest", "-", "Fig 4.20-4.21"),
+    ("T_bub", "bubble period T_bub", "a/U0", "4.2.3, (4.3)"),
+    ("U_bub", "bubble rise velocity U_bub", "U0", "4.2.4, (4.4)"),
+    ("D_p", "self-diffusion D_p", "a U0", "(4.9)-(4.11)"),
+    ("mu_e", "effective viscosity mu_e", "1/a", "(4.13)"),
+    ("C4_C2sq", "non-Gaussianity C4/C2^2 of U_x", "-", "(4.15)"),
+)
+
+
+def format_summary(summary: Mapping[str, Any]) -> str:
+    """A summary (:func:`summarize`) as a human-readable table with the reasons and warnings."""
+    s = summary
+    lines = [
+        f"file:        {s['file']}",
+        f"run:         St = {s['physics.stokes']:g}, u_inf = {s['physics.u_inf']:g} U0, "
+        f"{s['n_mobile']} mobile spheres, box {' x '.join(f'{v:g}' for v in s['box'])} a, "
+        f"{s['physics.motion']}, seed {s['seed']}",
+        f"frames:      {s['frames']}, t = {s['t_first']:.6g} .. {s['t_last']:.6g} a/U0, "
+        f"every {s['frame_interval']:.3g} a/U0",
+        f"steady:      from t0 = {s['t0']:.6g} a/U0 (first minimum of E after its first peak), "
+        f"{s['steady_time']:.6g} a/U0 long",
+        f"flow state:  {s['flow_state'] or 'not decided'}",
+    ]
+    if s.get("H_rest") is not None:
+        lines.append(f"H_rest:      {s['H_rest']:.5g} a ({s['H_rest_source']})")
+    lines.append("")
+    lines.append(f"{'quantity':<33}{'value':>12}{'stderr':>11}{'n':>5}  {'units':<6} thesis")
+    for key, label, units, ref in _TABLE:
+        v = s.get(key)
+        if isinstance(v, Mapping):
+            lines.append(f"{label:<33}{v['value']:>12.5g}{v['stderr']:>11.2g}{v['n']:>5d}  "
+                         f"{units:<6} {ref}")
+        else:
+            lines.append(f"{label:<33}{'-':>12}{'':>11}{'':>5}  {units:<6} {ref}")
+    h = s.get("velocity_histogram")
+    if h:
+        lines.append(f"P(U_x/sigma): sigma = {h['sigma']:.4g} U0, {len(h['density'])} bins over "
+                     f"+-{h['edges'][-1]:g} sigma ({100 * h['outside']:.2g} % outside); --json "
+                     "for the values")
+    if s["not_estimated"]:
+        lines.append("")
+        lines.append("not estimated:")
+        lines.extend(f"  {k}: {why}" for k, why in s["not_estimated"].items())
+    if s["warnings"]:
+        lines.append("")
+        lines.append("warnings:")
+        lines.extend(f"  {w}" for w in s["warnings"])
+    return "\n".join(lines)

@@ -180,6 +180,13 @@ def build_parser() -> argparse.ArgumentParser:
                       help="number of snapshot strips (default 8)")
 
     sub.add_parser("scenes", allow_abbrev=False, help="list the shipped scenes")
+
+    ana = sub.add_parser("analyze", allow_abbrev=False,
+                         help="chapter-4 observables of a trajectory (T_bub, U_bub, E, H, D_p, ...)",
+                         description="Steady-state observables of one trajectory with standard "
+                                     "errors (fluidbed_mpi.analysis.summarize).")
+    ana.add_argument("file", metavar="FILE", help="trajectory file")
+    ana.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
 
@@ -474,6 +481,15 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    import json
+
+    from .analysis import format_summary, summarize
+    summary = summarize(args.file)
+    print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fluidbed`` console script; returns the exit status."""
     parser = build_parser()
@@ -489,7 +505,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             # Read-only commands behave like Unix tools under `| head` (PETSc, initialised on
             # import, would otherwise catch SIGPIPE and call MPI_Abort).
             signal.signal(signal.SIGPIPE, signal.SIG_DFL)
-        return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes}[args.command](args)
+        return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes,
+                "analyze": _cmd_analyze}[args.command](args)
     except InputError as exc:  # includes ConfigError: a message, not a traceback
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

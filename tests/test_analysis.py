@@ -388,3 +388,201 @@ def test_flow_state_rule():
     assert A.flow_state(0.05, 0.5, bubbling_var_H=0.2) == "bubbling"
     with pytest.raises(InputError, match="flow state"):
         A.flow_state(float("nan"), 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# summarize(path) and `fluidbed analyze` on trajectory files
+
+
+@dataclasses.dataclass
+class _State:
+    step: int
+    t: float
+    positions: np.ndarray
+    U: np.ndarray
+    V: np.ndarray
+    fixed: np.ndarray
+
+
+def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0):
+    """A trajectory file through the real writer: M mobile spheres + 2 fixed, box (10, 2, Lz).
+
+    z_mobile: (T, M) heights, U: (T, M, 3). E and H are left to the writer, which computes them
+    from the state as the simulation does (4.1, 4.2), so they are consistent with U and z.
+    """
+    from fluidbed_mpi.config import scene_from_dict
+    from fluidbed_mpi.output import TrajectoryWriter
+
+    T, M = z_mobile.shape
+    dt = float(t[1] - t[0])
+    scene = scene_from_dict({
+        "box": {"size": [10.0, 2.0, Lz]},
+        "particles": {"n_mobile": M, "init": init, "region_z": [2.0, Lz - 2.0]},
+        "fixed_layer": {"count": [2, 1]},
+        "physics": {"u_inf": 0.3, "stokes": 10.0},
+        "time": {"dt": dt, "t_end": float(t[-1]) + dt},
+        "output": {"file": str(path), "every": 1, "checkpoint_every": 10 ** 6},
+    })
+    rng = np.random.default_rng(0)
+    fixed = np.zeros(M + 2, bool)
+    fixed[M:] = True
+    x = rng.uniform(0, 10, M)
+    with TrajectoryWriter(path, scene, None) as w:
+        for k in range(T):
+            pos = np.zeros((M + 2, 3))
+            pos[:M, 0], pos[:M, 1], pos[:M, 2] = x, 1.0, z_mobile[k]
+            pos[M:, 0], pos[M:, 1] = (2.5, 7.5), 1.0
+            w.write_step(_State(k, float(t[k]), pos, U[k], U[k], fixed), None)
+    return scene
+
+
+def bubbling_file(path, rng, *, period=40.0, cycles=8, dt=2.0, M=8):
+    """E(t) = transient + cosine cycles (period ``period``) carried by |U|^2, H = 10 + 2 sin."""
+    t_gen, E = transient_then_cycles(rng, [period] * cycles, dt=dt, noise=0.0)
+    T = t_gen.size
+    sign = rng.choice([-1.0, 1.0], size=(T, M, 2))
+    U = np.zeros((T, M, 3))
+    U[:, :, [0, 2]] = sign * np.sqrt(0.05 * E / 2)[:, None, None]    # |U|^2 = 0.05 E exactly
+    H = 10.0 + 2.0 * np.sin(2 * np.pi * t_gen / period)
+    H[0] = 8.0                                                         # the bed at rest
+    z = H[:, None] + np.linspace(-3, 3, M)[None, :]
+    write_trajectory(path, t_gen, z, U)
+    return t_gen, 0.05 * E, H
+
+
+def test_summarize_synthetic_bubbling_file(tmp_path, capsys):
+    import json
+
+    from fluidbed_mpi import cli
+
+    rng = np.random.default_rng(21)
+    path = tmp_path / "bub.h5"
+    t, E, H = bubbling_file(path, rng)
+    s = A.summarize(path)
+    # steady state from the end of the transient pulse (t = 80, within the smoothing half-width)
+    assert abs(s["t0"] - 80.0) <= A.SMOOTH_E / 2 + 0.5
+    # the crossings of a strictly periodic E are exactly one period apart (no noise here)
+    assert s["T_bub"]["value"] == pytest.approx(40.0, abs=0.05)
+    steady = t >= s["t0"]
+    # E_bar, H_bar: the time averages of the file's series, which the writer computed from U, z
+    assert s["E_bar"]["value"] == pytest.approx(E[steady].mean(), rel=1e-9)
+    assert s["H_bar"]["value"] == pytest.approx(H[steady].mean(), rel=1e-9)
+    # var(H) of 2 sin(.) over whole periods is 2 (the steady state holds 8 whole periods, and
+    # the sampled sine at 20 frames a period has exactly that variance)
+    assert s["var_H"]["value"] == pytest.approx(2.0, rel=1e-3)
+    assert s["H_rest"] == pytest.approx(8.0, rel=1e-12)
+    assert s["expansion"]["value"] == pytest.approx(s["H_bar"]["value"] / 8.0, rel=1e-12)
+    assert s["flow_state"] == "bubbling"
+    for key in ("E_bar", "H_bar", "var_H", "T_bub", "D_p", "mu_e", "C4_C2sq"):
+        assert s[key] is not None, s["not_estimated"].get(key)
+        assert np.isfinite(s[key]["value"]) and s[key]["stderr"] >= 0
+    # a strictly periodic E, H sampled 20 times a period: every interval is one period and
+    # every block (one period long) has the same mean, so those errors vanish; the random
+    # signs of U make the velocity statistics noisy
+    assert s["T_bub"]["stderr"] < 1e-9 and s["E_bar"]["stderr"] < 1e-9
+    assert min(s[k]["stderr"] for k in ("D_p", "mu_e", "C4_C2sq")) > 0
+    # D_p of velocities with random signs every frame (white noise of spectrum dt var):
+    # (1/2) sum_i D_ii(0) = (1/2) dt sum_i var(U_i) = (1/2) dt E_bar, within 4 stderr
+    white = 0.5 * 2.0 * E[steady].mean()
+    assert abs(s["D_p"]["value"] - white) < 4 * s["D_p"]["stderr"]
+    # signs +-1 scaled by a slowly varying amplitude: C4/C2^2 of a two-point distribution is -2,
+    # raised by the amplitude's modulation; it must be finite and far from Gaussian-positive
+    assert s["C4_C2sq"]["value"] < 0
+    assert json.loads(json.dumps(s)) == s                          # JSON-ready
+    row = A.flatten_summary(s)
+    assert row["T_bub"] == s["T_bub"]["value"] and row["T_bub_err"] == s["T_bub"]["stderr"]
+    assert row["physics.stokes"] == 10.0 and row["seed"] == 1
+
+    assert cli.main(["analyze", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "bubble period T_bub" in out and "flow state:  bubbling" in out
+    assert cli.main(["analyze", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["T_bub"] == s["T_bub"]
+
+
+def test_summarize_bad_files(tmp_path, capsys):
+    from fluidbed_mpi import cli
+
+    rng = np.random.default_rng(22)
+    t = np.arange(0.0, 100.0, 2.0)
+    M = 6
+    z = np.tile(np.linspace(2, 10, M), (t.size, 1))
+    # NaN in the velocities: an error naming the dataset and the frame, and exit status 2
+    U = 0.1 * rng.standard_normal((t.size, M, 3))
+    U[17, 2, 0] = np.nan
+    write_trajectory(tmp_path / "nan.h5", t, z, U)
+    # (the writer's E, computed from U, is NaN at that frame too and is checked first)
+    with pytest.raises(InputError, match="cannot analyse.*nan.h5.*E is not finite.*frame 17"):
+        A.summarize(tmp_path / "nan.h5")
+    assert cli.main(["analyze", str(tmp_path / "nan.h5")]) == 2
+    assert "frame 17" in capsys.readouterr().err
+    # too few frames
+    write_trajectory(tmp_path / "short.h5", t[:4], z[:4], np.zeros((4, M, 3)))
+    with pytest.raises(InputError, match="4 frames, at least 5"):
+        A.summarize(tmp_path / "short.h5")
+    # a dead bed (E ~ 1e-10): the state is "dead", the dynamic quantities are not estimated
+    write_trajectory(tmp_path / "dead.h5", t, z, 1e-5 * rng.standard_normal((t.size, M, 3)),
+                     init="random")
+    s = A.summarize(tmp_path / "dead.h5")
+    assert s["flow_state"] == "dead"
+    for key in ("T_bub", "U_bub", "D_p", "mu_e", "C4_C2sq"):
+        assert s[key] is None and "dead bed" in s["not_estimated"][key]
+    assert s["H_rest"] is None and "init = 'random'" in s["not_estimated"]["H_rest"]
+    # a file whose velocities are zero while the bed moves (no velocities stored): D_p and the
+    # velocity distribution are refused with that reason (E(t) here comes from the positions'
+    # stats path: we write a bubbling file, then zero its U)
+    import h5py
+    path = tmp_path / "nou.h5"
+    bubbling_file(path, rng)
+    with h5py.File(path, "r+") as f:
+        E_saved = f["E"][...]
+        f["U"][...] = 0.0
+    assert np.any(E_saved > 0)
+    s = A.summarize(path)
+    for key in ("D_p", "mu_e", "C4_C2sq", "velocity_histogram"):
+        assert s[key] is None and "no velocities" in s["not_estimated"][key]
+    assert s["T_bub"] is not None                  # E(t) alone still gives the period
+
+
+def test_summarize_real_trajectory(tmp_path):
+    """A real run of the thesis cell (the settled bed of tests/data, 40 steps of 0.1 a/U0, the
+    inflow switched on): the summary is finite and its units agree with the raw datasets."""
+    from pathlib import Path
+
+    from fluidbed_mpi import cli
+    from fluidbed_mpi.output import open_trajectory
+
+    d = np.load(Path(__file__).parent / "data" / "settled_thesis_cell.npz")
+    start = tmp_path / "settled.npy"
+    np.save(start, d["x"][~d["fixed"]])
+    path = tmp_path / "real.h5"
+    assert cli.main(["run", "thesis_cell", "--set", "particles.init=file",
+                     f"particles.file={start}", "time.t_end=4", "output.every=1",
+                     "output.plots=false", "output.xdmf=false", "--output", str(path)]) == 0
+    # the bed has just started to move: no first peak of E yet, so the steady state is given
+    with pytest.raises(InputError, match="steady-state start"):
+        A.summarize(path)
+    s = A.summarize(path, t0=0.0)
+    with open_trajectory(path) as tr:
+        t, E, H, U = tr.time, tr.read("E"), tr.read("H"), tr.read("U")
+        z = tr.read("positions")[:, ~tr.fixed, 2]
+    # units: frames every dt x every = 0.1 a/U0; E in U0^2 is (1/N) sum |U|^2 of the mobile
+    # spheres (4.1) and H in a their mean height above the fixed layer at z = 0 (4.2), exactly
+    # as stored (rounding only)
+    assert s["frames"] == 41 and s["frame_interval"] == pytest.approx(0.1, rel=1e-9)
+    assert np.allclose(E, np.mean(np.sum(U ** 2, axis=2), axis=1), rtol=1e-12, atol=0)
+    assert np.allclose(H, z.mean(axis=1), rtol=1e-12, atol=0)
+    assert s["E_bar"]["value"] == pytest.approx(E.mean(), rel=1e-12)
+    assert s["H_bar"]["value"] == pytest.approx(H.mean(), rel=1e-12)
+    assert s["var_H"]["value"] == pytest.approx(H.var(), rel=1e-9)
+    assert s["H_rest"] is None                 # init = "file": frame 0 is not a settled start
+    # the inflow lifts the bed: speeds of a fraction of U0, E well above the dead level
+    assert A.DEAD_E < s["E_bar"]["value"] < 1.0
+    assert s["flow_state"] in ("channelling", "bubbling")
+    # the velocity statistics: finite, with a finite error (D_p over x and z only: quasi2d)
+    for key in ("E_bar", "H_bar", "var_H", "D_p", "mu_e", "C4_C2sq"):
+        assert np.isfinite(s[key]["value"]) and np.isfinite(s[key]["stderr"]), key
+    assert s["D_p"]["info"]["components"] == [0, 2] and s["D_p"]["value"] > 0
+    assert np.all(U[:, :, 1] == 0.0)           # quasi-2D: no y velocity
+    assert s["mu_e"]["value"] == pytest.approx(0.3 / s["D_p"]["value"], rel=1e-12)
+    assert "T_bub" in s["not_estimated"] and "U_bub" in s["not_estimated"]
