@@ -397,12 +397,15 @@ def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
     A bubble is a void rising through the bed: in the map of the horizontally averaged
     concentration it is a band of low c whose slope dz/dt is its rise velocity. The slope is
     measured by cross-correlation: with dc(z, t) = c(z, t) - <c(z)>_t, the band passes height z
-    a lag tau(z) = (z - z_ref) / U_bub after the reference height z_ref (the lowest height of
-    ``z_range``); tau(z) is the lag in [0, max_lag] that maximises the cross-correlation
+    a lag tau(z) = (z - z_ref) / U_bub after the reference height z_ref (the middle height of
+    ``z_range``: lags are negative below it), where tau maximises the cross-correlation
     sum_t dc(z_ref, t) dc(z, t + tau) (refined by a parabola through the three samples around the
-    maximum), and 1 / U_bub is the least-squares slope of tau against z.
+    maximum); 1 / U_bub is the least-squares slope of tau against z. The same band is followed
+    from height to height: going up (down) from z_ref, the lag at each height is searched within
+    a quarter of ``max_lag`` of the lag one slab lower (higher), so the search does not jump to
+    the previous or next bubble, whose correlation peaks lie one period away.
 
-    Error: the reference times (the steady state less its last ``max_lag``, so that every lag
+    Error: the reference times (the steady state less ``max_lag`` at either end, so that every lag
     sums over a full block) are cut into blocks of ``block_time`` a/U0 (pass the bubble period:
     about one band per block; default 4 blocks); each block gives one estimate; value and stderr
     are the mean and the standard error of the block estimates (n = blocks used). A block counts
@@ -412,8 +415,8 @@ def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
     t: (T,) a/U0, uniform; z_centres: (K,) a; c: (T, K). z_range (a): the heights where the band
     is followed, default the bed itself: from the second slab to the highest slab whose mean
     concentration is half the maximum (the bed surface; above it the map holds only splashes).
-    max_lag (a/U0): default 0.8 ``block_time`` (a lag of a whole period would find the next
-    bubble), or a fifth of the steady state; the band must cross ``z_range`` within it.
+    max_lag (a/U0): default 0.8 ``block_time``, or a fifth of the steady state; the band must
+    cross half of ``z_range`` within it.
     """
     q = "the bubble rise velocity U_bub"
     t, c = _series(t, c, q, "the concentration map")
@@ -440,31 +443,41 @@ def band_velocity(t: Any, z_centres: Any, c: Any, t0: float | None = None, *,
     lag_time = (0.8 * block_time if block_time is not None else 0.2 * T_steady) \
         if max_lag is None else float(max_lag)
     n_lag = int(round(lag_time / dt))
-    # reference times stop n_lag frames before the end, so every lag sums over a full block
-    n_ref = t.size - n_lag
+    # reference times leave n_lag frames at either end, so every lag sums over a full block
+    n_ref = t.size - 2 * n_lag
     nb = (int((n_ref * dt) // block_time) if block_time is not None else
           (4 if n_blocks is None else int(n_blocks)))
     if n_lag < 2 or nb < 2 or n_ref < 2 * nb:
         raise InputError(f"cannot estimate {q}: the steady state ({T_steady:.6g} a/U0) holds "
                          f"fewer than 2 blocks of reference times plus the lag range "
-                         f"{lag_time:.6g} a/U0 (blocks of {block_time} a/U0); run longer")
+                         f"+-{lag_time:.6g} a/U0 (blocks of {block_time} a/U0); run longer")
     zs = zc[sel]
+    mid = sel.size // 2
+    reach = max(2, n_lag // 4)                        # search half-width around the neighbour
+    order = [(j, j - 1) for j in range(mid + 1, sel.size)] + \
+            [(j, j + 1) for j in range(mid - 1, -1, -1)]
     estimates: list[float] = []
     quality: list[tuple[float, float]] = []
-    for b in _blocks(n_ref, nb):                      # a few blocks; the work is vectorised
-        ref = dc[b, 0]                                # (Lb,) the band at the reference height
-        # windows[k, j, n] = dc[b.start + k + n, j]: every lag k = 0..n_lag at once
+    for blk in _blocks(n_ref, nb):                    # a few blocks; the work is vectorised
+        b0, b1 = blk.start + n_lag, blk.stop + n_lag  # reference frames of this block
+        ref = dc[b0:b1, mid]
+        # win[k, j, n] = dc[b0 - n_lag + k + n, j]: every lag k - n_lag in [-n_lag, n_lag]
         win = np.lib.stride_tricks.sliding_window_view(
-            dc[b.start:b.stop + n_lag], ref.size, axis=0)[:n_lag + 1]
-        cc = win @ ref                                # (n_lag + 1, K) cross-correlation
-        k = np.argmax(cc, axis=0)
-        inner = (k > 0) & (k < n_lag)                 # parabola through the 3 samples at the max
-        kk = np.clip(k, 1, n_lag - 1)
+            dc[b0 - n_lag:b1 + n_lag], ref.size, axis=0)[:2 * n_lag + 1]
+        cc = win @ ref                                # (2 n_lag + 1, K) cross-correlation
+        k = np.empty(sel.size, dtype=int)
+        k[mid] = n_lag                                # zero lag at the reference height
+        for j, nbr in order:                          # ~20 heights: follow the band outward
+            lo_k, hi_k = max(0, k[nbr] - reach), min(2 * n_lag, k[nbr] + reach)
+            k[j] = lo_k + int(np.argmax(cc[lo_k:hi_k + 1, j]))
+        inner = (k > 0) & (k < 2 * n_lag)             # parabola through the 3 samples at the max
+        kk = np.clip(k, 1, 2 * n_lag - 1)
         cols = np.arange(cc.shape[1])
-        lo, mid, hi = cc[kk - 1, cols], cc[kk, cols], cc[kk + 1, cols]
-        den = lo - 2 * mid + hi
+        lo, pk, hi = cc[kk - 1, cols], cc[kk, cols], cc[kk + 1, cols]
+        den = lo - 2 * pk + hi
         shift = np.where(inner & (den < 0), 0.5 * (lo - hi) / np.where(den < 0, den, -1.0), 0.0)
-        lags = (k + shift) * dt
+        shift[mid] = 0.0
+        lags = (k - n_lag + shift) * dt
         slope, icept = np.polyfit(zs, lags, 1)        # a/U0 per a = 1 / U_bub
         resid = lags - (slope * zs + icept)
         r2 = 1.0 - float(resid @ resid) / max(float(np.sum((lags - lags.mean()) ** 2)), 1e-300)
