@@ -103,6 +103,10 @@ def _points(x: Any, y: Any, yerr: Any, what: str, min_points: int) -> tuple[np.n
     if x.size < min_points:
         raise InputError(f"fit ({what}): {x.size} usable points (finite value and error), at "
                          f"least {min_points} needed")
+    distinct = np.unique(x).size
+    if distinct < min_points - 1:
+        raise InputError(f"fit ({what}): the points have {distinct} distinct abscissa value(s); "
+                         f"at least {min_points - 1} are needed to determine the parameters")
     return x, y, e
 
 
@@ -140,13 +144,11 @@ def fit_energy(u_inf: Any, E_bar: Any, E_err: Any) -> FitResult:
     Linear in u_inf; the parameters are (A_E, u_c) directly, so u_c's error includes its
     correlation with A_E. Thesis: u_c ~ 0.1 at every St (Fig 4.18).
     """
-    u = np.asarray(u_inf, float)
-    e = np.asarray(E_bar, float)
-    good = np.isfinite(u) & np.isfinite(e)
-    slope0 = (np.polyfit(u[good], e[good], 1) if good.sum() >= 2 else (1.0, -0.1))
-    a0 = float(slope0[0]) if slope0[0] != 0 else 1.0
-    return weighted_least_squares(lambda x, a, uc: a * (x - uc), u_inf, E_bar, E_err,
-                                  (a0, -float(slope0[1]) / a0), ("A_E", "u_c"), "4.6")
+    u, E, e = _points(u_inf, E_bar, E_err, "4.6", 3)
+    slope, icept = np.polyfit(u, E, 1, w=1.0 / e)           # the straight line, as start
+    a0 = float(slope) if slope != 0 else 1.0
+    return weighted_least_squares(lambda x, a, uc: a * (x - uc), u, E, e,
+                                  (a0, -float(icept) / a0), ("A_E", "u_c"), "4.6")
 
 
 def fit_rise_velocity(u_inf: Any, U_bub: Any, U_err: Any, u_c: float | None = None) -> FitResult:

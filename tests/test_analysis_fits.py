@@ -114,6 +114,9 @@ def test_fit_bad_input():
         F.fit_bubble_period([1, 2, np.nan], [1, 2, 3], [1, 1, 1])
     with pytest.raises(InputError, match="error bar must be > 0"):
         F.fit_bubble_period([1, 2, 3], [1, 2, 3], [1, 0, 1])
+    # several runs at one St (seeds) cannot determine a slope
+    with pytest.raises(InputError, match=r"\(4.3\).*1 distinct abscissa"):
+        F.fit_bubble_period([10, 10, 10, 10], [80, 85, 90, 95], [5, 5, 5, 5])
     with pytest.raises(InputError, match="must match"):
         F.fit_bubble_period([1, 2, 3], [1, 2], [1, 1, 1])
 
