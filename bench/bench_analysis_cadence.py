@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""What a trajectory needs for the chapter-4 estimators: frame cadence and run length. Asserts nothing.
+"""What the chapter-4 estimators need of a trajectory: cadence and run length. Asserts nothing.
 
 On one trajectory written with a fine cadence (e.g. every step), it prints
 

@@ -16,11 +16,13 @@ quantity and the reason; no number is returned in its place.
 The quantities and the thesis's rules
 -------------------------------------
 * steady state: from the first minimum of E after its first peak (4.2.3, 4.3 intro);
-* E_bar (4.5), H_bar (4.7): time averages over the steady state; var(H) = <(H - H_bar)^2> (Fig 4.10);
+* E_bar (4.5), H_bar (4.7): time averages over the steady state; var(H) = <(H - H_bar)^2>
+  (Fig 4.10);
 * T_bub: intervals between upward crossings of the steady-state mean of E (4.2.3);
 * U_bub: speed of the rising low-concentration band in the space-time map of the horizontally
   averaged concentration profile (4.2.4);
-* D_p = int_0^inf <U(0).U(t)> dt = (1/2) sum_i D_ii(0) (4.9-4.11), D_ii the two-sided power spectrum;
+* D_p = int_0^inf <U(0).U(t)> dt = (1/2) sum_i D_ii(0) (4.9-4.11), D_ii the two-sided power
+  spectrum;
 * mu_e = u_inf / D_p (4.13);
 * C4/C2^2 of U_x (4.15), the velocity histogram P(U_x / sigma) (Figs 4.28-4.29);
 * flow state dead / channelling / bubbling from E_bar and var(H) (Figs 4.1, 4.10).
@@ -41,13 +43,16 @@ __all__ = [
     "Estimate", "time_average", "time_variance", "steady_state_start", "bubble_period",
     "concentration_map", "band_velocity", "bubble_rise_velocity", "self_diffusion",
     "effective_viscosity", "fourth_cumulant_ratio", "non_gaussianity", "velocity_histogram",
-    "flow_state", "summarize", "flatten_summary", "format_summary", "DEAD_E", "BUBBLING_VAR_H", "SMOOTH_E",
+    "flow_state", "summarize", "flatten_summary", "format_summary", "DEAD_E", "BUBBLING_VAR_H",
+    "SMOOTH_E",
 ]
 
-#: flow_state: a bed whose steady-state E_bar is below this (U0^2) is "dead": the rms particle
-#: speed sqrt(E) is under 1 % of a lone sphere's settling speed (a bed at rest creeps only through
-#: solver noise and the slow compaction of the settled packing).
-DEAD_E = 1e-4
+#: flow_state: a bed whose steady-state E_bar is below this (U0^2) is "dead" (rms particle speed
+#: under 0.03 U0). Measured on the thesis cell: at u_inf = 0.05 (below u_c ~ 0.1) the settled bed
+#: only creeps while it compacts, E <= 2e-4 for t < 15 a/U0 and ~1e-5 at t = 100-150; fluidized at
+#: u_inf = 0.3, St = 10, E_bar = 0.118 (docs/analysis.md). Near u_c, E_bar = A_E (u_inf - u_c)
+#: (4.6) with A_E ~ 0.6 crosses 1e-3 at u_inf - u_c ~ 0.002, so the threshold does not move u_c.
+DEAD_E = 1e-3
 
 #: flow_state: var(H) (a^2) above which a fluidized bed is "bubbling", below "channelling".
 #: A bubble of the thesis cell is a void a few diameters across; its passage lifts the bed above it
@@ -121,8 +126,9 @@ def _after(t: np.ndarray, t0: float | None, quantity: str, min_frames: int) -> n
     """Boolean mask of the frames at t >= t0 (all if t0 is None); at least ``min_frames``."""
     mask = np.ones(t.shape, bool) if t0 is None else t >= t0
     if int(mask.sum()) < min_frames:
-        raise InputError(f"cannot estimate {quantity}: {int(mask.sum())} frames at t >= t0 = "
-                         f"{t0:.6g} a/U0, at least {min_frames} needed; run longer")
+        where = "in the run" if t0 is None else f"at t >= t0 = {t0:.6g} a/U0"
+        raise InputError(f"cannot estimate {quantity}: {int(mask.sum())} frames {where}, at "
+                         f"least {min_frames} needed; run longer")
     return mask
 
 
@@ -713,7 +719,7 @@ def flow_state(E_bar: float, var_H: float, *, dead_E: float = DEAD_E,
 
     The thesis's classification (Fig 4.1 with u_c from E_bar, Fig 4.10 for St_c):
 
-    * ``"dead"``: E_bar < ``dead_E`` (default :data:`DEAD_E` = 1e-4 U0^2): the bed does not move
+    * ``"dead"``: E_bar < ``dead_E`` (default :data:`DEAD_E` = 1e-3 U0^2): the bed does not move
       (u_inf below the minimum fluidization velocity u_c, where E_bar vanishes, Fig 4.15);
     * ``"bubbling"``: fluidized and var(H) > ``bubbling_var_H`` (default
       :data:`BUBBLING_VAR_H` = 1 a^2): rising bubbles lift and drop the whole bed, so its centre
@@ -746,8 +752,10 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     :func:`fluidbed_mpi.output.open_trajectory`. Steps:
 
     1. t0 = :func:`steady_state_start` (or the given ``t0``). If E has no first peak and its mean
-       over the second half of the run is below ``dead_E``, the bed is dead: t0 is the middle of
-       the run and the dynamic quantities are not estimated.
+       over the second half of the run is below ``dead_E``, the bed is dead and t0 is the middle
+       of the run; a bed whose mean E after t0 is below ``dead_E`` is dead too. In a dead bed the
+       dynamic quantities (T_bub, U_bub, D_p, mu_e, the velocity distribution) are not
+       estimated: its velocities are creep and solver noise.
     2. T_bub (:func:`bubble_period`); the averages E_bar (4.5), H_bar (4.7) and var(H) take blocks
        of one T_bub for their errors (8 blocks without a period).
     3. U_bub (:func:`bubble_rise_velocity`, blocks of T_bub), D_p (:func:`self_diffusion`, over
@@ -805,24 +813,27 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
             skipped[key] = str(exc)
             return None
 
-    dead = False
+    dead, rule = False, "given"
     if t0 is None:
         try:
-            t0 = steady_state_start(t, E)
+            t0, rule = steady_state_start(t, E), "first minimum of E after its first peak"
         except InputError:
             half = t >= t[0] + 0.5 * (t[-1] - t[0])
             if float(E[half].mean()) >= dead_E:
                 raise
             dead, t0 = True, float(t[half][0])
+            rule = "middle of the run (dead bed: E has no first peak)"
+    dead = dead or float(E[t >= t0].mean()) < dead_E
     out["t0"] = float(t0)
+    out["t0_rule"] = rule
     out["steady_time"] = float(t[-1] - t0)
 
     T_bub = None if dead else attempt("T_bub", lambda: bubble_period(t, E, t0))
     if dead:
         for key in ("T_bub", "U_bub", "D_p", "mu_e"):
             out[key] = None
-            skipped[key] = ("dead bed: E(t) has no first peak and its mean over the second half "
-                            f"of the run is below {dead_E:g} U0^2")
+            skipped[key] = (f"dead bed: the mean E after t0 = {t0:.6g} a/U0 is below "
+                            f"{dead_E:g} U0^2 (no fluidization)")
     elif T_bub is not None:
         out["T_bub"] = T_bub.as_dict()
         if not T_bub.info.get("spectral_agrees", True):
@@ -902,7 +913,7 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     elif dead:
         for key in ("C4_C2sq", "velocity_histogram"):
             out[key] = None
-            skipped[key] = "dead bed: the velocities are solver noise"
+            skipped[key] = "dead bed: the velocities are creep and solver noise"
 
     if E_bar is not None and var_H is not None:
         out["flow_state"] = flow_state(E_bar.value, var_H.value, dead_E=dead_E,
@@ -956,7 +967,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         f"{s['physics.motion']}, seed {s['seed']}",
         f"frames:      {s['frames']}, t = {s['t_first']:.6g} .. {s['t_last']:.6g} a/U0, "
         f"every {s['frame_interval']:.3g} a/U0",
-        f"steady:      from t0 = {s['t0']:.6g} a/U0 (first minimum of E after its first peak), "
+        f"steady:      from t0 = {s['t0']:.6g} a/U0 ({s['t0_rule']}), "
         f"{s['steady_time']:.6g} a/U0 long",
         f"flow state:  {s['flow_state'] or 'not decided'}",
     ]

@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("scenes", allow_abbrev=False, help="list the shipped scenes")
 
     ana = sub.add_parser("analyze", allow_abbrev=False,
-                         help="chapter-4 observables of a trajectory (T_bub, U_bub, E, H, D_p, ...)",
+                         help="chapter-4 observables of a trajectory (T_bub, E_bar, D_p, ...)",
                          description="Steady-state observables of one trajectory with standard "
                                      "errors (fluidbed_mpi.analysis.summarize).")
     ana.add_argument("file", metavar="FILE", help="trajectory file")

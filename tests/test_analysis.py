@@ -222,7 +222,8 @@ def test_bubble_period_too_short_and_nan():
     rng = np.random.default_rng(6)
     t, E = transient_then_cycles(rng, [60.0] * 12, shape="cosine")
     short = t < 180                    # steady state 80 .. 180: crossings at 95, 155
-    with pytest.raises(InputError, match="bubble period T_bub: 2 upward crossing.*at least 3.*run longer"):
+    with pytest.raises(InputError,
+                       match="bubble period T_bub: 2 upward crossing.*at least 3.*run longer"):
         A.bubble_period(t[short], E[short], t0=80.0)
     bad = E.copy()
     bad[300] = np.nan
@@ -323,7 +324,8 @@ def test_band_velocity_no_band():
     # a band falling at 1.5 (lag decreasing with height): no rising bubble
     # the rising map played backwards: a band falling at 1.5 (lag decreasing with height)
     _, _, c = rising_band_map(rng, 1.5, 60.0, 600.0)
-    with pytest.raises(InputError, match="bubble rise velocity.*does not rise along a straight line"):
+    with pytest.raises(InputError,
+                       match="bubble rise velocity.*does not rise along a straight line"):
         A.band_velocity(t, z, c[::-1], block_time=60.0)
     with pytest.raises(InputError, match="bubble rise velocity.*run longer"):
         A.band_velocity(t[:200], z, c[:200], block_time=60.0)
@@ -372,7 +374,8 @@ def test_velocity_histogram_gaussian():
     expected = (scipy.stats.norm.cdf(edges[1:]) - scipy.stats.norm.cdf(edges[:-1])) / np.diff(edges)
     # bins of 0.4 sigma hold >= 2000 samples near the centre: Poisson error < 3 %; 5 sigma
     inner = np.abs(centre) < 2
-    err = np.sqrt(expected[inner] * np.diff(edges)[inner] * 200_000) / (200_000 * np.diff(edges)[inner])
+    width = np.diff(edges)[inner]
+    err = np.sqrt(expected[inner] * width * 200_000) / (200_000 * width)
     assert np.all(np.abs(dens[inner] - expected[inner]) < 5 * err)
     assert h["outside"] == pytest.approx(2 * scipy.stats.norm.sf(4.0), abs=1e-4)
 
@@ -520,13 +523,21 @@ def test_summarize_bad_files(tmp_path, capsys):
     write_trajectory(tmp_path / "short.h5", t[:4], z[:4], np.zeros((4, M, 3)))
     with pytest.raises(InputError, match="4 frames, at least 5"):
         A.summarize(tmp_path / "short.h5")
-    # a dead bed (E ~ 1e-10): the state is "dead", the dynamic quantities are not estimated
-    write_trajectory(tmp_path / "dead.h5", t, z, 1e-5 * rng.standard_normal((t.size, M, 3)),
-                     init="random")
-    s = A.summarize(tmp_path / "dead.h5")
-    assert s["flow_state"] == "dead"
-    for key in ("T_bub", "U_bub", "D_p", "mu_e", "C4_C2sq"):
-        assert s[key] is None and "dead bed" in s["not_estimated"][key]
+    # dead beds: the state is "dead", the dynamic quantities are not estimated. (a) creep as
+    # measured at u_inf = 0.05 (E peaks at 2e-4 while the packing compacts, then decays): no
+    # peak above DEAD_E; (b) a burst of E = 5e-3 that dies out to 1e-5: a peak, but the mean E
+    # after the minimum that follows it is below DEAD_E
+    for name, peak in (("creep", 2e-4), ("burst", 5e-3)):
+        E_t = 1e-5 + peak * np.exp(-0.5 * ((t - 10.0) / 4.0) ** 2)
+        U = np.zeros((t.size, M, 3))
+        U[:, :, [0, 2]] = (rng.choice([-1.0, 1.0], (t.size, M, 2))
+                           * np.sqrt(E_t / 2)[:, None, None])
+        write_trajectory(tmp_path / f"{name}.h5", t, z, U, init="random")
+        s = A.summarize(tmp_path / f"{name}.h5")
+        assert s["flow_state"] == "dead", name
+        assert s["E_bar"]["value"] < A.DEAD_E
+        for key in ("T_bub", "U_bub", "D_p", "mu_e", "C4_C2sq"):
+            assert s[key] is None and "dead bed" in s["not_estimated"][key], (name, key)
     assert s["H_rest"] is None and "init = 'random'" in s["not_estimated"]["H_rest"]
     # a file whose velocities are zero while the bed moves (no velocities stored): D_p and the
     # velocity distribution are refused with that reason (E(t) here comes from the positions'
@@ -562,7 +573,9 @@ def test_summarize_real_trajectory(tmp_path):
     # the bed has just started to move: no first peak of E yet, so the steady state is given
     with pytest.raises(InputError, match="steady-state start"):
         A.summarize(path)
-    s = A.summarize(path, t0=0.0)
+    # the bed has only started to move (E rises from 0 to ~4e-3 U0^2): the test is about units,
+    # so the dead-bed threshold is lowered for the velocity statistics to be computed
+    s = A.summarize(path, t0=0.0, dead_E=1e-5)
     with open_trajectory(path) as tr:
         t, E, H, U = tr.time, tr.read("E"), tr.read("H"), tr.read("U")
         z = tr.read("positions")[:, ~tr.fixed, 2]
@@ -577,7 +590,7 @@ def test_summarize_real_trajectory(tmp_path):
     assert s["var_H"]["value"] == pytest.approx(H.var(), rel=1e-9)
     assert s["H_rest"] is None                 # init = "file": frame 0 is not a settled start
     # the inflow lifts the bed: speeds of a fraction of U0, E well above the dead level
-    assert A.DEAD_E < s["E_bar"]["value"] < 1.0
+    assert 1e-5 < s["E_bar"]["value"] < 1.0
     assert s["flow_state"] in ("channelling", "bubbling")
     # the velocity statistics: finite, with a finite error (D_p over x and z only: quasi2d)
     for key in ("E_bar", "H_bar", "var_H", "D_p", "mu_e", "C4_C2sq"):
