@@ -601,10 +601,10 @@ def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence
     w = np.hanning(L + 2)[1:-1]                       # Hann without its zero end points
     norm = dt / float(np.sum(w ** 2))
     Uc = U[:, :, comps]                               # (T, M, d)
-    starts = np.arange(n_seg) * hop
-    # windowed sums of every segment at once: (n_seg, M, d)
-    idx = starts[:, None] + np.arange(L)[None, :]
-    sums = np.einsum("l,slmd->smd", w, Uc[idx])
+    # windowed sums sum_n w_n U_n of each segment, (n_seg, M, d); one tensordot per segment (a
+    # few to ~100 segments) keeps the memory at one copy of the velocities
+    sums = np.stack([np.tensordot(w, Uc[k * hop:k * hop + L], axes=(0, 0))
+                     for k in range(n_seg)])
     per_segment = 0.5 * norm * (sums ** 2).sum(axis=2).mean(axis=1)   # (1/2) sum_i D_ii(0)
     value = float(per_segment.mean())
     inflate = math.sqrt(1.0 + 2.0 * _HANN_OVERLAP_CORR * (n_seg - 1) / n_seg)
