@@ -10,7 +10,8 @@ table already made (``--table summary.csv``, e.g. a campaign's). Output in ``--o
                       warnings and the velocity histograms)
 * ``fits.json``       the fits (4.3), (4.4), (4.6), (4.8), (4.14) with parameter errors, beside
                       the thesis's values
-* ``*.png``           the figures in the thesis's layout (``plot_thesis_figures``)
+* ``*.png``           the figures in the thesis's layout (``plot_thesis_figures``; from
+                      trajectory files also the velocity histograms, Figs 4.28-4.29)
 
 Run:  .venv/bin/python drivers/chapter4.py runs/*.h5 --out out/chapter4
       .venv/bin/python drivers/chapter4.py --table campaign/summary.csv --out out/chapter4
@@ -24,7 +25,8 @@ import sys
 from pathlib import Path
 
 from fluidbed_mpi.analysis import flatten_summary, summarize
-from fluidbed_mpi.analysis_fits import THESIS, plot_thesis_figures, read_summary_table
+from fluidbed_mpi.analysis_fits import (THESIS, plot_thesis_figures, plot_velocity_histograms,
+                                        read_summary_table)
 from fluidbed_mpi.errors import InputError
 
 
@@ -55,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
             w.writeheader()
             w.writerows(rows)
         table = read_summary_table(out / "summary.csv")
+        plot_velocity_histograms(summaries, out, St_line_u=args.St_line_u,
+                                 u_line_St=args.u_line_St)
     else:
         table = read_summary_table(args.table)
     res = plot_thesis_figures(table, out, St_line_u=args.St_line_u, u_line_St=args.u_line_St)

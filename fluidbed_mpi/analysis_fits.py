@@ -39,7 +39,7 @@ from .errors import InputError
 
 __all__ = ["FitResult", "weighted_least_squares", "fit_bubble_period", "fit_rise_velocity",
            "fit_energy", "fit_height", "fit_viscosity", "THESIS", "read_summary_table",
-           "plot_thesis_figures"]
+           "plot_thesis_figures", "plot_velocity_histograms"]
 
 #: The thesis's fitted values (value, stderr), ch. 4 (N = 266, box 34 x 2 x 100).
 THESIS: dict[str, dict[str, tuple[float, float]]] = {
@@ -379,3 +379,49 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
     plt.close(fig)
     files.append(str(out / "phase_map.png"))
     return {"fits": fits, "files": files}
+
+
+def plot_velocity_histograms(summaries: Sequence[Mapping[str, Any]], outdir: str | Path, *,
+                             St_line_u: float = 0.3, u_line_St: float = 10.0) -> list[str]:
+    """Figs 4.28-4.29: P(U_x / sigma) of the runs along the u_inf line and the St line.
+
+    ``summaries``: full summaries (with ``velocity_histogram``), e.g. ``summaries.json`` of
+    drivers/chapter4.py. A unit Gaussian is drawn for comparison; log scale, so the tails (the
+    non-Gaussianity of (4.15)) show.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for fname, fixed, value, label, title in (
+            ("P_Ux_vs_u.png", "physics.stokes", u_line_St, "physics.u_inf",
+             f"Fig 4.28: P(U_x/sigma), St = {u_line_St:g}"),
+            ("P_Ux_vs_St.png", "physics.u_inf", St_line_u, "physics.stokes",
+             f"Fig 4.29: P(U_x/sigma), u_inf = {St_line_u:g}")):
+        sel = sorted((s for s in summaries if s.get("velocity_histogram")
+                      and abs(float(s[fixed]) - value) < 1e-9), key=lambda s: float(s[label]))
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        for s in sel:
+            h = s["velocity_histogram"]
+            edges = np.asarray(h["edges"])
+            dens = np.asarray(h["density"], float)
+            centre = 0.5 * (edges[1:] + edges[:-1])
+            ok = dens > 0
+            ax.plot(centre[ok], dens[ok], "o-", ms=3, label=f"{label.split('.')[1]} = "
+                                                             f"{float(s[label]):g}")
+        x = np.linspace(-5, 5, 201)
+        ax.plot(x, np.exp(-0.5 * x * x) / math.sqrt(2 * math.pi), "k--", label="Gaussian")
+        ax.set_yscale("log")
+        ax.set_ylim(1e-5, 1)
+        ax.set_xlabel("U_x / sigma")
+        ax.set_ylabel("P")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=120)
+        plt.close(fig)
+        files.append(str(out / fname))
+    return files

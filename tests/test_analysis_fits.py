@@ -169,3 +169,16 @@ def test_figures_from_a_summary_table(tmp_path):
     assert abs(fits["4.6"]["u_c"]["value"] - 0.1) < 4 * fits["4.6"]["u_c"]["stderr"]
     assert abs(fits["4.4"]["alpha"]["value"] - 0.441) < 0.05
     assert abs(fits["4.14"]["E_f"]["value"] - 0.113) < 4 * fits["4.14"]["E_f"]["stderr"]
+
+
+def test_velocity_histogram_figures(tmp_path):
+    from fluidbed_mpi.analysis import velocity_histogram
+
+    rng = np.random.default_rng(7)
+    summaries = [{"physics.stokes": St, "physics.u_inf": u,
+                  "velocity_histogram": velocity_histogram(rng.laplace(size=20000))}
+                 for St, u in ((10.0, 0.2), (10.0, 0.3), (2.0, 0.3), (10.0, 0.05))]
+    summaries.append({"physics.stokes": 10.0, "physics.u_inf": 0.5, "velocity_histogram": None})
+    files = F.plot_velocity_histograms(summaries, tmp_path)
+    assert [f.split("/")[-1] for f in files] == ["P_Ux_vs_u.png", "P_Ux_vs_St.png"]
+    assert all((tmp_path / f.split("/")[-1]).stat().st_size > 1000 for f in files)
