@@ -558,6 +558,12 @@ def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence
     :func:`summarize` uses T_seg >= 3 T_bub where the run allows it. Default T_seg: a quarter of
     the steady state (7 half-overlapping segments).
 
+    Confinement: the bed is held between the distributor and gravity, so z stays bounded and the
+    strict omega -> 0 limit of D_zz is zero; what the thesis's D_p measures in z is the plateau
+    of the circulation on the bubbling time scale, reached for segments of ~2-3 T_bub and lost
+    again for much longer ones (measured on the thesis cell, docs/analysis.md). x (periodic) has
+    a true limit. ``info["by_component"]`` gives each component's int_0^inf <U_i U_i> dt.
+
     Sampling: the sampled spectrum at omega = 0 is sum_k S(2 pi k / dt) (aliasing); for an OU
     velocity the relative error is (dt / tau_c)^2 / 12, so the frames must be at least as dense as
     the velocity correlation time (``info`` reports tau_c = D_p / sum_i var(U_i) and this error).
@@ -605,13 +611,19 @@ def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence
     # few to ~100 segments) keeps the memory at one copy of the velocities
     sums = np.stack([np.tensordot(w, Uc[k * hop:k * hop + L], axes=(0, 0))
                      for k in range(n_seg)])
-    per_segment = 0.5 * norm * (sums ** 2).sum(axis=2).mean(axis=1)   # (1/2) sum_i D_ii(0)
+    per_comp = 0.5 * norm * (sums ** 2).mean(axis=1)                  # (n_seg, d): D_ii(0)/2
+    per_segment = per_comp.sum(axis=1)                                  # (1/2) sum_i D_ii(0)
     value = float(per_segment.mean())
     inflate = math.sqrt(1.0 + 2.0 * _HANN_OVERLAP_CORR * (n_seg - 1) / n_seg)
     stderr = float(per_segment.std(ddof=1) / math.sqrt(n_seg) * inflate)
+    axis = "xyz"
+    by_comp = {axis[c]: {"value": float(per_comp[:, i].mean()),
+                         "stderr": float(per_comp[:, i].std(ddof=1) / math.sqrt(n_seg) * inflate)}
+               for i, c in enumerate(comps)}
     total_var = float(var[comps].sum())
     tau_c = value / total_var if total_var > 0 else float("nan")
-    info = {"components": comps, "segment_time": L * dt, "segments": int(n_seg),
+    info = {"components": comps, "by_component": by_comp, "segment_time": L * dt,
+            "segments": int(n_seg),
             "frame_interval": dt, "correlation_time": tau_c,
             "aliasing_error_estimate": (dt / tau_c) ** 2 / 12.0 if tau_c > 0 else float("nan")}
     return Estimate(value, stderr, int(n_seg), info)

@@ -106,6 +106,9 @@ def test_self_diffusion_3d_and_correlation_time():
     assert abs(est.value - truth) < 4 * est.stderr
     assert est.stderr < 0.05 * truth            # the test can tell a wrong D_p apart
     assert est.info["correlation_time"] == pytest.approx(tau, rel=0.1)
+    # each component's share: int_0^inf <U_i U_i> dt, the sampled value truth / 3, within 4 sigma
+    for axis, part in est.info["by_component"].items():
+        assert abs(part["value"] - truth / 3) < 4 * part["stderr"], axis
 
 
 def test_self_diffusion_after_t0_and_bad_input():
