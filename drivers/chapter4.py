@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"({eq}) " + (fit["not_fitted"] if "not_fitted" in fit else ", ".join(
             f"{k} = {v['value']:.4g} +- {v['stderr']:.2g}" for k, v in fit.items()
             if isinstance(v, dict))) + "   thesis: " + ", ".join(
-            f"{k} = {v[0]:g} +- {v[1]:g}" for k, v in THESIS[eq].items()))
+            f"{k} = {v[0]:g}" + ("" if v[1] is None else f" +- {v[1]:g}")
+            for k, v in THESIS[eq].items()))
     print(f"{len(table)} runs; {len(res['files'])} figures in {out}")
     return 0
 

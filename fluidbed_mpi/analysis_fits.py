@@ -41,11 +41,12 @@ __all__ = ["FitResult", "weighted_least_squares", "fit_bubble_period", "fit_rise
            "fit_energy", "fit_height", "fit_viscosity", "THESIS", "read_summary_table",
            "plot_thesis_figures", "plot_velocity_histograms"]
 
-#: The thesis's fitted values (value, stderr), ch. 4 (N = 266, box 34 x 2 x 100).
-THESIS: dict[str, dict[str, tuple[float, float]]] = {
+#: The thesis's fitted values (value, stderr; None where it gives none), ch. 4 (N = 266, box
+#: 34 x 2 x 100).
+THESIS: dict[str, dict[str, tuple[float, float | None]]] = {
     "4.3": {"A_T": (5.33, 0.15), "B_T": (30.9, 4.4)},              # u_inf = 0.3, Fig 4.13
     "4.4": {"alpha": (0.441, 0.040)},                               # St = 10, Fig 4.14
-    "4.6": {"u_c": (0.1, float("nan"))},                            # ~0.1, any St, Fig 4.18
+    "4.6": {"u_c": (0.1, None)},                                    # "~0.1", any St, Fig 4.18
     "4.8": {"C_H": (3.087, 0.055), "D_H": (16.51, 0.14)},           # u_inf = 0.3, Fig 4.22
     "4.14": {"F": (13.7, 1.9), "E_f": (0.113, 0.017)},              # St = 10, Fig 4.25
 }
