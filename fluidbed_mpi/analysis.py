@@ -224,7 +224,7 @@ def _smoothing_width(t: np.ndarray, smooth: float | None) -> int:
 
 
 def steady_state_start(t: Any, E: Any, *, smooth: float | None = None,
-                       prominence: float = 0.3) -> float:
+                       prominence: float = 0.3, min_prominence: float = 0.05) -> float:
     """Start of the steady state: the first minimum of E after its first peak (thesis 4.2.3).
 
     The thesis drops the initial transient (the settled bed lifted as a plug until the first
@@ -236,8 +236,10 @@ def steady_state_start(t: Any, E: Any, *, smooth: float | None = None,
       :data:`SMOOTH_E` = 2 a/U0);
     * a peak counts only if its topographic prominence exceeds ``prominence`` (default 0.3) times
       the range of the smoothed E, so a wiggle is never "the first peak";
-    * the minimum is the lowest smoothed E between the first peak and the next such peak (or the
-      end of the run);
+    * the minimum is the first local minimum of the smoothed E after the first peak whose
+      prominence (its depth below the lower of the maxima that bound it) exceeds
+      ``min_prominence`` (default 0.05) times the range; without one, the lowest smoothed E
+      between the first peak and the next prominent peak (or the end of the run);
     * a bed whose smoothed E stays below :data:`DEAD_E` has no peak at all (its E is solver noise,
       whose wiggles would otherwise pass the relative prominence test).
 
@@ -262,8 +264,13 @@ def steady_state_start(t: Any, E: Any, *, smooth: float | None = None,
                          f"{prominence:g} x its range up to t = {t[-1]:.6g} a/U0 (a dead bed, "
                          "or a run stopped before the first bubble burst); run longer")
     p = int(peaks[0])
-    end = int(peaks[1]) if peaks.size > 1 else t.size
-    i = p + int(np.argmin(Es[p:end]))
+    minima, _ = _signal.find_peaks(-Es, prominence=min_prominence * span)
+    minima = minima[minima > p]
+    if minima.size:
+        i = int(minima[0])
+    else:                                   # no clear local minimum: the lowest point before the
+        end = int(peaks[1]) if peaks.size > 1 else t.size          # next peak (or the end)
+        i = p + int(np.argmin(Es[p:end]))
     if i >= t.size - 1:
         raise InputError(f"cannot estimate {q}: after the first peak of E (t = {t[p]:.6g} a/U0) "
                          f"E still falls at the end of the run (t = {t[-1]:.6g}); run longer")
