@@ -55,10 +55,13 @@ __all__ = [
 DEAD_E = 1e-3
 
 #: flow_state: var(H) (a^2) above which a fluidized bed is "bubbling", below "channelling".
-#: A bubble of the thesis cell is a void a few diameters across; its passage lifts the bed above it
-#: by about its area over the cell width (~ 1 a) and H by a fraction of that, so std(H) ~ 1 a is the
-#: scale separating the two branches of Fig 4.10.  Provisional: to be calibrated on the St line.
-BUBBLING_VAR_H = 1.0
+#: Scale: one void of radius ~4 a (area ~50 a^2) rising through the 34 a wide thesis cell lifts
+#: the bed above it by ~1.5 a, so H swings by ~+-0.7 a per bubble: var(H) ~ 0.25 a^2; a channel
+#: lets the fluid through without lifting the bed and leaves H nearly constant. Measured here
+#: (u_inf = 0.3, docs/analysis.md): var(H) = 1.0 +- 0.3 a^2 at St = 10 and 2.4 +- 0.6 at St = 2,
+#: both bubbling in the concentration map; no channelling run yet. Provisional: the St line of
+#: the issue's part 3 (Fig 4.10's jump at St_c) is to calibrate it.
+BUBBLING_VAR_H = 0.25
 
 
 # ---------------------------------------------------------------------------------------------
@@ -741,7 +744,7 @@ def flow_state(E_bar: float, var_H: float, *, dead_E: float = DEAD_E,
     * ``"dead"``: E_bar < ``dead_E`` (default :data:`DEAD_E` = 1e-3 U0^2): the bed does not move
       (u_inf below the minimum fluidization velocity u_c, where E_bar vanishes, Fig 4.15);
     * ``"bubbling"``: fluidized and var(H) > ``bubbling_var_H`` (default
-      :data:`BUBBLING_VAR_H` = 1 a^2): rising bubbles lift and drop the whole bed, so its centre
+      :data:`BUBBLING_VAR_H` = 0.25 a^2): rising bubbles lift and drop the bed, so its centre
       of mass H oscillates strongly (St > St_c in Fig 4.10);
     * ``"channelling"``: fluidized with small var(H): the fluid escapes through a channel and H
       hardly moves (St < St_c).

@@ -388,10 +388,13 @@ def test_velocity_histogram_gaussian():
 
 
 def test_flow_state_rule():
-    assert A.flow_state(1e-6, 5.0) == "dead"
+    # the thresholds as documented: E_bar 1e-3 U0^2, var(H) 0.25 a^2
+    assert A.flow_state(5e-4, 5.0) == "dead"
+    assert A.flow_state(2e-3, 5.0) == "bubbling"
     assert A.flow_state(0.05, 0.1) == "channelling"
-    assert A.flow_state(0.05, 4.0) == "bubbling"
-    assert A.flow_state(0.05, 0.5, bubbling_var_H=0.2) == "bubbling"
+    assert A.flow_state(0.05, 0.3) == "bubbling"
+    assert A.flow_state(0.05, 0.5, bubbling_var_H=1.0) == "channelling"
+    assert A.flow_state(0.05, 5.0, dead_E=0.1) == "dead"
     with pytest.raises(InputError, match="flow state"):
         A.flow_state(float("nan"), 1.0)
 
