@@ -329,16 +329,17 @@ def bubble_period(t: Any, E: Any, t0: float | None = None, *, smooth: float | No
 
     Value: the mean interval. stderr: std(intervals) / sqrt(n) for n intervals, times
     sqrt(1 + 2 rho) when the lag-1 correlation rho of successive intervals (estimated, corrected
-    for the small-sample bias of the estimate, capped at 1/2) is positive. Independent
-    bubble durations (a renewal process) make the intervals independent (r1 = 0) only if the
-    crossing falls at a fixed point of each cycle's own shape; a crossing inside a cycle of
-    varying length splits it between two intervals, which are then positively correlated, and the
-    plain std/sqrt(n) would be too small. Negative r1 (jitter of crossing times about a strict
-    period) is not used to shrink the error: the plain formula then overestimates it, which is
-    the safe side. ``info`` holds the crossing
-    times and the cross-check: the period of the highest peak of the periodogram of E (Hann
-    window) and whether it agrees with the crossing period within max(3 stderr, the spectral
-    resolution T_bub^2 / T_steady).
+    for the small-sample bias of the estimate, capped at 1/2) is positive. Why: even for bubbles
+    of independent durations (a renewal process) the intervals between crossings are independent
+    only if the crossing falls at the start of each cycle; a crossing inside cycles of varying
+    length splits each cycle between two intervals, which are then positively correlated, and
+    the plain std/sqrt(n) would be too small (tested). A negative rho (jitter of the crossing
+    times about a strict period) is not used to shrink the error: the plain formula then
+    overestimates it, the safe side.
+
+    ``info``: the crossing times, rho, and the cross-check: the period of the highest peak of the
+    periodogram of E (Hann window), and whether it agrees with the crossing period within
+    max(3 stderr, the spectral resolution T_bub^2 / T_steady).
 
     Raises InputError when fewer than ``min_intervals`` + 1 crossings are found (the run is too
     short for a period, or E does not oscillate).
@@ -358,20 +359,22 @@ def bubble_period(t: Any, E: Any, t0: float | None = None, *, smooth: float | No
     dT = np.diff(crossings)
     value = float(dT.mean())
     stderr = float(dT.std(ddof=1) / math.sqrt(dT.size))
-    r1 = 0.0
+    r1 = rho = 0.0
     if dT.size >= 3 and dT.std() > 0:
         d = dT - value
         r1 = float(np.dot(d[:-1], d[1:]) / np.dot(d, d))
         n = dT.size
-        # the sample lag-1 autocorrelation is biased low, E[r1] ~ rho - (1 + 4 rho)/n (mean
-        # estimated; Marriott & Pope, Biometrika 41, 390 (1954)); undo it, and cap at 1/2, the
-        # largest lag-1 correlation of intervals that share one cycle each (an MA(1) sequence)
+        # the sample lag-1 autocorrelation is biased low: E[r1] ~ rho - (1 + 4 rho)/n for an
+        # AR(1) series with estimated mean (Marriott & Pope, Biometrika 41, 390 (1954); Kendall,
+        # ibid. 403), used here as an approximate correction for the MA(1) intervals (the
+        # coverage test checks the result); cap at 1/2, the largest lag-1 correlation of an
+        # MA(1) sequence (intervals sharing one cycle each)
         rho = (n * r1 + 1.0) / (n - 4.0) if n > 4 else r1
         stderr *= math.sqrt(1.0 + 2.0 * min(max(rho, 0.0), 0.5))
     spectral = _spectral_period(ts, Es)
     resolution = value ** 2 / (ts[-1] - ts[0])
     info = {"crossings": crossings.tolist(), "t0": float(t0), "mean_E": level,
-            "interval_lag1_correlation": r1,
+            "interval_lag1_correlation": r1, "interval_lag1_corrected": rho,
             "spectral_period": spectral,
             "spectral_agrees": bool(abs(spectral - value) <= max(3 * stderr, resolution))}
     return Estimate(value, stderr, int(dT.size), info)
