@@ -566,9 +566,10 @@ def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence
     expectation is int C(tau) rho_w(tau) dtau with rho_w the window's normalised autocorrelation,
     1 - O(tau^2/T_seg^2) for the smooth Hann window (against 1 - |tau|/T_seg for a rectangular
     one), so the relative bias is O((tau_c / T_seg)^2) for a correlation time tau_c. The segment
-    must also be several bubble periods long (the bubbling makes the velocity correlation
-    oscillate at T_bub; shorter segments leak the bubble peak of the spectrum into omega = 0):
-    :func:`summarize` uses T_seg >= 3 T_bub where the run allows it. Default T_seg: a quarter of
+    must also be several bubble periods long: the circulation of the bubbling keeps the velocity
+    correlated over a good part of T_bub, and shorter segments cut that slow part off, so D_p
+    comes out low (measured on the thesis cell: D_p grows with T_seg up to ~2 T_bub, then stays;
+    docs/analysis.md). :func:`summarize` uses T_seg >= 3 T_bub where the run allows it. Default T_seg: a quarter of
     the steady state (7 half-overlapping segments).
 
     Confinement: the bed is held between the distributor and gravity, so z stays bounded and the
@@ -848,6 +849,9 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
                 raise
             dead, t0 = True, float(t[half][0])
             rule = "middle of the run (dead bed: E has no first peak)"
+    if not t[0] <= t0 < t[-1]:
+        raise InputError(f"cannot analyse {str(path)!r}: t0 = {t0:.6g} a/U0 is outside the run "
+                         f"(t = {t[0]:.6g} .. {t[-1]:.6g})")
     dead = dead or float(E[t >= t0].mean()) < dead_E
     out["t0"] = float(t0)
     out["t0_rule"] = rule
@@ -907,8 +911,9 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
             else:
                 out["warnings"].append(
                     f"D_p: segments of {seg:.4g} a/U0 are shorter than 3 bubble periods "
-                    f"({3 * T_bub.value:.4g}): the bubble peak of the spectrum leaks into "
-                    "omega = 0 and D_p is biased high; run longer (>= 4.5 T_bub of steady state)")
+                    f"({3 * T_bub.value:.4g}): they cut off the slow part of the velocity "
+                    "correlation and D_p comes out low (docs/analysis.md); run longer (>= 4.5 "
+                    "T_bub of steady state)")
         else:
             out["warnings"].append(
                 f"D_p: segments of {seg:.4g} a/U0 without a bubble period to compare: the "
