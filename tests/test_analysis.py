@@ -413,7 +413,7 @@ class _State:
     fixed: np.ndarray
 
 
-def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0):
+def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0, motion="quasi2d"):
     """A trajectory file through the real writer: M mobile spheres + 2 fixed, box (10, 2, Lz).
 
     z_mobile: (T, M) heights, U: (T, M, 3). E and H are left to the writer, which computes them
@@ -428,7 +428,7 @@ def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0):
         "box": {"size": [10.0, 2.0, Lz]},
         "particles": {"n_mobile": M, "init": init, "region_z": [2.0, Lz - 2.0]},
         "fixed_layer": {"count": [2, 1]},
-        "physics": {"u_inf": 0.3, "stokes": 10.0},
+        "physics": {"u_inf": 0.3, "stokes": 10.0, "motion": motion},
         "time": {"dt": dt, "t_end": float(t[-1]) + dt},
         "output": {"file": str(path), "every": 1, "checkpoint_every": 10 ** 6},
     })
@@ -445,17 +445,18 @@ def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0):
     return scene
 
 
-def bubbling_file(path, rng, *, period=40.0, cycles=8, dt=2.0, M=8):
+def bubbling_file(path, rng, *, period=40.0, cycles=8, dt=2.0, M=8, motion="quasi2d"):
     """E(t) = transient + cosine cycles (period ``period``) carried by |U|^2, H = 10 + 2 sin."""
     t_gen, E = transient_then_cycles(rng, [period] * cycles, dt=dt, noise=0.0)
     T = t_gen.size
-    sign = rng.choice([-1.0, 1.0], size=(T, M, 2))
+    comps = [0, 2] if motion == "quasi2d" else [0, 1, 2]
+    sign = rng.choice([-1.0, 1.0], size=(T, M, len(comps)))
     U = np.zeros((T, M, 3))
-    U[:, :, [0, 2]] = sign * np.sqrt(0.05 * E / 2)[:, None, None]    # |U|^2 = 0.05 E exactly
+    U[:, :, comps] = sign * np.sqrt(0.05 * E / len(comps))[:, None, None]   # |U|^2 = 0.05 E
     H = 10.0 + 2.0 * np.sin(2 * np.pi * t_gen / period)
     H[0] = 8.0                                                         # the bed at rest
     z = H[:, None] + np.linspace(-3, 3, M)[None, :]
-    write_trajectory(path, t_gen, z, U)
+    write_trajectory(path, t_gen, z, U, motion=motion)
     return t_gen, 0.05 * E, H
 
 
@@ -605,3 +606,20 @@ def test_summarize_real_trajectory(tmp_path):
     assert np.all(U[:, :, 1] == 0.0)           # quasi-2D: no y velocity
     assert s["mu_e"]["value"] == pytest.approx(0.3 / s["D_p"]["value"], rel=1e-12)
     assert "T_bub" in s["not_estimated"] and "U_bub" in s["not_estimated"]
+
+
+def test_summarize_3d_and_t0(tmp_path):
+    # motion = "3d": D_p sums all three components, each carrying a third of E (white noise:
+    # (1/2) dt var per component)
+    rng = np.random.default_rng(23)
+    path = tmp_path / "bub3d.h5"
+    t, E, _ = bubbling_file(path, rng, motion="3d", cycles=6)
+    s = A.summarize(path)
+    assert s["D_p"]["info"]["components"] == [0, 1, 2]
+    steady = t >= s["t0"]
+    for axis, part in s["D_p"]["info"]["by_component"].items():
+        assert abs(part["value"] - 0.5 * 2.0 * E[steady].mean() / 3) < 4 * part["stderr"], axis
+    # a given t0 is used as given, and one outside the run is refused
+    assert A.summarize(path, t0=100.0)["t0_rule"] == "given"
+    with pytest.raises(InputError, match="t0 = 5000 a/U0 is outside the run"):
+        A.summarize(path, t0=5000.0)
