@@ -265,7 +265,8 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
               xlabel: str = "", ylabel: str = "", title: str = "",
               ours: Callable[[np.ndarray], np.ndarray] | None = None,
               thesis: Callable[[np.ndarray], np.ndarray] | None = None,
-              ours_label: str = "", thesis_label: str = "") -> None:
+              ours_label: str = "", thesis_label: str = "",
+              thesis_vline: float | None = None) -> None:
         fig, ax = plt.subplots(figsize=(5, 3.6))
         x, y, e = _column(sel, xkey), _column(sel, ykey), _column(sel, ykey + "_err")
         ok = np.isfinite(x) & np.isfinite(y)
@@ -278,6 +279,8 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
                 ax.plot(xs, ours(xs), "-", label=ours_label)
             if thesis is not None:
                 ax.plot(xs, thesis(xs), "--", label=thesis_label)
+        if thesis_vline is not None:
+            ax.axvline(thesis_vline, ls="--", c="C1", label=thesis_label)
         if logx:
             ax.set_xscale("log")
         ax.set_xlabel(xlabel)
@@ -310,8 +313,8 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
     panel("E_bar_vs_u.png", "physics.u_inf", "E_bar", u_rows, xlabel="u_inf (U0)",
           ylabel="E_bar (U0^2)", title=f"Fig 4.15: mean kinetic energy, St = {u_line_St:g}",
           ours=(lambda u: f46.params[0] * np.clip(u - f46.params[1], 0, None)) if f46 else None,
-          ours_label=str(f46) if f46 else "",
-          thesis=None, thesis_label="")
+          ours_label=str(f46) if f46 else "", thesis_vline=uc_thesis,
+          thesis_label="thesis: u_c ~ 0.1 (A_E not given)")
     # (4.4) U_bub(u), Fig 4.14, with our u_c
     uc = f46.params[1] if f46 else uc_thesis
     f44 = attempt("4.4", lambda: fit_rise_velocity(*xy(u_rows, "physics.u_inf", "U_bub"),
