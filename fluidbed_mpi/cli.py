@@ -459,6 +459,15 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    import json
+
+    from .analysis import format_summary, summarize
+    summary = summarize(args.file)
+    print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from .plots import plot_all
     for png in plot_all(args.file, args.out, n=args.snapshots):
@@ -478,15 +487,6 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
         print(f"{name:<18} N = {s.n_total:<5} ({s.particles.n_mobile} mobile + {s.n_fixed} "
               f"fixed)  box {box:<12} u_inf = {s.physics.u_inf:<4g} St = {s.physics.stokes:<5g}"
               f" {s.physics.motion:<7}  {first}")
-    return 0
-
-
-def _cmd_analyze(args: argparse.Namespace) -> int:
-    import json
-
-    from .analysis import format_summary, summarize
-    summary = summarize(args.file)
-    print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0
 
 
