@@ -180,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="number of snapshot strips (default 8)")
 
     sub.add_parser("scenes", allow_abbrev=False, help="list the shipped scenes")
+
+    from .campaign import add_sweep_parser  # fluidbed sweep: campaigns (fluidbed_mpi/campaign.py)
+    add_sweep_parser(sub)
     return p
 
 
@@ -474,6 +477,11 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .campaign import sweep_command
+    return sweep_command(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fluidbed`` console script; returns the exit status."""
     parser = build_parser()
@@ -489,7 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             # Read-only commands behave like Unix tools under `| head` (PETSc, initialised on
             # import, would otherwise catch SIGPIPE and call MPI_Abort).
             signal.signal(signal.SIGPIPE, signal.SIG_DFL)
-        return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes}[args.command](args)
+        return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes,
+                "sweep": _cmd_sweep}[args.command](args)
     except InputError as exc:  # includes ConfigError: a message, not a traceback
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
