@@ -217,8 +217,11 @@ def test_sweep_killed_then_rerun_completes_bit_identically(tmp_path):
             resumes = json.loads(tr.attrs["resumes_json"])
         if d.name in ck_before:
             assert actions == ["run", "resume"]
-            assert [r["checkpoint_step"] for r in resumes] == [ck_before[d.name]], (
-                (d / "log.txt").read_text())
+            n_steps = read_checkpoint(d / "run.ckpt.h5", state_cls=dict)[0].time.n_steps
+            # (a run killed after its last checkpoint, before it exited, is complete: its
+            # resume has nothing to add)
+            expected = [ck_before[d.name]] if ck_before[d.name] < n_steps else []
+            assert [r["checkpoint_step"] for r in resumes] == expected
             assert ck_before[d.name] >= 20
         else:
             assert actions == ["run", "run"] and resumes == []
