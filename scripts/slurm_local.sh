@@ -19,7 +19,7 @@ ACTION=${1:-start}
 STATE=${2:-/tmp/fluidbed-slurm}
 CONF=$STATE/slurm.conf
 NODE=$(hostname -s)
-CPUS=$(nproc)
+CPUS=$(getconf _NPROCESSORS_ONLN)   # (not nproc: it honours OMP_NUM_THREADS)
 
 need() {
   for exe in munged slurmctld slurmd sbatch scontrol sinfo; do
