@@ -69,7 +69,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence, TextIO
 
 from .config import ConfigError, Scene, apply_overrides, load_scene
-from .errors import EXIT_FAILURE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, InputError
+from .errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, InputError
 
 __all__ = [
     "Campaign",
@@ -314,10 +314,6 @@ class Campaign:
         if self.source is not None:
             head += f"# source: {self.source}\n"
         return head + "\n" + dump_toml(self.resolved_document()) + "\n"
-
-
-def _where(key: str) -> str:
-    return f"campaign.{key}"
 
 
 def _check_plain_value(where: str, v: Any) -> None:
@@ -575,7 +571,10 @@ def _campaign_from_dict(data: Mapping[str, Any], source: Path | None, name: str 
             except ConfigError as exc:
                 raise InputError(f"{where_pt}{'' if seed is None else f', seed {seed}'}: "
                                  f"{exc}") from None
-            scene = _absolute_particle_file(scene, base_dir)
+            absolute = _absolute_particle_file(scene, base_dir)
+            if absolute is not None:  # the overrides reproduce the scene exactly
+                overrides += (absolute,)
+                scene = apply_overrides(base, overrides)
             values = tuple((k, v) for k, v in combo if k in name_keys)
             pid = point_id(values, scene.particles.seed)
             if pid in seen:
@@ -603,14 +602,15 @@ def _campaign_from_dict(data: Mapping[str, Any], source: Path | None, name: str 
     return Campaign(cname, spec, tuple(columns), tuple(points), base_scenes, source)
 
 
-def _absolute_particle_file(scene: Scene, base_dir: Path | None) -> Scene:
-    """A relative ``particles.file`` made absolute (relative to the campaign file's folder if
-    it is there, else to the working directory): each run starts in its own point folder."""
+def _absolute_particle_file(scene: Scene, base_dir: Path | None) -> str | None:
+    """The override that makes a relative ``particles.file`` absolute (relative to the
+    campaign file's folder if it is there, else to the working directory), or None: each run
+    starts in its own point folder."""
     f = scene.particles.file
     if not f or Path(f).is_absolute():
-        return scene
+        return None
     p = (base_dir / f) if base_dir is not None and (base_dir / f).exists() else Path(f)
-    return apply_overrides(scene, [f"particles.file={toml_literal(str(p.resolve()))}"])
+    return f"particles.file={toml_literal(str(p.resolve()))}"
 
 
 def load_campaign(path: str | os.PathLike[str]) -> Campaign:
@@ -843,9 +843,6 @@ def _last_error_line(d: Path) -> str:
                 not ln.startswith("==="):
             return ln[:300]
     return lines[-1][:300] if lines else ""
-
-
-_ANALYSIS_MISSING = object()
 
 
 def _summarize_function() -> Any:

@@ -28,7 +28,6 @@ scripts: give them to sbatch/qsub (``SBATCH_ACCOUNT``, ``SBATCH_PARTITION``, ``q
 
 from __future__ import annotations
 
-import os
 import re
 import shlex
 import stat

@@ -266,6 +266,8 @@ def test_failing_point_is_recorded_and_the_others_finish(tmp_path):
     assert "particles.file" in bad["error"] and "no_such_positions.npy" in bad["error"]
     assert "no such file" in bad["error"]
     assert "failed" in r.stdout and "no_such_positions.npy" in r.stdout
+    assert "finished: 2/3 done, 1 failed, 0 pending" in r.stdout
+    assert "ETA" in r.stdout
 
 
 def test_two_ranks_per_run_through_mpirun(tmp_path):
@@ -461,14 +463,18 @@ def test_grid_points_seeds_and_ids():
     assert long != point_id([("solver.options", "x" * 199 + "y")], 1)
 
 
-def test_resolved_campaign_file_round_trips(tmp_path):
-    c = load_campaign(make_campaign(tmp_path, KILL_CAMPAIGN))
+@pytest.mark.parametrize("body", [KILL_CAMPAIGN, FAIL_CAMPAIGN])
+def test_resolved_campaign_file_round_trips(tmp_path, body):
+    c = load_campaign(make_campaign(tmp_path, body))
     path = tmp_path / "campaign.toml"
     path.write_text(c.resolved_toml())
     back = _load_resolved(path)
     assert [p.id for p in back.points] == [p.id for p in c.points]
     assert [p.scene for p in back.points] == [p.scene for p in c.points]
     assert back.columns == c.columns
+    files = {p.scene.particles.file for p in c.points} - {""}
+    # a relative particles.file is made absolute: each run starts in its own folder
+    assert files == set() or files == {str(Path.cwd() / "no_such_positions.npy")}
 
 
 def test_shipped_campaigns_validate():
@@ -578,3 +584,53 @@ def test_cluster_templates_for_one_large_run():
         from fluidbed_mpi.config import load_scene
         scene = apply_overrides(load_scene("bed3d"), overrides)
         assert scene.particles.n_mobile == 1_000_000
+
+
+# --------------------------------------------------------------------------------------------
+# Analysis columns (fluidbed_mpi.analysis.summarize, when it exists)
+
+
+def _fake_done_run(out: Path, point, n_steps: int) -> None:
+    """A finished run in a point folder, written in-process by test_output's fake dynamics."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_output import FakeSimulation
+    from fluidbed_mpi.output import TrajectoryWriter
+    d = out / "points" / point.id
+    with TrajectoryWriter(d / "run.h5", point.scene, None) as w:
+        FakeSimulation(point.scene, None, w).run(n_steps)
+    with open(d / ATTEMPTS_FILE, "w") as f:
+        f.write(json.dumps({"event": "start", "action": "run"}) + "\n")
+        f.write(json.dumps({"event": "end", "exit_status": 0, "wall_time_s": 1.5}) + "\n")
+
+
+def test_summary_takes_the_analysis_numbers(tmp_path, monkeypatch):
+    import types
+    from fluidbed_mpi.campaign import prepare_directory, write_summary
+    camp = load_campaign(make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
+                                       '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2, 0.3]\n'))
+    out = tmp_path / "out"
+    prepare_directory(camp, out)
+    calls = []
+
+    def summarize(path):
+        calls.append(Path(path).parent.name)
+        if "0.2" in str(path):
+            raise ValueError("no steady state")
+        return {"E_bar": np.float64(0.125), "n_bubbles": 3, "regime": "bubbling",
+                "E_series": np.zeros(4)}             # not a scalar: not a column
+
+    monkeypatch.setitem(sys.modules, "fluidbed_mpi.analysis",
+                        types.SimpleNamespace(summarize=summarize))
+    for p in camp.points[:2]:
+        _fake_done_run(out, p, p.scene.time.n_steps)
+    write_summary(camp, out)
+    write_summary(camp, out)            # cached in analysis.json: summarize runs once per point
+    assert sorted(calls) == ["physics.u_inf=0.1_seed1", "physics.u_inf=0.2_seed1"]
+    header, rows = read_summary(out)
+    assert header[-4:] == ["E_bar", "n_bubbles", "regime", "analysis_error"]
+    assert [r["status"] for r in rows] == ["done", "done", "pending"]
+    assert (rows[0]["E_bar"], rows[0]["n_bubbles"], rows[0]["regime"]) == ("0.125", "3",
+                                                                          "bubbling")
+    assert rows[1]["analysis_error"] == "ValueError: no steady state" and rows[1]["E_bar"] == ""
+    assert rows[2]["E_bar"] == "" and rows[2]["wall_time_s"] == "0"
+    assert rows[0]["wall_time_s"] == "1.5"
