@@ -715,7 +715,8 @@ def prepare_directory(campaign: Campaign, out: Path, *, force: bool = False,
     """Create or check DIR for ``campaign``: campaign.toml, a folder and scene.toml per point.
 
     An existing DIR/campaign.toml must resolve to the same document; otherwise InputError
-    naming the differences, unless ``force``: then points whose resolved scene changed, and
+    naming the differences, unless ``force``: then a point folder whose scene is still in the
+    campaign under another id is renamed to it; points whose resolved scene changed, and
     points no longer in the campaign, are moved to ``DIR/superseded/<id>.<UTC time>/``
     (nothing is deleted) and start afresh. Returns the differences found (empty if none).
     """
@@ -745,20 +746,27 @@ def prepare_directory(campaign: Campaign, out: Path, *, force: bool = False,
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     ids = {p.id for p in campaign.points}
     if force and diffs:
-        for d in sorted(points_dir.iterdir()):
-            if d.is_dir() and d.name not in ids:
-                _supersede(out, d, stamp, log, "no longer in the campaign")
+        # A point whose id changed but whose scene did not (e.g. a grid key that took one
+        # value now takes several, so it names the points) keeps its folder under the new id.
+        leftover = {d.name: _stored_scene(d) for d in sorted(points_dir.iterdir())
+                    if d.is_dir() and d.name not in ids}
+        for p in campaign.points:
+            if _point_dir(out, p).exists():
+                continue
+            match = next((name for name, sc in leftover.items()
+                          if sc is not None and sc == p.scene.to_dict()), None)
+            if match is not None:
+                os.replace(points_dir / match, _point_dir(out, p))
+                del leftover[match]
+                if log is not None:
+                    log.write(f"[sweep] {match}: same scene as the new point {p.id}; renamed\n")
+        for name in leftover:
+            _supersede(out, points_dir / name, stamp, log, "no longer in the campaign")
     for p in campaign.points:
         d = _point_dir(out, p)
         scene_file = d / SCENE_FILE
         if scene_file.exists():
-            from .config import scene_from_toml_string
-            try:
-                old = scene_from_toml_string(scene_file.read_text(encoding="utf-8"),
-                                             str(scene_file))
-                same = old.to_dict() == p.scene.to_dict()
-            except InputError:
-                same = False
+            same = _stored_scene(d) == p.scene.to_dict()
             if not same:
                 if not force:
                     raise InputError(f"{scene_file}: differs from the point's resolved scene "
@@ -772,6 +780,16 @@ def prepare_directory(campaign: Campaign, out: Path, *, force: bool = False,
             write_atomic(scene_file, header + p.scene.to_toml())
     write_atomic(resolved, campaign.resolved_toml())
     return diffs
+
+
+def _stored_scene(d: Path) -> dict[str, Any] | None:
+    """The resolved scene a point folder was made for (its scene.toml), or None."""
+    from .config import scene_from_toml_string
+    try:
+        return scene_from_toml_string((d / SCENE_FILE).read_text(encoding="utf-8"),
+                                      str(d / SCENE_FILE)).to_dict()
+    except (OSError, InputError):
+        return None
 
 
 def _supersede(out: Path, d: Path, stamp: str, log: TextIO | None, why: str) -> None:
@@ -1076,6 +1094,7 @@ class _Running:
     started: float
     log: Any
     mpi: bool
+    start_fraction: float = 0.0
 
 
 class Sweep:
@@ -1127,7 +1146,7 @@ class Sweep:
         """Seconds until every point is done: remaining work / throughput.
 
         Work is counted in points; a running point counts for the fraction its run has left
-        (read from the progress line ``NN.N%`` its log ends with), a pending one for 1. The
+        (from the last progress line ``NN.N%  step k/n`` in its log), a pending one for 1. The
         time per point is the mean over points finished in this sweep, else estimated from
         the running ones (elapsed / fraction done).
         """
@@ -1135,8 +1154,9 @@ class Sweep:
         if self.durations:
             per_point = sum(self.durations) / len(self.durations)
         else:
-            rates = [(time.monotonic() - r.started) / fracs[pid]
-                     for pid, r in self.running.items() if fracs[pid] > 0.02]
+            # (a resumed run started at the fraction its checkpoint had reached)
+            rates = [(time.monotonic() - r.started) / (fracs[pid] - r.start_fraction)
+                     for pid, r in self.running.items() if fracs[pid] - r.start_fraction > 0.02]
             if not rates:
                 return math.inf
             per_point = sum(rates) / len(rates)
@@ -1151,11 +1171,11 @@ class Sweep:
                 tail = f.read().decode("utf-8", errors="replace")
         except OSError:
             return 0.0
-        found = re.findall(r"\[fluidbed\]\s+([0-9.]+)%\s+step (\d+)/(\d+)", tail)
+        found = re.findall(r"\[fluidbed\]\s+[0-9.]+%\s+step (\d+)/\d+", tail)
         if not found:
-            return 0.0
-        _, step, total = found[-1]
-        return min(1.0, int(step) / max(1, r.point.scene.time.n_steps))
+            return r.start_fraction
+        # the run's step is absolute (a resumed run counts from its checkpoint's step)
+        return min(1.0, int(found[-1]) / max(1, r.point.scene.time.n_steps))
 
     def status_line(self, rows: list[dict]) -> str:
         c = self._counts(rows)
@@ -1202,7 +1222,9 @@ class Sweep:
         append_line(d / ATTEMPTS_FILE, {"event": "start", "action": action[0], "at": _now(),
                                         "host": socket.gethostname(), "pid": proc.pid,
                                         "ranks": self.ranks})
-        self.running[p.id] = _Running(p, proc, time.monotonic(), log, mpi)
+        step0 = checkpoint_step(d) if action[0] == "resume" else None
+        self.running[p.id] = _Running(p, proc, time.monotonic(), log, mpi,
+                                      (step0 or 0) / max(1, p.scene.time.n_steps))
         self.say(f"start {p.id}: {action[0]} ({self.ranks} rank(s))")
 
     def _finish(self, r: _Running, rc: int) -> dict:

@@ -417,6 +417,17 @@ def test_changed_campaign_refused_unless_forced(tmp_path, capsys):
         "physics.u_inf=0.1_seed1", "physics.u_inf=0.3_seed1"]
     moved = list((out / "superseded").glob("physics.u_inf=0.2_seed1.*"))
     assert len(moved) == 1 and (moved[0] / "log.txt").read_text() == "a run's output\n"
+    # A new grid key with two values renames the points; a point whose scene is unchanged
+    # (thesis_cell has St = 10) keeps its folder under its new id.
+    (out / "points" / "physics.u_inf=0.3_seed1" / "log.txt").write_text("kept\n")
+    camp.write_text(text.replace("0.2]", "0.3]") + '"physics.stokes" = [10.0, 20.0]\n')
+    assert cli.main(["sweep", str(camp), "--out", str(out), "--emit", "slurm", "--force"]) == 0
+    assert sorted(p.name for p in (out / "points").iterdir()) == [
+        "physics.u_inf=0.1_physics.stokes=10_seed1", "physics.u_inf=0.1_physics.stokes=20_seed1",
+        "physics.u_inf=0.3_physics.stokes=10_seed1", "physics.u_inf=0.3_physics.stokes=20_seed1"]
+    kept = out / "points" / "physics.u_inf=0.3_physics.stokes=10_seed1" / "log.txt"
+    assert kept.read_text() == "kept\n"
+    assert len(list((out / "superseded").iterdir())) == 1
     # A scene file edited by hand is a difference too.
     base = tmp_path / "base.toml"
     base.write_text(TINY_SCENE)
