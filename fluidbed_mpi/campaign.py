@@ -316,13 +316,28 @@ class Campaign:
         return head + "\n" + dump_toml(self.resolved_document()) + "\n"
 
 
+def _shown(v: Any) -> str:
+    """A value for an error message (also one that is not a plain TOML value)."""
+    try:
+        return toml_literal(v)
+    except TypeError:
+        return "{...}" if isinstance(v, dict) else str(v)
+
+
 def _check_plain_value(where: str, v: Any) -> None:
-    if isinstance(v, dict) or _is_table_array(v):
+    """A campaign value must be a number, string, boolean or array of them (a scene value)."""
+    if v is None:
+        raise InputError(f"{where}: expected a value (number, string, boolean or array), got "
+                         "none")
+    if isinstance(v, dict):
         raise InputError(f"{where}: expected a value (number, string, boolean or array), got a "
                          "table")
     if isinstance(v, (datetime.date, datetime.time, datetime.datetime)):
         raise InputError(f"{where} = {v}: expected a number, string, boolean or array, got a "
                          "date/time")
+    if isinstance(v, list):
+        for i, x in enumerate(v):
+            _check_plain_value(f"{where}[{i}]", x)
 
 
 def _valid_scene_keys() -> list[str]:
@@ -350,7 +365,7 @@ def _resolve_scene_ref(ref: Any, where: str, base_dir: Path | None) -> tuple[str
     """(reference as written, Scene) of a base scene: a scene file (relative to the campaign
     file's folder, then to the working directory) or a shipped name."""
     if not isinstance(ref, str) or not ref:
-        raise InputError(f"{where} = {toml_literal(ref) if ref is not None else '(missing)'}: "
+        raise InputError(f"{where} = {_shown(ref) if ref is not None else '(missing)'}: "
                          "expected a shipped scene name (see 'fluidbed scenes') or a scene file")
     candidates = []
     if base_dir is not None and not Path(ref).is_absolute():
@@ -434,11 +449,11 @@ def _campaign_from_dict(data: Mapping[str, Any], source: Path | None, name: str 
     # --- name, description
     cname = c.get("name", name if name is not None else (source.stem if source else "campaign"))
     if not isinstance(cname, str) or not re.fullmatch(r"[A-Za-z0-9._-]{1,64}", cname):
-        raise InputError(f"campaign.name = {toml_literal(cname)}: must be 1-64 characters of "
+        raise InputError(f"campaign.name = {_shown(cname)}: must be 1-64 characters of "
                          "A-Z a-z 0-9 . _ - (it names the scheduler jobs)")
     desc = c.get("description", "")
     if not isinstance(desc, str):
-        raise InputError(f"campaign.description: expected a string, got {toml_literal(desc)}")
+        raise InputError(f"campaign.description: expected a string, got {_shown(desc)}")
 
     # --- base scene
     if "scene" not in c:
@@ -468,9 +483,8 @@ def _campaign_from_dict(data: Mapping[str, Any], source: Path | None, name: str 
         where = f'campaign.grid."{key}"'
         _check_key(where, key, allow_scene=True)
         if not isinstance(vals, list):
-            raise InputError(f"{where} = {toml_literal(vals) if not isinstance(vals, dict) else '{...}'}: "
-                             "expected an array of values (every combination of the grid's "
-                             "arrays is a point)")
+            raise InputError(f"{where} = {_shown(vals)}: expected an array of values (every "
+                             "combination of the grid's arrays is a point)")
         if not vals:
             raise InputError(f"{where} = []: empty; a grid key needs at least one value")
         for i, v in enumerate(vals):
@@ -516,12 +530,11 @@ def _campaign_from_dict(data: Mapping[str, Any], source: Path | None, name: str 
                              "[campaign.grid]/[[campaign.points]]: the replicas are "
                              "campaign.seeds; give the seed once")
         if not isinstance(seeds, list) or not seeds:
-            raise InputError(f"campaign.seeds = {toml_literal(seeds) if not isinstance(seeds, dict) else '{...}'}: "
-                             "expected a non-empty array of integers >= 0 (replicas per point, "
-                             "particles.seed)")
+            raise InputError(f"campaign.seeds = {_shown(seeds)}: expected a non-empty array of "
+                             "integers >= 0 (replicas per point, particles.seed)")
         for i, s in enumerate(seeds):
             if not isinstance(s, int) or isinstance(s, bool) or s < 0:
-                raise InputError(f"campaign.seeds[{i}] = {toml_literal(s)}: must be an integer "
+                raise InputError(f"campaign.seeds[{i}] = {_shown(s)}: must be an integer "
                                  ">= 0 (particles.seed)")
             if seeds.index(s) != i:
                 raise InputError(f"campaign.seeds[{i}] = {s}: repeated; seeds must be distinct")

@@ -364,6 +364,14 @@ def test_sigterm_is_forwarded_and_the_sweep_exits_75(tmp_path):
     ('[campaign]\nscene = "thesis_cell"\n[[campaign.points]]\n"physics.u_inf" = 0.2\n'
      '[[campaign.points]]\n"physics.u_inf" = 0.2\n', "the same point as number 1"),
     ('[campaign]\nscene = "thesis_cell"\n[other]\n', "unknown top-level table or key 'other'"),
+    ('[campaign]\nscene = "thesis_cell"\nseeds = [{a = 1}]\n',
+     "campaign.seeds[0] = {...}: must be an integer >= 0"),
+    ('[campaign]\nscene = "thesis_cell"\n[campaign.grid]\n"box.size" = [[34.0, {a = 1}, 9.0]]\n',
+     'campaign.grid."box.size"[0][1]: expected a value'),
+    ('[campaign]\nscene = "thesis_cell"\n[campaign.grid]\n"physics.u_inf" = 0.3\n',
+     'campaign.grid."physics.u_inf" = 0.3: expected an array of values'),
+    ('[campaign]\nscene = "thesis_cell"\n[campaign.grid]\n"box.size" = [[34.0, 2.0]]\n',
+     "box.size = [34.0, 2.0]: expected an array of 3 numbers"),
 ])
 def test_bad_campaign_is_refused_before_anything_runs(tmp_path, capsys, body, message):
     camp = tmp_path / "bad.toml"
