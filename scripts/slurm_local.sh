@@ -10,7 +10,8 @@
 # Everything (config, munge key and socket, spool, logs, pid files) lives in STATE_DIR
 # (default /tmp/fluidbed-slurm); nothing under /etc is changed and no system service is used,
 # so it can run beside anything else. Ports 16817/16818 (not Slurm's defaults). One node named
-# after this host with all its cores, one partition "debug", no cgroups (proctrack/linuxproc).
+# after this host with all its cores, one partition "debug", no cgroups (proctrack/linuxproc);
+# cred_expire=10 and sched_interval=2 so that a requeued job starts ~10 s later, not minutes.
 # Needs root (slurmd runs jobs as their submitting user) and Debian's packages:
 #   apt-get install --no-install-recommends slurm-wlm munge
 set -euo pipefail
@@ -66,7 +67,7 @@ SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
 CredType=cred/munge
-AuthInfo=socket=$STATE/munge/munge.socket
+AuthInfo=socket=$STATE/munge/munge.socket,cred_expire=10
 StateSaveLocation=$STATE/ctld
 SlurmdSpoolDir=$STATE/spool
 SlurmctldPidFile=$STATE/slurmctld.pid
@@ -77,6 +78,7 @@ ProctrackType=proctrack/linuxproc
 TaskPlugin=task/none
 MpiDefault=pmix
 SchedulerType=sched/builtin
+SchedulerParameters=sched_interval=2
 SelectType=select/cons_tres
 SelectTypeParameters=CR_Core
 ReturnToService=2

@@ -125,3 +125,26 @@ def test_two_rank_job(slurm, tmp_path):
     with open_trajectory(out / "points" / "seed5" / "run.h5") as tr:
         assert tr.solver_info["mpi_size"] == 2
         assert int(tr.step[-1]) == 100
+
+
+def test_exit_75_requeues_the_task(slurm, tmp_path):
+    """A task whose run exits 75 (interrupted after its checkpoint) requeues itself and runs
+    again under the same array task id. The first "run" is a stand-in that only exits 75 (the
+    checkpoint-on-signal contract is `fluidbed run`'s and tested with it); the requeued task
+    then does the real run. slurm_local.sh sets cred_expire=10 and sched_interval=2 so the
+    requeued task starts ~10 s later (Slurm's defaults: ~2-3 minutes)."""
+    wrapper = tmp_path / "python_first_75.sh"
+    marker = tmp_path / "first_call_done"
+    wrapper.write_text(f"#!/bin/bash\nif [ ! -f {marker} ]; then touch {marker}; exit 75; fi\n"
+                       f'exec {sys.executable} "$@"\n')
+    wrapper.chmod(0o755)
+    out = _emit_and_submit(tmp_path, dict(slurm, FLUIDBED_PYTHON=str(wrapper)),
+                           '[campaign]\nscene = "tiny.toml"\n', ranks=1)
+    _wait_until_idle(slurm, out)
+    a = [json.loads(x) for x in (out / "points" / "seed1" / "attempts.jsonl").read_text()
+         .splitlines()]
+    assert [(x["event"], x.get("exit_status")) for x in a] == [
+        ("start", None), ("end", 75), ("start", None), ("end", 0)]
+    assert a[0]["job"] == a[2]["job"] and a[0]["job"].endswith("_0")   # the same task, requeued
+    rows = _summary(out)
+    assert [(r["status"], r["step"], r["attempts"]) for r in rows] == [("done", "100", "2")]
