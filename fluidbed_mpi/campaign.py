@@ -58,6 +58,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -1269,6 +1270,11 @@ class Sweep:
                              f"(pid/host {lock.holder()}); wait for it or stop it")
         handlers = {}
         try:
+            if self.ranks > 1:
+                launcher = mpi_launcher(self.ranks, self.jobs * self.ranks, self.cores)[0]
+                if shutil.which(launcher) is None:
+                    raise InputError(f"--ranks {self.ranks}: the MPI launcher {launcher!r} is not "
+                                     "on PATH (install Open MPI, or set FLUIDBED_MPIRUN)")
             self._sweep_log = open(self.out / SWEEP_LOG, "a", encoding="utf-8")
             todo = self._todo()
             n = len(self.campaign.points)

@@ -403,6 +403,29 @@ def test_unwritable_out_dir_and_bad_options(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_run_left_by_a_killed_sweep_is_not_started_twice(tmp_path, capsys, monkeypatch):
+    camp = tmp_path / "c.toml"
+    camp.write_text('[campaign]\nscene = "thesis_cell"\n')
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(camp), "--out", str(out), "--emit", "pbs"]) == 0
+    d = out / "points" / "seed1"
+    # A process working in the point's folder, recorded as the point's unfinished attempt.
+    left = subprocess.Popen(["sleep", "60"], cwd=d)
+    try:
+        (d / ATTEMPTS_FILE).write_text(json.dumps(
+            {"event": "start", "action": "run", "host": socket.gethostname(), "pid": left.pid})
+            + "\n")
+        capsys.readouterr()
+        assert cli.main(["sweep", str(camp), "--out", str(out)]) == 2
+        assert f"point seed1 is still being run by process {left.pid}" in capsys.readouterr().err
+    finally:
+        left.kill()
+        left.wait()
+    monkeypatch.setenv("FLUIDBED_MPIRUN", "no-such-mpirun")
+    assert cli.main(["sweep", str(camp), "--out", str(out), "--ranks", "2"]) == 2
+    assert "'no-such-mpirun' is not on PATH" in capsys.readouterr().err
+
+
 def test_changed_campaign_refused_unless_forced(tmp_path, capsys):
     camp = tmp_path / "c.toml"
     text = '[campaign]\nscene = "thesis_cell"\n[campaign.grid]\n"physics.u_inf" = [0.1, 0.2]\n'
