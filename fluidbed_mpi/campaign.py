@@ -1375,8 +1375,8 @@ def add_sweep_parser(sub: Any) -> argparse.ArgumentParser:
     sw.add_argument("--ranks", type=int, default=1, metavar="R",
                     help="MPI ranks per run (default 1; mpirun when > 1)")
     sw.add_argument("--emit", choices=("slurm", "pbs"),
-                    help="write a job-array script per point, an aggregation job and the submit "
-                         "command, instead of running")
+                    help="instead of running: write a job-array script (one task per point), "
+                         "a dependent aggregation job and submit.sh, and print the command")
     sw.add_argument("--walltime", default="24:00:00", metavar="HH:MM:SS",
                     help="with --emit: wall-time limit of each array task (default 24:00:00)")
     sw.add_argument("--force", action="store_true",
