@@ -1240,6 +1240,9 @@ class Sweep:
         self.running[p.id] = _Running(p, proc, time.monotonic(), log, mpi,
                                       (step0 or 0) / max(1, p.scene.time.n_steps))
         self.say(f"start {p.id}: {action[0]} ({self.ranks} rank(s))")
+        if self.stop_signal not in (None, signal.SIGINT):
+            # the signal came while this run was being started: it must checkpoint too
+            proc.send_signal(signal.SIGUSR1 if mpi else self.stop_signal)
 
     def _finish(self, r: _Running, rc: int) -> dict:
         d = _point_dir(self.out, r.point)
