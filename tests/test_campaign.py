@@ -677,3 +677,31 @@ def test_summary_takes_the_analysis_numbers(tmp_path, monkeypatch):
     assert rows[1]["analysis_error"] == "ValueError: no steady state" and rows[1]["E_bar"] == ""
     assert rows[2]["E_bar"] == "" and rows[2]["wall_time_s"] == "0"
     assert rows[0]["wall_time_s"] == "1.5"
+
+
+def test_eta_from_the_runs_progress_lines(tmp_path):
+    """ETA = (points left, a running one counted by the fraction its log reports) x time per
+    point / jobs. The time per point comes from finished points, else from the running ones'
+    progress since they started (a resumed run from the fraction its checkpoint had)."""
+    from fluidbed_mpi.campaign import Sweep, _Running, prepare_directory
+    camp = load_campaign(make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
+                                       '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2, 0.3, 0.4]\n'))
+    out = tmp_path / "out"
+    prepare_directory(camp, out)
+    sweep = Sweep(camp, out, jobs=2)
+    now = time.monotonic()
+    for p, start_fraction, line in ((camp.points[0], 0.0, "step 50/100"),
+                                    (camp.points[1], 0.4, "step 50/100")):
+        log = out / "points" / p.id / "log.txt"
+        log.write_text("=== attempt 1\n[fluidbed]  40.0%  step 40/100  t = 4\n"
+                       f"[fluidbed]  50.0%  {line}  t = 5  elapsed 0:00:10  ETA 0:00:10\n")
+        sweep.running[p.id] = _Running(p, None, now - 10.0, None, False, start_fraction)
+    # rates: 10 s / 0.5 = 20 s per point, 10 s / (0.5 - 0.4) = 100 s per point: mean 60 s;
+    # work left: 2 pending + 0.5 + 0.5 = 3 points; 2 jobs. (Tolerance: the clock moves on
+    # by milliseconds between `now` and the call, against 10 s.)
+    assert sweep.eta(4) == pytest.approx(3 * 60.0 / 2, rel=1e-3)
+    sweep.durations = [12.0, 8.0]                 # finished points: 10 s per point
+    assert sweep.eta(4) == pytest.approx(3 * 10.0 / 2, rel=1e-12)
+    sweep.running.clear()
+    sweep.durations = []
+    assert sweep.eta(4) == float("inf")          # nothing to estimate from yet
