@@ -1,6 +1,6 @@
 """Cluster job scripts of a campaign: ``fluidbed sweep CAMPAIGN --out DIR --emit slurm|pbs``.
 
-Writes, for the point folders that :func:`fluidbed_mpi.campaign.prepare_directory` made::
+Writes, for the point folders that :func:`fluidbed_mpi.campaign_directory.prepare_directory` made::
 
     DIR/slurm/array.sbatch    one array task per point (index = the point's place in
                               DIR/campaign.toml's [[resolved.points]])

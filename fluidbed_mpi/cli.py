@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", allow_abbrev=False, help="list the shipped scenes")
 
-    from .campaign import add_sweep_parser  # fluidbed sweep: campaigns (fluidbed_mpi/campaign.py)
+    from .campaign_runner import add_sweep_parser  # fluidbed sweep (fluidbed_mpi/campaign*.py)
     add_sweep_parser(sub)
     return p
 
@@ -478,7 +478,7 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .campaign import sweep_command
+    from .campaign_runner import sweep_command
     return sweep_command(args)
 
 

@@ -30,7 +30,7 @@ import pytest
 
 from fluidbed_mpi import cli
 from fluidbed_mpi.campaign import (ATTEMPTS_FILE, campaign_from_dict, list_campaigns,
-                                   load_campaign, point_id, _load_resolved)
+                                   load_campaign, load_resolved_campaign, point_id)
 from fluidbed_mpi.config import apply_overrides
 from fluidbed_mpi.output import open_trajectory, read_checkpoint
 
@@ -511,7 +511,7 @@ def test_resolved_campaign_file_round_trips(tmp_path, body):
     c = load_campaign(make_campaign(tmp_path, body))
     path = tmp_path / "campaign.toml"
     path.write_text(c.resolved_toml())
-    back = _load_resolved(path)
+    back = load_resolved_campaign(path)
     assert [p.id for p in back.points] == [p.id for p in c.points]
     assert [p.scene for p in back.points] == [p.scene for p in c.points]
     assert back.columns == c.columns
@@ -648,7 +648,7 @@ def _fake_done_run(out: Path, point, n_steps: int) -> None:
 
 def test_summary_takes_the_analysis_numbers(tmp_path, monkeypatch):
     import types
-    from fluidbed_mpi.campaign import prepare_directory, write_summary
+    from fluidbed_mpi.campaign_directory import prepare_directory, write_summary
     camp = load_campaign(make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
                                        '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2, 0.3]\n'))
     out = tmp_path / "out"
@@ -683,7 +683,8 @@ def test_eta_from_the_runs_progress_lines(tmp_path):
     """ETA = (points left, a running one counted by the fraction its log reports) x time per
     point / jobs. The time per point comes from finished points, else from the running ones'
     progress since they started (a resumed run from the fraction its checkpoint had)."""
-    from fluidbed_mpi.campaign import Sweep, _Running, prepare_directory
+    from fluidbed_mpi.campaign_directory import prepare_directory
+    from fluidbed_mpi.campaign_runner import Sweep, _Running
     camp = load_campaign(make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
                                        '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2, 0.3, 0.4]\n'))
     out = tmp_path / "out"
