@@ -218,7 +218,9 @@ class Sweep:
                 tail = f.read().decode("utf-8", errors="replace")
         except OSError:
             return 0.0
-        found = re.findall(r"\[fluidbed\]\s+[0-9.]+%\s+step (\d+)/\d+", tail)
+        # a log line "[fluidbed]  50.0%  step k/n ..." or, under mpirun (which gives rank 0 a
+        # pseudo-terminal), the progress bar "[####....]  50.0%  step k/n ..."
+        found = re.findall(r"[0-9.]+%\s+step (\d+)/\d+", tail)
         if not found:
             return r.start_fraction
         # the run's step is absolute (a resumed run counts from its checkpoint's step)

@@ -691,11 +691,13 @@ def test_eta_from_the_runs_progress_lines(tmp_path):
     prepare_directory(camp, out)
     sweep = Sweep(camp, out, jobs=2)
     now = time.monotonic()
-    for p, start_fraction, line in ((camp.points[0], 0.0, "step 50/100"),
-                                    (camp.points[1], 0.4, "step 50/100")):
+    for p, start_fraction, text in (
+            (camp.points[0], 0.0, "[fluidbed]  40.0%  step 40/100  t = 4\n"
+                                  "[fluidbed]  50.0%  step 50/100  t = 5  elapsed 0:00:10\n"),
+            (camp.points[1], 0.4, "\r[###.......]  45.0%  step 45/100  t = 4.5"       # a bar
+                                  "\r[####......]  50.0%  step 50/100  t = 5  ETA 0:00:10")):
         log = out / "points" / p.id / "log.txt"
-        log.write_text("=== attempt 1\n[fluidbed]  40.0%  step 40/100  t = 4\n"
-                       f"[fluidbed]  50.0%  {line}  t = 5  elapsed 0:00:10  ETA 0:00:10\n")
+        log.write_text("=== attempt 1\n" + text)
         sweep.running[p.id] = _Running(p, None, now - 10.0, None, False, start_fraction)
     # rates: 10 s / 0.5 = 20 s per point, 10 s / (0.5 - 0.4) = 100 s per point: mean 60 s;
     # work left: 2 pending + 0.5 + 0.5 = 3 points; 2 jobs. (Tolerance: the clock moves on
