@@ -204,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "errors (fluidbed_mpi.analysis.summarize).")
     ana.add_argument("file", metavar="FILE", help="trajectory file")
     ana.add_argument("--json", action="store_true", help="print the summary as JSON")
+    from .campaign_runner import add_sweep_parser  # fluidbed sweep (fluidbed_mpi/campaign*.py)
+    add_sweep_parser(sub)
     return p
 
 
@@ -678,6 +680,11 @@ def _world_rank() -> int:
         return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .campaign_runner import sweep_command
+    return sweep_command(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fluidbed`` console script; returns the exit status."""
     parser = build_parser()
@@ -694,7 +701,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             # import, would otherwise catch SIGPIPE and call MPI_Abort).
             signal.signal(signal.SIGPIPE, signal.SIG_DFL)
         return {"info": _cmd_info, "plot": _cmd_plot, "scenes": _cmd_scenes,
-                "analyze": _cmd_analyze}[args.command](args)
+                "analyze": _cmd_analyze, "sweep": _cmd_sweep}[args.command](args)
     except InputError as exc:  # includes ConfigError: a message, not a traceback
         if _world_rank() == 0:     # every rank raises it together: say it once
             print(f"{PROG}: error: {exc}", file=sys.stderr)
