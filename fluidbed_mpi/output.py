@@ -1143,9 +1143,11 @@ class TrajectoryWriter:
         ``failed ...`` (the error, and the step of the last good checkpoint) at the end.  At
         most ``STATUS_LENGTH`` bytes are kept.  Flushed at once, so a reader sees it.
         """
-        self._require_open()
+        if self._closed:
+            raise RuntimeError(f"TrajectoryWriter({str(self.path)!r}) is closed")
 
         def _write() -> None:
+            self._require_open()     # rank 0 holds the file
             self._f["run_status"][()] = _status_bytes(text)
             self._f.flush()
 
