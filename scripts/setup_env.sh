@@ -27,6 +27,20 @@ if [ -n "$missing" ]; then
   apt-get install -y -q $missing >/dev/null
 fi
 
+# The one-node Slurm cluster of tests/test_campaign_slurm.py (scripts/slurm_local.sh): only
+# where we can install as root; without it those tests are skipped with the reason.
+SLURM_PKGS="slurm-wlm munge"
+smissing=""
+for p in $SLURM_PKGS; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || smissing="$smissing $p"
+done
+if [ -n "$smissing" ] && [ "$(id -u)" = "0" ]; then
+  echo "[setup] installing Debian packages (test Slurm cluster):$smissing"
+  export DEBIAN_FRONTEND=noninteractive
+  [ -n "$missing" ] || apt-get update -qq
+  apt-get install -y -q --no-install-recommends $smissing >/dev/null
+fi
+
 VENV="$ROOT/.venv"
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating $VENV (system site packages)"

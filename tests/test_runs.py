@@ -112,8 +112,8 @@ def test_stop_signal_checkpoints_and_resume_continues_bit_identically(tmp_path):
     with open_trajectory(a) as tr:
         assert tr.run_status.startswith("stopped: stopped by SIGTERM")
         assert int(tr.step[-1]) == ck.step
-    r = subprocess.run(fluidbed("resume", a), env=env(), capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run(fluidbed("resume", a, "--steps", steps - ck.step), env=env(),
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     b = tmp_path / "b.h5"
     r = subprocess.run(fluidbed("run", "thesis_cell", "--output", b, *_small_scene_args(steps)),
@@ -168,3 +168,29 @@ def test_settled_bed_is_cached(tmp_path):
         assert not ia["from_cache"] and ib["from_cache"] and ia["steps"] == 3
         assert np.array_equal(ta.read("positions", 0), tb.read("positions", 0))
     assert len(list((cache / "settled").glob("*.npz"))) == 1
+
+
+def test_info_tells_a_killed_run_from_a_finished_one(tmp_path):
+    # SIGKILL leaves run_status "running" and HDF5's write flags set: `fluidbed info` must not
+    # call that file "closed cleanly" (it did), and `fluidbed resume` recovers it
+    a = tmp_path / "a.h5"
+    p = subprocess.Popen(fluidbed("run", "thesis_cell", "--output", a, *_small_scene_args(400),
+                                  "--set", "output.checkpoint_every=2"),
+                         env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and p.poll() is None:
+        time.sleep(0.3)
+        if checkpoint_path(a).exists():
+            break
+    assert p.poll() is None
+    p.kill()
+    p.wait(timeout=60)
+    r = subprocess.run(fluidbed("info", a), env=env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0
+    status = next(ln for ln in r.stdout.splitlines() if ln.startswith("status:"))
+    assert "killed" in status and "closed cleanly" not in status, status
+    r = subprocess.run(fluidbed("resume", a, "--steps", "1"), env=env(), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with open_trajectory(a) as tr:
+        assert tr.closed_cleanly and tr.run_status.startswith("finished")
