@@ -1,19 +1,33 @@
 """Random configurations of non-overlapping unit spheres in a periodic box.
 
-`random_hard_spheres` places N centres uniformly at random and then removes
-overlaps by repeated pairwise push-apart moves (each overlapping pair is
-separated along its line of centres by a little more than the overlap).  It
-is vectorised over pairs (cell-list search) and reaches volume fractions up
-to ~0.55 in a few hundred sweeps.  The result is reproducible from ``seed``
-and independent of the number of MPI ranks (every rank computes the same
-configuration: it is generated from the global index order, serially).
+`random_hard_spheres` works in two stages.
 
-It is not an equilibrium hard-sphere ensemble at high volume fraction (the
-push-apart moves leave a slight excess of near-contact pairs), which is fine
-for the purposes here: test configurations and initial conditions.
+1. Placement: N centres uniformly at random, then overlaps removed by repeated
+   pairwise push-apart moves (each overlapping pair is separated along its line
+   of centres by a little more than the overlap; vectorised over pairs, cell-list
+   search).  This reaches volume fractions up to ~0.55 in a few hundred sweeps,
+   but it is *not* an equilibrium hard-sphere state: every pushed pair ends at
+   contact (distance 2.004), so at phi = 0.3 the pair distribution just outside
+   contact is g(2..2.05) ~ 12 instead of the equilibrium ~2.4 (Carnahan-Starling
+   contact value 2.48): the spheres are clustered.
+2. Relaxation (`mc_sweeps`, default `default_mc_sweeps`): hard-sphere Metropolis
+   Monte Carlo -- each sweep tries one uniform displacement per sphere, accepted
+   iff it creates no overlap (the Boltzmann factor of hard spheres is 0 or 1),
+   so the chain samples the equilibrium hard-sphere ensemble (uniform over
+   non-overlapping configurations).  The step is adapted to `MC_TARGET_ACCEPTANCE`
+   during the first half of the sweeps only and then held fixed, so the second
+   half is an exact Markov chain of that ensemble.  Compiled (numba), cell list
+   rebuilt every sweep.  With ``quasi2d`` every centre keeps y = Ly/2 and moves
+   only in x and z (hard disks in the x-z plane).  With ``z_range`` the centres
+   are confined to [zmin, zmax] (hard walls for the centres).
+
+The result is reproducible from ``seed`` (numpy default_rng drives both stages;
+the compiled kernel draws no random numbers of its own) and independent of the
+number of MPI ranks (every rank computes the same configuration serially).
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from .errors import InputError
@@ -21,31 +35,175 @@ from .geometry import Box, as_box, image_pairs, wrap
 
 SPHERE_VOLUME = 4.0 * np.pi / 3.0
 
+#: Monte Carlo sweeps (one trial move per sphere each) after the placement, at phi <= 0.3;
+#: denser suspensions get DEFAULT_MC_SWEEPS * (phi / 0.3)^6 (at most MC_MAX_DEFAULT_SWEEPS),
+#: see `default_mc_sweeps`.  Measured (N = 300-500, 6-10 seeds; docs/sedimentation.md): from the
+#: push-apart start the contact excess g(2..2.05) falls at phi = 0.3 from 12.7 to 2.62 after 50
+#: sweeps, 2.47 after 100, 2.48 after 200 (equilibrium ~2.45); at phi = 0.45 from ~11 to 4.40
+#: after 400 and 4.20 after 1000; at phi = 0.5 it is still 5.7 after 1000 (local moves slow down
+#: as the suspension approaches freezing, and the clustered start holds the step small).
+DEFAULT_MC_SWEEPS = 100
+MC_MAX_DEFAULT_SWEEPS = 3000
+#: target acceptance of the trial moves (the step is adapted to it in the first half)
+MC_TARGET_ACCEPTANCE = 0.4
+#: largest trial step per component (a): dilute suspensions accept nearly everything
+MC_MAX_STEP = 1.0
+
 
 def volume_fraction(n: int, box) -> float:
     """phi = N (4 pi / 3) / V for unit spheres."""
     return n * SPHERE_VOLUME / as_box(box).volume
 
 
+@numba.njit(cache=True)
+def _mc_sweeps(x, L, dmin, step, rand, move, zlo, zhi, adapt, target):
+    """Hard-sphere Metropolis sweeps, in place.
+
+    x : (n, 3) centres in [0, L) (modified); L : (3,) box; dmin : contact distance
+    step : trial step per component (a); rand : (sweeps, n, 3) uniforms in [0, 1)
+    move : (3,) 1.0 for the axes that move, 0.0 for the others; zlo, zhi : centre walls in z
+    adapt : adapt the step after each sweep towards acceptance ``target`` (factor clipped
+    to [0.7, 1.4], step clipped to [1e-4, MC_MAX_STEP])
+    Returns (step, accepted trials, trials).
+
+    The cell list is rebuilt every sweep with cells >= dmin + 2 step wide: a sphere moves at
+    most `step` per component per sweep (one trial each), so any pair closer than dmin now
+    lay in neighbouring cells at the rebuild.  Axes with < 3 such cells use one cell (the
+    whole axis).  Separations are minimum-image, which is the closest image along each axis
+    and hence decides overlap exactly for any box; a sphere's own images never overlap
+    it (L >= 2) and do not move relative to it, so j == i is skipped.
+    """
+    n = x.shape[0]
+    n_sweeps = rand.shape[0]
+    d2min = dmin * dmin
+    acc_total = 0
+    nc = np.empty(3, np.int64)
+    cidx = np.empty((n, 3), np.int64)
+    for sw in range(n_sweeps):
+        for a in range(3):
+            k = int(L[a] // (dmin + 2.0 * step))
+            nc[a] = k if k >= 3 else 1
+        ncell = nc[0] * nc[1] * nc[2]
+        count = np.zeros(ncell + 1, np.int64)
+        cell = np.empty(n, np.int64)
+        for i in range(n):
+            for a in range(3):
+                c = int(x[i, a] / L[a] * nc[a])
+                if c >= nc[a]:
+                    c = nc[a] - 1
+                cidx[i, a] = c
+            cell[i] = (cidx[i, 0] * nc[1] + cidx[i, 1]) * nc[2] + cidx[i, 2]
+            count[cell[i] + 1] += 1
+        for c in range(ncell):
+            count[c + 1] += count[c]
+        fill = count[:-1].copy()
+        members = np.empty(n, np.int64)
+        for i in range(n):
+            members[fill[cell[i]]] = i
+            fill[cell[i]] += 1
+        acc = 0
+        for i in range(n):
+            t0 = x[i, 0] + move[0] * step * (2.0 * rand[sw, i, 0] - 1.0)
+            t1 = x[i, 1] + move[1] * step * (2.0 * rand[sw, i, 1] - 1.0)
+            t2 = x[i, 2] + move[2] * step * (2.0 * rand[sw, i, 2] - 1.0)
+            if t2 < zlo or t2 > zhi:
+                continue
+            t0 -= L[0] * np.floor(t0 / L[0])
+            t1 -= L[1] * np.floor(t1 / L[1])
+            t2 -= L[2] * np.floor(t2 / L[2])
+            ok = True
+            r0 = 1 if nc[0] >= 3 else 0
+            r1 = 1 if nc[1] >= 3 else 0
+            r2 = 1 if nc[2] >= 3 else 0
+            for o0 in range(-r0, r0 + 1):
+                c0 = (cidx[i, 0] + o0) % nc[0]
+                for o1 in range(-r1, r1 + 1):
+                    c1 = (cidx[i, 1] + o1) % nc[1]
+                    for o2 in range(-r2, r2 + 1):
+                        c2 = (cidx[i, 2] + o2) % nc[2]
+                        c = (c0 * nc[1] + c1) * nc[2] + c2
+                        for m in range(count[c], count[c + 1]):
+                            j = members[m]
+                            if j == i:
+                                continue
+                            d0 = x[j, 0] - t0
+                            d0 -= L[0] * np.rint(d0 / L[0])
+                            d1 = x[j, 1] - t1
+                            d1 -= L[1] * np.rint(d1 / L[1])
+                            d2 = x[j, 2] - t2
+                            d2 -= L[2] * np.rint(d2 / L[2])
+                            if d0 * d0 + d1 * d1 + d2 * d2 < d2min:
+                                ok = False
+                                break
+                        if not ok:
+                            break
+                    if not ok:
+                        break
+                if not ok:
+                    break
+            if ok:
+                # a wrap can give exactly L through round-off: keep x in [0, L)
+                x[i, 0] = t0 if t0 < L[0] else 0.0
+                x[i, 1] = t1 if t1 < L[1] else 0.0
+                x[i, 2] = t2 if t2 < L[2] else 0.0
+                acc += 1
+        acc_total += acc
+        if adapt:
+            f = (acc / n) / target
+            f = min(max(f, 0.7), 1.4)
+            step = min(max(step * f, 1e-4), MC_MAX_STEP)
+    return step, acc_total, n_sweeps * n
+
+
+def default_mc_sweeps(phi: float) -> int:
+    """Default Monte Carlo sweeps at volume (or area) fraction phi (see DEFAULT_MC_SWEEPS)."""
+    return int(min(MC_MAX_DEFAULT_SWEEPS, round(DEFAULT_MC_SWEEPS * max(1.0, (phi / 0.3) ** 6))))
+
+
 def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
                         max_sweeps: int = 20000, quasi2d: bool = False,
-                        z_range=None) -> np.ndarray:
-    """(n, 3) float64 centres of non-overlapping unit spheres, uniformly random.
+                        z_range=None, mc_sweeps: int | None = None,
+                        return_info: bool = False):
+    """(n, 3) float64 centres of non-overlapping unit spheres: an equilibrium hard-sphere sample.
+
+    Uniform random placement, overlaps pushed apart, then `mc_sweeps` hard-sphere Monte Carlo
+    sweeps (module docstring) so that the pair distribution is the equilibrium one (contact
+    value ~ Carnahan-Starling, g(r) ~ Percus-Yevick; tests/test_packing.py).
 
     Parameters
     ----------
     n : number of spheres
     box : Box or side lengths (a)
-    seed : random seed (numpy default_rng)
-    min_gap : required surface gap between spheres (a), >= 0
-    quasi2d : keep every y at Ly/2 (the thesis's motion in the x-z plane)
+    seed : random seed (numpy default_rng); same seed -> same bytes
+    min_gap : required surface gap between spheres (a), >= 0: equilibrium hard spheres of
+        diameter 2 + min_gap
+    max_sweeps : budget of push-apart sweeps of the placement stage
+    quasi2d : keep every y at Ly/2 (the thesis's motion in the x-z plane): hard disks
     z_range : optional (zmin, zmax) for the centres
+    mc_sweeps : Monte Carlo sweeps after the placement, >= 0 (None: `default_mc_sweeps(phi)`,
+        100 up to phi = 0.3; 0: the bare push-apart placement, clustered at contact)
+    return_info : also return a dict (mc_sweeps, mc_step: the final trial step per
+        component in a, mc_acceptance: accepted fraction over all trials)
+
+    Returns
+    -------
+    x : (n, 3) float64, centres in [0, L); with ``return_info`` the tuple (x, info)
     """
+    if not np.isfinite(min_gap) or min_gap < 0:
+        raise InputError(f"min_gap = {min_gap!r}: must be a finite number >= 0")
     b = as_box(box)
     L = b.L
     phi = volume_fraction(n, b)
     if phi > 0.58:
         raise InputError(f"volume fraction {phi:.3f} of {n} spheres in box {b.lengths}: must be <= 0.58")
+    if mc_sweeps is None:
+        # the crowding that sets the relaxation time: the volume fraction of the region the
+        # centres may occupy, or in quasi-2D the area fraction of the disks in the x-z plane
+        Lz = b.L[2] if z_range is None else min(b.L[2], float(z_range[1]) - float(z_range[0]) + 2.0)
+        crowd = n * np.pi / (b.L[0] * Lz) if quasi2d else n * SPHERE_VOLUME / (b.L[0] * b.L[1] * Lz)
+        mc_sweeps = default_mc_sweeps(crowd)
+    if isinstance(mc_sweeps, bool) or not isinstance(mc_sweeps, (int, np.integer)) or mc_sweeps < 0:
+        raise InputError(f"mc_sweeps = {mc_sweeps!r}: must be an integer >= 0")
     rng = np.random.default_rng(seed)
     x = rng.random((n, 3)) * L
     if z_range is not None:
@@ -66,7 +224,7 @@ def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
         pi, pj, r = pi[keep], pj[keep], r[keep]
         d = np.sqrt(np.einsum("ij,ij->i", r, r))
         if pi.size == 0 or d.min() >= dmin:
-            return x
+            return _relax(x, b, dmin, rng, int(mc_sweeps), quasi2d, z_range, return_info)
         d = np.maximum(d, 1e-9)
         # move each sphere half the overlap (plus 1 %) away from its partner
         push = (0.5 * (target - d))[:, None] * r / d[:, None]
@@ -79,3 +237,35 @@ def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
             np.clip(x[:, 2], z_range[0], z_range[1], out=x[:, 2])
     raise InputError(f"random_hard_spheres: could not remove overlaps for phi = {phi:.3f} in "
                      f"{max_sweeps} sweeps; lower the volume fraction")
+
+
+def _relax(x, b: Box, dmin: float, rng, sweeps: int, quasi2d: bool, z_range, return_info: bool):
+    """Hard-sphere MC relaxation of a non-overlapping x (see `_mc_sweeps`); rng continues the
+    placement's generator, so the whole configuration follows from the seed."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n = x.shape[0]
+    L = b.L
+    move = np.array([1.0, 0.0 if quasi2d else 1.0, 1.0])
+    zlo, zhi = (-np.inf, np.inf) if z_range is None else (float(z_range[0]), float(z_range[1]))
+    # start near the mean free spacing; the adaptation takes it to the target within ~10 sweeps
+    step = 0.2
+    acc = trials = 0
+    adapt_sweeps = sweeps // 2
+    # uniforms in batches of <= ~2e6 numbers: bounded memory for any n
+    batch = max(1, 2_000_000 // (3 * max(n, 1)))
+    done = 0
+    while done < sweeps and n > 0:
+        k = min(batch, sweeps - done)
+        if done < adapt_sweeps:
+            k = min(k, adapt_sweeps - done)
+        rand = rng.random((k, n, 3))
+        step, a, t = _mc_sweeps(x, L, dmin, step, rand, move, zlo, zhi,
+                                done < adapt_sweeps, MC_TARGET_ACCEPTANCE)
+        if done >= adapt_sweeps:        # acceptance measured at the fixed step only
+            acc += a
+            trials += t
+        done += k
+    if not return_info:
+        return x
+    return x, dict(mc_sweeps=sweeps, mc_step=float(step),
+                   mc_acceptance=float(acc / trials) if trials else float("nan"))
