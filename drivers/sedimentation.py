@@ -49,6 +49,9 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=4, help="random configurations per phi")
     ap.add_argument("--tol", type=float, default=1e-4, help="far-field tolerance")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--mc-sweeps", type=int, default=None,
+                    help="hard-sphere Monte Carlo sweeps of random_hard_spheres (default: its "
+                         "default, equilibrium configurations; 0: the clustered push-apart placement)")
     ap.add_argument("--out", default="out/sedimentation.json")
     args = ap.parse_args(argv)
     if args.n < 1 or args.samples < 1:
@@ -59,7 +62,8 @@ def main(argv=None) -> int:
     say = print if rank == 0 else (lambda *a, **k: None)
     say(f"# <U>/U0 of random hard-sphere suspensions, far field only (periodic RPY, Ewald), "
         f"N = {args.n}, {args.samples} configurations per phi, tol = {args.tol:g}, "
-        f"{comm.getSize()} MPI rank(s)")
+        f"{comm.getSize()} MPI rank(s), mc_sweeps = "
+        f"{'default' if args.mc_sweeps is None else args.mc_sweeps}")
     say(f"{'phi':>6} {'<U>/U0':>9} {'+-':>7} {'(3.83)':>8} {'(3.84)':>8} {'(3.101)':>8} "
         f"{'RZ n=5.1':>8} {'s/config':>8}")
     rows = []
@@ -68,7 +72,8 @@ def main(argv=None) -> int:
         vals = []
         t0 = time.perf_counter()
         for s in range(args.samples):
-            x = fb.random_hard_spheres(args.n, L, seed=args.seed + 1000 * s + int(phi * 1e4))
+            x = fb.random_hard_spheres(args.n, L, seed=args.seed + 1000 * s + int(phi * 1e4),
+                                       mc_sweeps=args.mc_sweeps)
             F = np.tile([0.0, 0.0, -1.0], (args.n, 1))
             U = fb.apply_mobility(x, L, F, tol=args.tol, method="fast", comm=comm)
             vals.append(-U[:, 2].mean())
@@ -84,7 +89,7 @@ def main(argv=None) -> int:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         tmp = args.out + ".tmp"
         with open(tmp, "w") as f:
-            json.dump(dict(tol=args.tol, ranks=comm.getSize(), rows=rows), f, indent=1)
+            json.dump(dict(tol=args.tol, ranks=comm.getSize(), mc_sweeps=args.mc_sweeps, rows=rows), f, indent=1)
         os.replace(tmp, args.out)       # atomic: a killed run never leaves a torn file
         say(f"# table written to {args.out}")
     say("# note: the box has zero mean fluid velocity (k = 0 excluded), as in the thesis")

@@ -48,6 +48,8 @@ MC_MAX_DEFAULT_SWEEPS = 3000
 MC_TARGET_ACCEPTANCE = 0.4
 #: largest trial step per component (a): dilute suspensions accept nearly everything
 MC_MAX_STEP = 1.0
+#: the lattice start's smallest spacing, in contact distances (`_lattice_start`)
+LATTICE_SPACING_FACTOR = 1.05
 
 
 def volume_fraction(n: int, box) -> float:
@@ -163,7 +165,7 @@ def default_mc_sweeps(phi: float) -> int:
 def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
                         max_sweeps: int = 20000, quasi2d: bool = False,
                         z_range=None, mc_sweeps: int | None = None,
-                        return_info: bool = False):
+                        start: str = "lattice", return_info: bool = False):
     """(n, 3) float64 centres of non-overlapping unit spheres: an equilibrium hard-sphere sample.
 
     Uniform random placement, overlaps pushed apart, then `mc_sweeps` hard-sphere Monte Carlo
@@ -182,6 +184,9 @@ def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
     z_range : optional (zmin, zmax) for the centres
     mc_sweeps : Monte Carlo sweeps after the placement, >= 0 (None: `default_mc_sweeps(phi)`,
         100 up to phi = 0.3; 0: the bare push-apart placement, clustered at contact)
+    start : "lattice" (default): N sites drawn at random from a simple-cubic (quasi-2D: square)
+        lattice of >= N sites with spacing >= 2 + min_gap, randomly shifted; when no such
+        lattice fits (phi >~ 0.5) the "random" start: uniform points pushed apart
     return_info : also return a dict (mc_sweeps, mc_step: the final trial step per
         component in a, mc_acceptance: accepted fraction over all trials)
 
@@ -204,14 +209,20 @@ def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
         mc_sweeps = default_mc_sweeps(crowd)
     if isinstance(mc_sweeps, bool) or not isinstance(mc_sweeps, (int, np.integer)) or mc_sweeps < 0:
         raise InputError(f"mc_sweeps = {mc_sweeps!r}: must be an integer >= 0")
+    if start not in ("lattice", "random"):
+        raise InputError(f"start = {start!r}: must be 'lattice' or 'random'")
     rng = np.random.default_rng(seed)
+    dmin = 2.0 + min_gap
+    if start == "lattice":
+        x = _lattice_start(n, b, dmin, rng, quasi2d, z_range)
+        if x is not None:
+            return _relax(x, b, dmin, rng, int(mc_sweeps), quasi2d, z_range, return_info)
     x = rng.random((n, 3)) * L
     if z_range is not None:
         z0, z1 = z_range
         x[:, 2] = z0 + rng.random(n) * (z1 - z0)
     if quasi2d:
         x[:, 1] = 0.5 * L[1]
-    dmin = 2.0 + min_gap
     # push to a slightly larger distance than needed: convergence is much
     # faster than pushing to exactly dmin (moves overshoot the crowd a bit)
     target = dmin * 1.002
@@ -237,6 +248,63 @@ def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
             np.clip(x[:, 2], z_range[0], z_range[1], out=x[:, 2])
     raise InputError(f"random_hard_spheres: could not remove overlaps for phi = {phi:.3f} in "
                      f"{max_sweeps} sweeps; lower the volume fraction")
+
+
+def _lattice_start(n: int, b: Box, dmin: float, rng, quasi2d: bool, z_range):
+    """n distinct sites of a rectangular lattice with every spacing >= dmin, or None if none fits.
+
+    Why a lattice and not uniform points: the far-field mean velocity (and any long-wave
+    observable) depends on the density fluctuations at the box scale, S(k_min).  Uniform points
+    have S(k) = 1 and local Monte Carlo relaxes S(k_min) only diffusively, in ~L^2 / (4 pi^2 D_c)
+    sweeps (measured: <U>/U0 at phi = 0.3, N = 1000 is 0.245 after 100 sweeps from the pushed
+    random start and 0.224 after 500).  Lattice sites with randomly chosen vacancies start at
+    S(k -> 0) = 1 - n / (sites), which is already close to the equilibrium hard-sphere value
+    (0.094 at phi = 0.3, P-Y), so the local moves only have to melt the lattice.
+    """
+    L = b.L
+    # spacing >= 1.05 dmin: a lattice at exactly contact is jammed (rows of touching spheres, moves
+    # only into vacancies: measured acceptance 2 % at phi 0.46, step collapsed); denser
+    # suspensions (phi >~ 0.45) take the random start
+    dmin = LATTICE_SPACING_FACTOR * dmin
+    lo = np.zeros(3)
+    ext = L.copy()
+    periodic = np.array([True, True, True])
+    if z_range is not None:
+        lo[2], ext[2], periodic[2] = float(z_range[0]), float(z_range[1]) - float(z_range[0]), False
+    axes = [0, 2] if quasi2d else [0, 1, 2]
+    # sites along a periodic axis: spacing ext / k; along the walled z: k sites over [z0, z1]
+    # with spacing ext / (k - 1) (k = 1: one plane at the middle)
+    def spacing(a, k):
+        if periodic[a]:
+            return ext[a] / k
+        return np.inf if k == 1 else ext[a] / (k - 1)
+    vol = np.prod([max(ext[a], dmin) for a in axes])
+    h = (vol / max(n, 1)) ** (1.0 / len(axes))
+    k = {a: max(1, int(ext[a] // h)) for a in axes}
+    for a in axes:
+        while spacing(a, k[a]) < dmin and k[a] > 1:
+            k[a] -= 1
+    while np.prod([k[a] for a in axes]) < n:
+        ok = [a for a in axes if spacing(a, k[a] + 1) >= dmin]
+        if not ok:
+            return None
+        a = max(ok, key=lambda a: spacing(a, k[a]))       # refine the coarsest axis
+        k[a] += 1
+    coords = []
+    for a in range(3):
+        if a not in axes:
+            coords.append(np.array([0.5 * L[a]]))
+        elif periodic[a]:
+            coords.append(np.mod((np.arange(k[a]) + rng.random()) * ext[a] / k[a], L[a]))
+        elif k[a] == 1:
+            coords.append(np.array([lo[a] + 0.5 * ext[a]]))
+        else:
+            coords.append(lo[a] + np.arange(k[a]) * ext[a] / (k[a] - 1))
+    grid = np.stack(np.meshgrid(*coords, indexing="ij"), axis=-1).reshape(-1, 3)
+    pick = rng.choice(grid.shape[0], size=n, replace=False)
+    x = np.ascontiguousarray(grid[np.sort(pick)])
+    x[x >= L] = 0.0                                   # round-off of the modulo
+    return x
 
 
 def _relax(x, b: Box, dmin: float, rng, sweeps: int, quasi2d: bool, z_range, return_info: bool):
@@ -269,3 +337,64 @@ def _relax(x, b: Box, dmin: float, rng, sweeps: int, quasi2d: bool, z_range, ret
         return x
     return x, dict(mc_sweeps=sweeps, mc_step=float(step),
                    mc_acceptance=float(acc / trials) if trials else float("nan"))
+
+
+# ----------------------------------------------------------------------------
+# equilibrium hard-sphere references (the checks of the generator)
+# ----------------------------------------------------------------------------
+
+def carnahan_starling_contact(phi):
+    """Contact value g(2+) of equilibrium hard spheres from the Carnahan-Starling equation of
+    state, Z = 1 + 4 phi g(2+) (Carnahan & Starling 1969): (1 - phi/2) / (1 - phi)^3."""
+    phi = np.asarray(phi, dtype=float)
+    return (1.0 - 0.5 * phi) / (1.0 - phi) ** 3
+
+
+def henderson_disk_contact(eta):
+    """Contact value g(2+) of equilibrium hard disks (area fraction eta) from Henderson's
+    equation of state Z = (1 + eta^2/8) / (1 - eta)^2 (Mol. Phys. 30, 971 (1975)) and
+    Z = 1 + 2 eta g(2+): (1 - 7 eta / 16) / (1 - eta)^2."""
+    eta = np.asarray(eta, dtype=float)
+    return (1.0 - 7.0 * eta / 16.0) / (1.0 - eta) ** 2
+
+
+def percus_yevick_rdf(r, phi, *, dr: float = 1e-3, n_grid: int = 1 << 15):
+    """Percus-Yevick pair distribution g(r) of hard spheres of radius 1 (r in a), shape of r.
+
+    The P-Y direct correlation function is known in closed form (Wertheim, PRL 10, 321 (1963);
+    Thiele, J. Chem. Phys. 39, 474 (1963)); with x = r / sigma, sigma = 2 the diameter,
+        c(x) = -[(1 + 2 phi)^2 - 6 phi (1 + phi/2)^2 x + (phi/2)(1 + 2 phi)^2 x^3] / (1 - phi)^4
+    for x < 1 and 0 outside.  The Ornstein-Zernike equation h = c + rho c * h is solved in
+    Fourier space for the continuous indirect part gamma = h - c,
+        gamma^(k) = rho c^(k)^2 / (1 - rho c^(k)),
+    (which decays like k^-4, so the discrete sine transforms converge fast) and
+    g = 1 + gamma for x > 1, 0 inside.  Grid: r_i = i dr (units of sigma), n_grid points
+    (r up to 32.8 sigma), the discontinuity of c at x = 1 sampled at its mean; the O(dr) error
+    of that (1.6e-3 at contact, phi = 0.3) is removed by Richardson extrapolation from dr and
+    dr/2.  Check (tests/test_packing.py): the exact P-Y contact value (1 + phi/2)/(1 - phi)^2.
+    """
+    eta = float(phi)
+    if not 0.0 <= eta < 0.6:
+        raise InputError(f"phi = {phi!r}: must be in [0, 0.6) for the Percus-Yevick g(r)")
+    rs = np.asarray(r, dtype=float) / 2.0
+    g = 2.0 * _py_gamma(rs, eta, 0.5 * dr, 2 * int(n_grid)) - _py_gamma(rs, eta, dr, int(n_grid))
+    return np.where(rs >= 1.0, 1.0 + g, 0.0)
+
+
+def _py_gamma(xs, eta, dr, M):
+    """gamma = h - c of the P-Y hard spheres at xs (units of sigma) on a grid dr, M points."""
+    from scipy.fft import dst
+    rho = 6.0 * eta / np.pi                               # number density, sigma = 1
+    x = np.arange(1, M) * dr
+    l1 = (1.0 + 2.0 * eta) ** 2 / (1.0 - eta) ** 4
+    l2 = -6.0 * eta * (1.0 + 0.5 * eta) ** 2 / (1.0 - eta) ** 4
+    c = np.where(x < 1.0, -(l1 + l2 * x + 0.5 * eta * l1 * x ** 3), 0.0)
+    i1 = int(round(1.0 / dr)) - 1                          # x[i1] == 1
+    c[i1] *= 0.5
+    k = np.arange(1, M) * np.pi / (M * dr)
+    # sum_i f_i sin(pi i j / M) = DST-I / 2
+    ck = 4.0 * np.pi * dr / k * 0.5 * dst(x * c, type=1)
+    gk = rho * ck ** 2 / (1.0 - rho * ck)
+    dk = np.pi / (M * dr)
+    gam = dk / (2.0 * np.pi ** 2 * x) * 0.5 * dst(k * gk, type=1)
+    return np.interp(xs, x, gam)
