@@ -12,7 +12,7 @@ Fixed layer (``fixed_layer``)
     ``"lattice"``: ``x = (i + 1/2) Lx/count[0]``, ``y = (j + 1/2) Ly/count[1]``, same z.
 
 Mobile spheres (``particles.init``)
-    ``"random"``: `packing.random_hard_spheres` (uniform, non-overlapping) with centres in
+    ``"random"``: `packing.random_hard_spheres` (equilibrium hard spheres) with centres in
     ``particles.region_z`` (default: the whole height clear of the layer, ``|z - z_layer| >= 2``
     periodically), at ``y = Ly/2`` for quasi-2D motion; when ``region_z`` reaches the layer,
     overlaps with it are then removed by push-apart moves of the mobile spheres only.
@@ -65,7 +65,7 @@ SETTLE_MAX_DISPLACEMENT = 0.5
 #: 3 = the criterion is the constrained motion's speed)
 SETTLE_VERSION = 3
 #: modules whose source is part of the cache key
-_SETTLE_CODE = ("initial_conditions.py", "collisions.py", "simulation.py", "integrator.py",
+_SETTLE_CODE = ("initial_conditions.py", "packing.py", "collisions.py", "simulation.py", "integrator.py",
                 "lubrication.py", "resistance_functions.py", "resistance_solve.py")
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
 SETTLE_MIN_TOL = 1e-3

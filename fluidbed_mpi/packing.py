@@ -381,6 +381,23 @@ def percus_yevick_rdf(r, phi, *, dr: float = 1e-3, n_grid: int = 1 << 15):
     return np.where(rs >= 1.0, 1.0 + g, 0.0)
 
 
+def percus_yevick_far_field_mean(phi: float) -> float:
+    """<U>/U0 of the far-field mobility M_inf (RPY, zero mean flow) averaged over P-Y hard spheres.
+
+    The mean of a pairwise-additive mobility over the pair distribution g (thesis eq. 3.79
+    without its fourth, two-body-beyond-RPY term):
+        1 - 5 phi + 3 phi int_2^inf r (g(r) - 1) dr,
+    -5 phi being the RPY overlap form integrated over r < 2 (the zero-mean-flow backflow).
+    The tail of h = g - 1 beyond r = 60 a is < 1e-6.  Low-density check (tests): the exact
+    O(phi^2) term of g gives 1 - 5 phi + 13.2 phi^2; Brady & Durlofsky's closed form (3.84)
+    (1 - phi)^3/(1 + 2 phi) = 1 - 5 phi + 13 phi^2 - ..., so (3.84) is close to, not equal to,
+    this mean (0.2144 against 0.2324 at phi = 0.3).
+    """
+    r = np.linspace(2.0, 60.0, 290001)
+    h = percus_yevick_rdf(r, phi) - 1.0
+    return float(1.0 - 5.0 * phi + 3.0 * phi * np.trapz(r * h, r))
+
+
 def _py_gamma(xs, eta, dr, M):
     """gamma = h - c of the P-Y hard spheres at xs (units of sigma) on a grid dr, M points."""
     from scipy.fft import dst

@@ -86,6 +86,17 @@ def test_percus_yevick_reference_is_exact_where_known(phi):
     assert percus_yevick_rdf(1.9, phi) == 0.0 and percus_yevick_rdf(40.0, phi) == pytest.approx(1.0, abs=1e-4)
 
 
+def test_percus_yevick_far_field_mean_low_density_limit():
+    # exact to O(phi^2): g = 1 + n V_overlap(r) for 2 < r < 4, V the lens of two spheres of
+    # radius 2, gives 1 - 5 phi + 3 phi int_2^4 r (phi/16)(8 + r)(4 - r)^2 dr = 1 - 5 phi
+    # + 13.2 phi^2 (the integral is 70.4); Richardson from phi = 0.002, 0.004 removes the
+    # O(phi^3) term (c3 ~ -22 measured at 0.1: a residual ~1e-3 after extrapolation), the
+    # quadrature error (~1e-8 in <U>) is < 0.01 in the coefficient at phi = 0.002
+    from fluidbed_mpi.packing import percus_yevick_far_field_mean as m
+    c = [(m(p) - 1 + 5 * p) / p ** 2 for p in (0.002, 0.004)]
+    assert 2 * c[0] - c[1] == pytest.approx(13.2, abs=0.05)     # (3.84) would give 13.0
+
+
 # --------------------------------------------------------------------------- 3-D hard spheres
 
 @pytest.mark.parametrize("phi", [0.1, 0.2, 0.3])
