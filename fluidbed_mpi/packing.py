@@ -251,15 +251,16 @@ def random_hard_spheres(n: int, box, seed: int = 0, *, min_gap: float = 0.0,
 
 
 def _lattice_start(n: int, b: Box, dmin: float, rng, quasi2d: bool, z_range):
-    """n distinct sites of a rectangular lattice with every spacing >= dmin, or None if none fits.
+    """n sites drawn at random from a rectangular lattice (every spacing >= 1.05 dmin), or None.
 
     Why a lattice and not uniform points: the far-field mean velocity (and any long-wave
-    observable) depends on the density fluctuations at the box scale, S(k_min).  Uniform points
-    have S(k) = 1 and local Monte Carlo relaxes S(k_min) only diffusively, in ~L^2 / (4 pi^2 D_c)
-    sweeps (measured: <U>/U0 at phi = 0.3, N = 1000 is 0.245 after 100 sweeps from the pushed
-    random start and 0.224 after 500).  Lattice sites with randomly chosen vacancies start at
-    S(k -> 0) = 1 - n / (sites), which is already close to the equilibrium hard-sphere value
-    (0.094 at phi = 0.3, P-Y), so the local moves only have to melt the lattice.
+    observable) depends on the density fluctuations at the box scale, S(k_min), and local Monte
+    Carlo relaxes them only diffusively, in ~L^2 / (4 pi^2 D_c) sweeps (hundreds for N >~ 1000).
+    Uniform points have S(k) = 1 (measured: <U>/U0 at phi = 0.3, N = 1000, is 0.245 after 100
+    sweeps from the pushed random start, 0.224 after 500).  Drawing n of M lattice sites at
+    random gives S(k -> 0) = 1 - n / M, so M is chosen to make that the equilibrium value
+    (`equilibrium_s0`: 0.67 at phi 0.05, 0.09 at 0.3); the local moves then only melt the
+    lattice.  Where so fine a lattice does not fit, the finest one with >= n sites is taken.
     """
     L = b.L
     # spacing >= 1.05 dmin: a lattice at exactly contact is jammed (rows of touching spheres, moves
@@ -284,12 +285,17 @@ def _lattice_start(n: int, b: Box, dmin: float, rng, quasi2d: bool, z_range):
     for a in axes:
         while spacing(a, k[a]) < dmin and k[a] > 1:
             k[a] -= 1
-    while np.prod([k[a] for a in axes]) < n:
+    crowd = n * (np.pi / np.prod([ext[a] for a in axes]) if quasi2d
+                 else SPHERE_VOLUME / np.prod([max(ext[a], dmin) for a in axes]))
+    want = int(np.ceil(n / max(1.0 - equilibrium_s0(min(crowd, 0.6), 2 if quasi2d else 3), 1e-3)))
+    while np.prod([k[a] for a in axes]) < want:
         ok = [a for a in axes if spacing(a, k[a] + 1) >= dmin]
         if not ok:
-            return None
+            break
         a = max(ok, key=lambda a: spacing(a, k[a]))       # refine the coarsest axis
         k[a] += 1
+    if np.prod([k[a] for a in axes]) < n:
+        return None
     coords = []
     for a in range(3):
         if a not in axes:
@@ -305,6 +311,17 @@ def _lattice_start(n: int, b: Box, dmin: float, rng, quasi2d: bool, z_range):
     x = np.ascontiguousarray(grid[np.sort(pick)])
     x[x >= L] = 0.0                                   # round-off of the modulo
     return x
+
+
+def equilibrium_s0(fraction: float, dim: int = 3) -> float:
+    """S(k -> 0) of equilibrium hard spheres (dim 3, volume fraction; Carnahan-Starling
+    compressibility (1 - phi)^4 / (1 + 4 phi + 4 phi^2 - 4 phi^3 + phi^4)) or hard disks
+    (dim 2, area fraction; Henderson's equation of state: (1 - eta)^3 / (1 + eta + 3 eta^2/8
+    - eta^3/8))."""
+    f = float(fraction)
+    if dim == 2:
+        return (1 - f) ** 3 / (1 + f + 3 * f * f / 8 - f ** 3 / 8)
+    return (1 - f) ** 4 / (1 + 4 * f + 4 * f * f - 4 * f ** 3 + f ** 4)
 
 
 def _relax(x, b: Box, dmin: float, rng, sweeps: int, quasi2d: bool, z_range, return_info: bool):

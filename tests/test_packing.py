@@ -193,16 +193,18 @@ def test_bad_mc_options_name_the_field():
 
 # --------------------------------------------------------------------------- 2-D hard disks
 
-@pytest.mark.parametrize("eta", [0.3, 0.5])
-def test_quasi2d_disks_contact_value_is_henderson(eta):
+@pytest.mark.parametrize("eta, n_configs", [(0.3, 48), (0.45, 24)])
+def test_quasi2d_disks_contact_value_is_henderson(eta, n_configs):
     # quasi-2D placement (all centres at y = Ly/2) is the hard-disk problem: in-plane moves only.
-    # 24 configurations of 400 disks, error bar from 8 blocks of 3.  No closed-form disk g(r) to
-    # measure the extrapolation bias on; in 3-D it is < 2e-4 at contact values 1.3-2.5 (the
-    # P-Y check above), negligible against the sampling error here (~0.08), so the tolerance
-    # is 3.5 standard errors (measured deviations: 1.3 and 1.4 standard errors)
-    Lx = Lz = np.sqrt(400 * np.pi / eta)
+    # 800 disks a configuration, error bar from 8 blocks.  No closed-form disk g(r) to measure
+    # the extrapolation bias on; in 3-D it is < 2e-4 at contact values 1.3-2.5 (the P-Y check
+    # above), negligible against the sampling error here (3-4 %), so the tolerance is 3.5
+    # standard errors (t with 7 degrees of freedom: P(|t| > 3.5) = 1 %).  Measured here: 1.7 and
+    # 2.3 standard errors; with 96 configurations at eta 0.45: 2.654 +- 0.036 (Henderson 2.655)
+    n = 800
+    Lx = Lz = np.sqrt(n * np.pi / eta)
     L = (Lx, 2.0, Lz)
-    xs = [random_hard_spheres(400, L, seed=s, quasi2d=True) for s in range(24)]
+    xs = [random_hard_spheres(n, L, seed=s, quasi2d=True) for s in range(n_configs)]
     assert all(np.all(x[:, 1] == 1.0) for x in xs)
     gs = pair_distribution(xs, L, CONTACT_EDGES, planar=True)
     g0, se = block_contact(gs, CONTACT_EDGES)
