@@ -9,7 +9,7 @@ Public API (stable):
 * `mobility_matrix(positions, box, *, tol=1e-8, method="auto")` -> (3N, 3N)
 * `apply_mobility(positions, box, forces, *, tol=1e-6, method="auto", comm=None)` -> (N, 3)
 * `far_field_parameters(positions, box, tol)` -> EwaldParameters (every knob, reported)
-* `random_hard_spheres(n, box, seed)` -> (n, 3) non-overlapping centres
+* `random_hard_spheres(n, box, seed)` -> (n, 3) centres of an equilibrium hard-sphere sample
 * `load_scene(path_or_name)` -> Scene (validated TOML scene description)
 * `resistance_functions(s)` -> (X11A, X12A, Y11A, Y12A), s = r/a (Jeffrey & Onishi 1984)
 * `terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0, 0, 0),

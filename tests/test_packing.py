@@ -102,6 +102,7 @@ def test_percus_yevick_far_field_mean_low_density_limit():
 @pytest.mark.parametrize("phi", [0.1, 0.2, 0.3])
 def test_contact_value_is_carnahan_starling(phi):
     # 40 independent configurations of 500 spheres; the contact value extrapolated over
+    # (measured: 1.276 +- 0.031, 1.799 +- 0.069, 2.497 +- 0.056 against CS 1.303, 1.758, 2.478)
     # 2 <= r < 2.1, its error bar from 8 blocks of 5 configurations.  The estimator's own bias
     # (a straight line through ln g over a curved g) is measured on the P-Y g(r) binned the same
     # way and added to the tolerance, with 3.5 standard errors of sampling
@@ -130,7 +131,7 @@ def test_pair_distribution_is_percus_yevick_at_phi_0_3():
     # beyond the contact bin P-Y is accurate to ~0.01-0.02 at phi 0.3 (its contact error
     # decays within ~0.1 a); the sampling error of a 0.1-wide bin is 0.5-1.5 %: every bin from
     # r = 2.1 on within 4 standard errors (t with 39 degrees of freedom: P(|t| > 4) = 3e-4 a
-    # bin; measured: at most 3.1 here, 1.7 with seeds 200-239)
+    # bin; measured: at most 2.8 here, 3.5 with seeds 200-239)
     far = edges[:-1] >= 2.1 - 1e-9
     assert np.all(np.abs(dev[far]) < 4.0), np.round(dev, 1)
     # at contact P-Y is known to be low (2.35 against the Carnahan-Starling 2.48, the value
@@ -211,3 +212,14 @@ def test_quasi2d_disks_contact_value_is_henderson(eta, n_configs):
     hd = float(henderson_disk_contact(eta))
     assert abs(g0 - hd) < 3.5 * se, (g0, se, hd)
     assert se < 0.05 * hd                 # the test has power: a 15 % error would fail it
+
+
+@pytest.mark.mpi
+def test_same_configuration_on_every_rank():
+    # computed serially from the seed on each rank (no communication): every rank holds the
+    # same bytes (run under mpirun -n 2 by scripts/test.sh)
+    import hashlib
+    from mpi4py import MPI
+    x = random_hard_spheres(300, 15.0, seed=5)
+    digest = hashlib.sha256(x.tobytes()).hexdigest()
+    assert len(set(MPI.COMM_WORLD.allgather(digest))) == 1
