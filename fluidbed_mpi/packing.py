@@ -1,15 +1,17 @@
-"""Random configurations of non-overlapping unit spheres in a periodic box.
+"""Equilibrium hard-sphere configurations of unit spheres in a periodic box.
 
 `random_hard_spheres` works in two stages.
 
-1. Placement: N centres uniformly at random, then overlaps removed by repeated
-   pairwise push-apart moves (each overlapping pair is separated along its line
-   of centres by a little more than the overlap; vectorised over pairs, cell-list
-   search).  This reaches volume fractions up to ~0.55 in a few hundred sweeps,
-   but it is *not* an equilibrium hard-sphere state: every pushed pair ends at
-   contact (distance 2.004), so at phi = 0.3 the pair distribution just outside
-   contact is g(2..2.05) ~ 12 instead of the equilibrium ~2.4 (Carnahan-Starling
-   contact value 2.48): the spheres are clustered.
+1. Start (`start`).  "lattice" (default): N sites drawn at random from a rectangular
+   lattice whose vacancy fraction is the equilibrium S(k -> 0) (`_lattice_start`: why).
+   "random" (also the fallback where no such lattice fits, phi >~ 0.45): N centres
+   uniformly at random, then overlaps removed by repeated pairwise push-apart moves
+   (each overlapping pair separated along its line of centres by a little more than
+   the overlap; vectorised over pairs, cell-list search), which reaches volume
+   fractions up to ~0.55.  That placement alone -- the generator before issue 12 --
+   is *not* an equilibrium state: every pushed pair ends at contact (distance 2.004),
+   so at phi = 0.3 g(2..2.05) ~ 12.7 instead of ~2.45 (Carnahan-Starling contact
+   value 2.48): the spheres are clustered.
 2. Relaxation (`mc_sweeps`, default `default_mc_sweeps`): hard-sphere Metropolis
    Monte Carlo -- each sweep tries one uniform displacement per sphere, accepted
    iff it creates no overlap (the Boltzmann factor of hard spheres is 0 or 1),

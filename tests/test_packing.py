@@ -186,6 +186,8 @@ def test_bad_mc_options_name_the_field():
     for bad in (-1, 2.5, True):
         with pytest.raises(InputError, match="mc_sweeps"):
             random_hard_spheres(10, 10.0, mc_sweeps=bad)
+    with pytest.raises(InputError, match="start"):
+        random_hard_spheres(10, 10.0, start="fcc")
     with pytest.raises(InputError, match="min_gap"):
         random_hard_spheres(10, 10.0, min_gap=-0.1)
     with pytest.raises(InputError, match="phi"):
