@@ -122,7 +122,7 @@ def test_thesis_cell_equals_doubled_cell():
 @pytest.mark.mpi
 def test_same_result_on_one_and_all_ranks():
     x = config_with_close_pair(50, (14.0, 14.0, 14.0), 4, 1e-3)
-    fixed = np.zeros(50, bool)
+    fixed = np.zeros(len(x), bool)      # the helper drops spheres that overlap the moved one
     fixed[10:15] = True
     a = terminal_velocity(x, 14.0, fixed=fixed, u_inf=(0, 0, 0.2), tol=1e-7, method="fast",
                           comm=PETSc.COMM_WORLD)
@@ -146,7 +146,10 @@ def test_tiny_gaps_converge(gap):
     # near-contact R ~ 1/gap is ill conditioned: allow the condition-number factor
     assert rel_err(V, Vd) < 1e-5
     # the pair moves almost rigidly along its line of centres
-    e = (x[1] - x[0]) / np.linalg.norm(x[1] - x[0])
+    # the line of centres by the minimum image: x[1] was wrapped into the box
+    d = x[1] - x[0]
+    d -= 12.0 * np.round(d / 12.0)
+    e = d / np.linalg.norm(d)
     assert abs((V[1] - V[0]) @ e) < 50 * gap + 1e-6
 
 
