@@ -1165,6 +1165,10 @@ class TrajectoryWriter:
 
         def _close() -> None:
             if self._f is not None:
+                # a writer closed without an end status (library use, not `fluidbed run`)
+                ds = self._f.get("run_status")
+                if ds is not None and bytes(ds[()]).startswith(b"running"):
+                    ds[()] = _status_bytes("closed cleanly (no end status recorded)")
                 self._f.close()
                 self._f = None
 

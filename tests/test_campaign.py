@@ -197,9 +197,12 @@ def test_sweep_killed_then_rerun_completes_bit_identically(tmp_path):
     assert again.returncode == 0, again.stdout + again.stderr
     refs = {d.name: run_reference(d, tmp_path / f"ref_{i}") for i, d in enumerate(interrupted)}
 
-    # Finished points were not touched: same files, same bytes.
+    # Finished points were not touched: same files, same bytes (the only file a re-run may add
+    # is the point's cached analysis summary, when the kill came between the run and it)
     for d in done:
-        assert file_hashes(d) == before[d.name], d.name
+        after = file_hashes(d)
+        assert {k: after.get(k) for k in before[d.name]} == before[d.name], d.name
+        assert set(after) - set(before[d.name]) <= {"analysis.json"}, d.name
     # Every point is done; the columns are the grid keys as written, then seed, status, ...
     header, rows = read_summary(out)
     assert header[:7] == ["time.t_end", "physics.u_inf", "seed", "status", "wall_time_s",

@@ -115,7 +115,13 @@ class FakeSimulation:
 
     def __init__(self, scene, comm=None, writer=None, state=None):
         self.scene, self.writer = scene, writer
-        self.state = state if state is not None else initial_state(scene)
+        # (the CLI hands over the scene's initial positions, V not yet solved: start from the
+        # fake dynamics' own initial state then)
+        self.state = (state if state is not None and getattr(state, "V", None) is not None
+                      else initial_state(scene))
+
+    def close(self):
+        pass
 
     def run(self, n_steps=None, callback=None):
         sc, w = self.scene, self.writer
