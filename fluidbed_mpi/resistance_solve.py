@@ -22,8 +22,9 @@ lubrication term,
 (c is about the relative mobility M_inf gives near-contact pairs in a crowd;
 c = c_f = 1 needed up to 2x the iterations and let them grow with N, see PC_MOBILITY_SCALE)
 
-factored incompletely (additive Schwarz, overlap 2, ILU(0) per subdomain by
-default: `-fb_pc_type`, `-fb_pc_asm_overlap`, `-fb_sub_pc_factor_levels` change it).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
+factored per subdomain (additive Schwarz, overlap 2: exactly (LU) below EXACT_PC_MAX_N spheres,
+ILU(0) above; `-fb_pc_type`, `-fb_pc_asm_overlap`, `-fb_sub_pc_type`, `-fb_sub_pc_factor_levels`
+change it; see EXACT_PC_MAX_N for why ILU(0) is not enough at gaps of 1e-10).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
 terms, so iteration counts stay flat as gaps close.  The alternative nested
 formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Sierou & Brady
 2001) is `formulation="nested"`; bench/bench_solve.py compares them.
@@ -43,11 +44,32 @@ Larger N (``preconditioner="auto"``):
   grew with N because K misses M_inf's 1/k^2 growth on long waves (K alone: 51 at N = 1e5
   against 32 at 1e4, with the correction 32; two-level inner iterations 63 -> 38).
 
+Recovery ladder (`TerminalVelocitySolver.solve`, mobility form; ``-fb_recovery 0`` turns it
+off): an answer is accepted only if its *true* residual ||b - A z|| (one extra apply of A)
+meets the target rtol ||b||.  Otherwise, in order, each rung counted in
+``info["recoveries"]`` and logged (warning, rank 0) with the reason:
+
+  "refine"      the same KSP once more from its answer (only when the KSP reported convergence
+                but the true residual missed the target: GMRES's recursive residual drifts from
+                the true one by ~eps ||A|| ||z||, and R_lub ~ 1/gap makes ||A|| ~ 1e10 at gaps
+                of 1e-11, measured: 2.2e-3 true against 2.0e-4 target after 69 iterations,
+                whatever the Gram-Schmidt variant; 4-11 more iterations close it)
+  "zero_guess"  the same KSP from z = 0 (only when a warm-start guess was used and the KSP failed)
+  "exact_pc"    GMRES (prefix ``fb_recovery_``) from the best z so far, restart RECOVERY_RESTART,
+                Gram-Schmidt refined where needed, ASM with exact subdomain LU of K (ILU(2)
+                above EXACT_RECOVERY_MAX_N spheres)
+  "dense"       the dense direct solve (`dense_terminal_velocity`) up to DENSE_RECOVERY_MAX_N
+                spheres, accepted if Cholesky succeeds and R_mm V = rhs holds to rtol
+
+If every rung fails, SolverError carries the last KSP reason, the iterations of all attempts
+and the true residual.
+
 Dense direct path (small N, test oracle): dense Ewald M_inf, dense R_lub,
 R = M^-1 + R_lub, Cholesky of R_mm.
 """
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -62,6 +84,8 @@ from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
 from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
+
+log = logging.getLogger(__name__)
 
 #: `method="auto"` uses the dense direct path up to this many spheres.
 #: Measured (1 rank, phi 0.2, tol 1e-6): direct / fast seconds per solve
@@ -136,6 +160,28 @@ LONG_WAVE_MIN_N = 50000
 #: Measured at N = 1e5 (phi 0.3, tol 1e-4, 2 ranks, accurate rc 8.3): shared list search 1.8 s
 #: + BAIJ assembly 6.1 s, SpMV 0.20 s; own chunked SBAIJ assembly 3.6 s, SpMV 0.10 s.
 SHARED_PAIRS_MAX_N = 2000
+#: Below this many spheres (and without the two-level preconditioner or the long-wave
+#: correction) K's ASM subdomains are factored exactly (LU) instead of by ILU(0).  Why: at the
+#: gaps a settled or channelling thesis cell reaches (1e-10 - 1e-8 a, K entries up to 1e8)
+#: ILU(0) drops fill of the size of the lubrication stiffness.  Measured on the state that broke
+#: down (St = 0.3, u_inf = 0.3, t = 19.8, min gap 1.06e-10; tests/data/breakdown_thesis_cell.npz):
+#: eigenvalues of P^-1 K with P = ASM/ILU(0) from 0.013 to 121, 3 of them with negative real
+#: part (||P^-1 K - I|| = 1.4e3); ILU(1) 0.27-1.77; ILU(2) 0.99-1.01; LU 1.  GMRES iterations
+#: ILU(0) / ILU(1) / ILU(2) / LU: breakdown at 200-600 / 85 / 64 / 63 (1 and 2 ranks alike).
+#: On the issue-16 state (St = 1, t = 36.1, min gap 5.6e-8; factored in the layout order of
+#: that time) ILU(0) 0.14-3.0, breakdown at 400; LU 60 iterations.  On beds where ILU(0) works
+#: LU needs the same iterations (cli-settled bed 71 / 70, settled_thesis_cell 57 / 57) at the same
+#: cost per solve (0.08-0.19 s, noise of the shared machine).  Beyond this size the fill of an
+#: exact factorisation is not measured here; ILU(0) stays, and the ladder's "exact_pc" covers it.
+EXACT_PC_MAX_N = 1000
+#: recovery ladder (see the module docstring): the "exact_pc" rung's GMRES restart (vectors are
+#: allocated as needed), LU subdomains up to EXACT_RECOVERY_MAX_N spheres (ILU(2) above), and
+#: the dense rung up to DENSE_RECOVERY_MAX_N spheres (the thesis cells, 260-276 spheres; the dense
+#: Ewald oracle costs 26 s per solve at N = 266 on this machine, ~N^2 beyond: a last resort)
+RECOVERY_RESTART = 500
+EXACT_RECOVERY_MAX_N = 20000
+DENSE_RECOVERY_MAX_N = 300
+RECOVERY_RUNGS = ("refine", "zero_guess", "exact_pc", "dense")
 PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
@@ -232,13 +278,17 @@ class TerminalVelocitySolver:
     long_wave_modes : n2 of the long-wave correction (0 = off; default LONG_WAVE_MODES from
         LONG_WAVE_MIN_N spheres on, else 0); ``-fb_pc_long_wave_modes`` overrides
     inner_recip : like ``recip``, for the inner far field (`take_inner_reciprocal`)
+    recovery : climb the recovery ladder (module docstring) when a solve misses its target
+        (default True; ``-fb_recovery 0|1`` overrides)
+    dense_recovery_max_n : largest N for the ladder's dense rung (default DENSE_RECOVERY_MAX_N;
+        0 disables the rung)
     """
 
     def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
                  hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
                  max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
                  recip=None, preconditioner="auto", inner_far_tol=None, long_wave_modes=None,
-                 inner_recip=None):
+                 inner_recip=None, recovery=True, dense_recovery_max_n=None):
         if formulation not in FORMULATIONS:
             raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
         if hydrodynamics not in HYDRODYNAMICS:
@@ -291,6 +341,17 @@ class TerminalVelocitySolver:
         self.vecs = []
         self.inner_its = 0
         self._rlub_rows = self._positions = None   # R_lub's block rows, kept for `_bt_modes`
+        # recovery ladder: the global positions (every rank holds them) for the dense rung, its
+        # own KSP built on first need, and the PETSc option defaults applied at KSP set-up
+        self._x_global = positions
+        self.max_iterations = int(max_iterations)
+        opts = PETSc.Options(prefix)
+        self.recovery = opts.getBool("recovery", bool(recovery))
+        self.dense_recovery_max_n = int(DENSE_RECOVERY_MAX_N if dense_recovery_max_n is None
+                                        else dense_recovery_max_n)
+        self._rksp = None
+        self._ksp_ready = False
+        self._setup_defaults = {}
         if hydrodynamics == "stokes_drag":
             self.setup_time = time.perf_counter() - t0
             return
@@ -467,6 +528,10 @@ class TerminalVelocitySolver:
             opts.setValue(prefix + "pc_asm_overlap", 2)
         if self.long_wave_modes <= 0:
             ksp.getPC().setType(PETSc.PC.Type.ASM)
+            if not self.two_level and self.layout.n_global < EXACT_PC_MAX_N:
+                # exact subdomain factorisation (EXACT_PC_MAX_N: ILU(0) of K turns indefinite
+                # at gaps ~1e-10); applied at set-up unless -<prefix>sub_pc_type is given
+                self._setup_defaults = {prefix + "sub_pc_type": "lu"}
             return
         near = PETSc.PC().create(comm=self.comm)
         near.setOptionsPrefix(prefix)
@@ -606,48 +671,11 @@ class TerminalVelocitySolver:
             else:
                 b.getArray()[:] = lay.local_from_global(F).reshape(-1)
             self.inner_its = 0
-            use_guess = guess is not None and self.formulation == "mobility"
-            rtol = self.ksp_rtol
-            rhs, done = b, False
-            if use_guess:
-                # Solve for the correction d of the guess z0, A d = r0 = b - A z0, to the
-                # residual target of the full problem, rtol ||b||.  Near contact a guess that is
-                # off by little in V has a huge residual (R_lub ~ 1/gap: 1e5 ||b|| at gaps of
-                # 1e-7 in a bed at rest, where PETSc's divergence test stopped the solve at
-                # iteration 0); a guess no better than zero is dropped, and one that already
-                # meets the target costs no Krylov iteration (nor a preconditioner set-up).
-                z.getArray()[:] = lay.local_from_global(np.asarray(guess, float)).reshape(-1)
-                r0 = lay.create_vec()
-                self.op.mult(z, r0)
-                r0.aypx(-1.0, b)
-                rn, bn = r0.norm(), b.norm()
-                if not (rn < bn):
-                    z.set(0.0)
-                    r0.destroy()
-                elif rn <= rtol * bn:
-                    r0.destroy()
-                    done = True
-                    reason, its, res = "CONVERGED_GUESS", 0, rn
-                else:
-                    rhs = r0
-                    rtol = rtol * bn / rn
-            if not done:
-                d = z.duplicate() if rhs is not b else z
-                self.ksp.setTolerances(rtol=rtol)
-                self.ksp.setInitialGuessNonzero(False)
-                self.ksp.solve(rhs, d)
-                reason = self.ksp.getConvergedReason()
-                its = self.ksp.getIterationNumber()
-                res = self.ksp.getResidualNorm()
-                if d is not z:
-                    z.axpy(1.0, d)
-                    d.destroy()
-                    rhs.destroy()
-            if not isinstance(reason, str) and reason < 0:
-                raise SolverError(
-                    f"terminal-velocity solve did not converge: reason {_reason_name(reason)} after "
-                    f"{its} iterations (residual {res:.3e}, rtol {self.solver_tol:.1e}); try "
-                    "-fb_ksp_max_it, -fb_pc_type lu, or a larger tol", _reason_name(reason), its, res)
+            if self.formulation == "mobility":
+                reason, its, res, extra = self._solve_mobility(b, z, guess, F, u_inf)
+                info.update(extra)
+            else:
+                reason, its, res = self._solve_nested(b, z)
             zg = lay.global_from_vec(z)
         finally:
             b.destroy()
@@ -663,6 +691,241 @@ class TerminalVelocitySolver:
                     solve_time=time.perf_counter() - t0, setup_time=self.setup_time)
         return V[mob], info
 
+    # -- the Krylov solve and its recovery ladder -----------------------------------------
+
+    def _set_up(self, ksp, defaults):
+        """``ksp.setUp()`` with ``defaults`` ({option: value}) in the PETSc options database for
+        the set-up only (the ASM subdomain solvers read their options there), each unless the
+        user gave it; an explicit ``-<prefix>sub_pc_factor_levels`` also keeps ILU.  The defaults
+        depend on N, so they must not stay in the database for later solvers."""
+        opts = PETSc.Options()
+        added = []
+        for k, v in defaults.items():
+            if opts.hasName(k) or (k.endswith("sub_pc_type") and
+                                   opts.hasName(k[:-len("type")] + "factor_levels")):
+                continue
+            opts.setValue(k, v)
+            added.append(k)
+        try:
+            ksp.setUp()
+        finally:
+            for k in added:
+                opts.delValue(k)
+
+    def _true_residual(self, b, z, r):
+        """r = b - A z (work vector r); returns ||r|| (collective, the same on every rank)."""
+        self.op.mult(z, r)
+        r.aypx(-1.0, b)
+        return r.norm()
+
+    def _krylov(self, ksp, b, z, target):
+        """Improve z in place by one KSP solve of the correction, A d = b - A z, to the absolute
+        target ||b - A (z + d)|| <= target.  Returns (reason, iterations, true residual of the new
+        z).  Solving for the correction keeps the target that of the full problem: near contact a
+        guess a little off in V has a residual ~1e5 ||b|| (R_lub ~ 1/gap), and PETSc's divergence
+        test would stop a solve from it at iteration 0 (DIVERGED_DTOL)."""
+        r = z.duplicate()
+        d = z.duplicate()
+        try:
+            rn = self._true_residual(b, z, r)
+            if rn <= target:
+                return "CONVERGED_GUESS", 0, rn
+            if not self._ksp_ready and ksp is self.ksp:
+                self._set_up(ksp, self._setup_defaults)
+                self._ksp_ready = True
+            ksp.setTolerances(rtol=target / rn)
+            ksp.setInitialGuessNonzero(False)
+            ksp.solve(r, d)
+            reason, its = ksp.getConvergedReason(), ksp.getIterationNumber()
+            z.axpy(1.0, d)
+            # the answer's own residual: GMRES's recursion estimate drifts from it when the
+            # Arnoldi basis loses orthogonality (what PETSc's restart check calls a breakdown)
+            rt = self._true_residual(b, z, r)
+            return reason, its, rt
+        finally:
+            r.destroy()
+            d.destroy()
+
+    def _recovery_ksp(self):
+        """The "exact_pc" rung's KSP (prefix ``<prefix>recovery_``), built on first need: GMRES
+        on A with restart RECOVERY_RESTART, classical Gram-Schmidt refined where needed, ASM
+        (overlap 2) of K with exact LU subdomains (ILU(2) above EXACT_RECOVERY_MAX_N spheres)."""
+        if self._rksp is None:
+            pre = self.ksp_prefix + "recovery_"
+            ksp = PETSc.KSP().create(comm=self.comm)
+            ksp.setOptionsPrefix(pre)
+            ksp.setType(PETSc.KSP.Type.GMRES)
+            ksp.setGMRESRestart(min(RECOVERY_RESTART, self.max_iterations))
+            ksp.setPCSide(PETSc.PC.Side.RIGHT)
+            ksp.setOperators(self.op, self.pcmat)
+            ksp.getPC().setType(PETSc.PC.Type.ASM)
+            ksp.setTolerances(rtol=self.ksp_rtol, atol=1e-50, max_it=self.max_iterations)
+            defaults = {pre + "pc_asm_overlap": 2,
+                        pre + "ksp_gmres_cgs_refinement_type": "refine_ifneeded"}
+            if self.layout.n_global <= EXACT_RECOVERY_MAX_N:
+                defaults[pre + "sub_pc_type"] = "lu"
+            else:
+                defaults[pre + "sub_pc_factor_levels"] = 2
+            opts = PETSc.Options()
+            added = [k for k in defaults if not opts.hasName(k)]
+            for k in added:
+                opts.setValue(k, defaults[k])
+            try:
+                ksp.setFromOptions()
+                ksp.setUp()
+            finally:
+                for k in added:
+                    opts.delValue(k)
+            self._rksp = ksp
+        return self._rksp
+
+    def _dense_rung(self, b, z, F, u_inf):
+        """The dense direct solve into z; returns (reason, relative residual of R_mm V = rhs).
+        Computed on rank 0 and broadcast, so every rank holds the same bits."""
+        mpi = self.comm.tompi4py()
+        out = None
+        if mpi.Get_rank() == 0:
+            try:
+                Vm, Ff, rel = dense_terminal_velocity(
+                    self._x_global, self.box, F[~self.fixed], self.fixed, u_inf,
+                    lubrication=self.lubrication, hydrodynamics=self.hydrodynamics,
+                    lub_cutoff=self.lub_cutoff, return_residual=True)
+                zg = np.zeros((self.layout.n_global, 3))
+                zg[~self.fixed] = Vm
+                zg[self.fixed] = Ff
+                out = ("DENSE", zg, rel)
+            except SolverError as e:
+                out = (e.reason or "DENSE_FAILED", None, float("inf"))
+        reason, zg, rel = mpi.bcast(out, root=0)
+        if zg is not None:
+            z.getArray()[:] = self.layout.local_from_global(zg).reshape(-1)
+        return reason, rel
+
+    def _solve_mobility(self, b, z, guess, F, u_inf):
+        """z = A^-1 b to the true residual rtol ||b||, from ``guess`` (N, 3) or zero, with the
+        recovery ladder.  Returns (reason, iterations of all attempts, true residual, extra info)."""
+        lay = self.layout
+        bn = b.norm()
+        target = self.ksp_rtol * bn
+        used_guess = False
+        if guess is not None:
+            z.getArray()[:] = lay.local_from_global(np.asarray(guess, float)).reshape(-1)
+            r = z.duplicate()
+            rn = self._true_residual(b, z, r)
+            r.destroy()
+            if rn < bn:
+                used_guess = True
+            else:
+                z.set(0.0)                  # a guess no better than zero is dropped
+        attempts = []
+
+        def record(rung, reason, its, res):
+            name = reason if isinstance(reason, str) else _reason_name(reason)
+            ok = (np.isfinite(res) and res <= target and
+                  (isinstance(reason, str) or reason > 0))
+            attempts.append(dict(rung=rung, reason=name, iterations=int(its), residual=float(res),
+                                 accepted=bool(ok)))
+            return ok
+
+        reason, its, res = self._krylov(self.ksp, b, z, target)
+        ok = record("default", reason, its, res)
+        total_its = its
+        krylov_reason = reason
+        recoveries = {}
+        if not ok and self.recovery:
+            best = z.copy() if np.isfinite(res) and res < bn else None
+            best_res = res if best is not None else bn
+            rungs = []
+            converged = isinstance(reason, str) or reason > 0
+            if converged and np.isfinite(res):
+                # GMRES's recursive residual met the target, the true one did not: the two
+                # decouple by ~eps ||A|| ||z|| (R_lub ~ 1/gap: gaps of 1e-11 put that near the
+                # target); a correction solve from the answer, with its true residual, closes it
+                rungs.append("refine")
+            if used_guess and not converged:
+                rungs.append("zero_guess")
+            rungs.append("exact_pc")
+            if 0 < lay.n_global <= self.dense_recovery_max_n:
+                rungs.append("dense")
+            for rung in rungs:
+                prev = attempts[-1]
+                if self.comm.getRank() == 0:
+                    log.warning("terminal-velocity solve: %s attempt failed (%s after %d iterations, "
+                                "true residual %.3e, target %.3e); recovery: %s", prev["rung"],
+                                prev["reason"], prev["iterations"], prev["residual"], target, rung)
+                recoveries[rung] = recoveries.get(rung, 0) + 1
+                if rung == "refine":
+                    reason, its, res = self._krylov(self.ksp, b, z, target)
+                elif rung == "zero_guess":
+                    z.set(0.0)
+                    reason, its, res = self._krylov(self.ksp, b, z, target)
+                elif rung == "exact_pc":
+                    if best is not None:
+                        best.copy(z)
+                    else:
+                        z.set(0.0)
+                    reason, its, res = self._krylov(self._recovery_ksp(), b, z, target)
+                else:
+                    reason, rel = self._dense_rung(b, z, F, u_inf)
+                    its = 0
+                    if reason == "DENSE":
+                        # accepted on the dense system's own residual; the fast operator's
+                        # residual of the exact answer is ~ its far-field error, recorded
+                        r = z.duplicate()
+                        res = self._true_residual(b, z, r)
+                        r.destroy()
+                        ok = rel <= self.ksp_rtol
+                        attempts.append(dict(rung=rung, reason=reason, iterations=0,
+                                             residual=float(res), dense_residual=float(rel),
+                                             accepted=bool(ok)))
+                        if ok:
+                            reason = "CONVERGED_DENSE"
+                            break
+                    else:
+                        attempts.append(dict(rung=rung, reason=reason, iterations=0,
+                                             residual=float("inf"), accepted=False))
+                    continue
+                total_its += its
+                krylov_reason = reason
+                ok = record(rung, reason, its, res)
+                if ok:
+                    break
+                if np.isfinite(res) and res < best_res:
+                    if best is None:
+                        best = z.copy()
+                    else:
+                        z.copy(best)
+                    best_res = res
+            if best is not None:
+                best.destroy()
+        if not ok:
+            tried = "; ".join(f"{a['rung']}: {a['reason']} after {a['iterations']} iterations, "
+                              f"true residual {a['residual']:.3e}" for a in attempts)
+            name = krylov_reason if isinstance(krylov_reason, str) else _reason_name(krylov_reason)
+            raise SolverError(
+                f"terminal-velocity solve did not converge: reason {name} after {total_its} "
+                f"iterations (true residual {attempts[-1]['residual']:.3e}, target {target:.3e} = "
+                f"rtol {self.ksp_rtol:.1e} x ||b||); attempts: {tried}; try -fb_ksp_max_it, "
+                "-fb_pc_type lu, or a larger tol", name, int(total_its), attempts[-1]["residual"])
+        return reason, total_its, res, dict(recoveries=recoveries, attempts=attempts,
+                                            guess_used=used_guess,
+                                            true_residual=float(res), residual_target=float(target))
+
+    def _solve_nested(self, b, z):
+        """The nested formulation (CG on M^-1 + R_lub; no recovery ladder)."""
+        self.ksp.setTolerances(rtol=self.ksp_rtol)
+        self.ksp.setInitialGuessNonzero(False)
+        self.ksp.solve(b, z)
+        reason = self.ksp.getConvergedReason()
+        its = self.ksp.getIterationNumber()
+        res = self.ksp.getResidualNorm()
+        if reason < 0:
+            raise SolverError(
+                f"terminal-velocity solve did not converge: reason {_reason_name(reason)} after "
+                f"{its} iterations (residual {res:.3e}, rtol {self.solver_tol:.1e}); try "
+                "-fb_ksp_max_it, -fb_pc_type lu, or a larger tol", _reason_name(reason), its, res)
+        return reason, its, res
+
     def take_reciprocal(self):
         """Hand the reciprocal-space operator (FFT plans) to the caller, who destroys it, for
         reuse by the next solver (``recip=``); None if this solver has no far field."""
@@ -674,7 +937,8 @@ class TerminalVelocitySolver:
         return None if self.far_inner is None else self.far_inner.release_recip()
 
     def destroy(self):
-        for obj in [self.ksp, self.inner, getattr(self, "op", None), self.op_inner,
+        for obj in [self.ksp, getattr(self, "_rksp", None), self.inner, getattr(self, "op", None),
+                    self.op_inner,
                     getattr(self, "pcmat", None), self.rlub] + self.near_pcs + self.vecs:
             if obj is not None:
                 obj.destroy()
@@ -682,14 +946,17 @@ class TerminalVelocitySolver:
             if far is not None:
                 far.destroy()
         self.vecs = []
+        self._rksp = None
         self._rlub_rows = self._positions = None
 
 
 def dense_terminal_velocity(positions, box: Box, forces_mobile, fixed, u_inf, *, lubrication=True,
-                            hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF):
+                            hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF,
+                            return_residual=False):
     """Dense direct solve (the oracle): R = M^-1 + R_lub, Cholesky of R_mm.
 
-    Returns (V_m (N_m, 3), F_f (N_f, 3)).
+    Returns (V_m (N_m, 3), F_f (N_f, 3)), and with ``return_residual`` also the relative
+    residual ||R_mm V_m - rhs|| / ||rhs|| of the Cholesky solve (round-off x condition).
     """
     N = positions.shape[0]
     fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
@@ -713,13 +980,16 @@ def dense_terminal_velocity(positions, box: Box, forces_mobile, fixed, u_inf, *,
         raise SolverError(f"dense direct solve: R_mm is not positive definite to round-off ({e}); "
                           "gaps this small need method='fast'", "CHOLESKY_FAILED", 0) from e
     Ff = R[np.ix_(f, m)] @ Vm - RU[f]
+    if return_residual:
+        rel = float(np.linalg.norm(R[np.ix_(m, m)] @ Vm - rhs) / max(np.linalg.norm(rhs), 1e-300))
+        return Vm.reshape(-1, 3), Ff.reshape(-1, 3), rel
     return Vm.reshape(-1, 3), Ff.reshape(-1, 3)
 
 
 def terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0.0, 0.0, 0.0),
                       lubrication=True, lub_cutoff=None, tol=1e-6, method="auto", comm=None,
                       return_info=False, hydrodynamics="full", formulation="mobility",
-                      solver_tol=None, max_iterations=1000):
+                      solver_tol=None, max_iterations=1000, recovery=True):
     """Terminal (Stokesian) velocities V of the mobile spheres, (N_mobile, 3) float64.
 
     Parameters
@@ -736,7 +1006,8 @@ def terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0.0, 0.
     method : "fast" (distributed Krylov), "direct" (dense Cholesky), "auto"
     comm : MPI communicator (mpi4py or petsc4py), default PETSc.COMM_WORLD
     return_info : also return a dict: iterations, residual, reason, parameters,
-        ``fixed_forces`` (N_fixed, 3): the forces that hold the fixed spheres
+        ``fixed_forces`` (N_fixed, 3): the forces that hold the fixed spheres, ``recoveries``
+    recovery : climb the recovery ladder when the Krylov solve fails (`TerminalVelocitySolver`)
 
     Global arrays in on every rank, the global result on every rank.
     """
@@ -784,7 +1055,7 @@ def terminal_velocity(positions, box, *, forces=None, fixed=None, u_inf=(0.0, 0.
     s = TerminalVelocitySolver(comm, x, b, fixed_mask, lubrication=lubrication,
                                hydrodynamics=hydrodynamics, lub_cutoff=lub_cutoff, tol=tol,
                                solver_tol=solver_tol, max_iterations=max_iterations,
-                               formulation=formulation)
+                               formulation=formulation, recovery=recovery)
     try:
         V, info = s.solve(Fm, u)
     finally:

@@ -171,6 +171,7 @@ class Simulation:
         self.collisions = bool(ph.collisions)
         self.u_inf = np.array([0.0, 0.0, float(ph.u_inf)])
         self.total_solves = 0
+        self.recoveries: dict[str, int] = {}  # solver recovery rungs used, summed over the run
         if scene.solver.options.strip():
             PETSc.Options().insertString(scene.solver.options)
         if state is None:
@@ -295,6 +296,8 @@ class Simulation:
                 s.destroy()
             self._guess = info.get("solution")
             its, res = int(info["iterations"]), float(info["residual"])
+            for rung, n in info.get("recoveries", {}).items():
+                self.recoveries[rung] = self.recoveries.get(rung, 0) + n
         self._its += its
         self._res = res
         self.total_solves += 1

@@ -193,8 +193,9 @@ def test_touching_fixed_spheres_and_strong_inflow():
 
 def test_failed_solve_reports_reason():
     x = config_with_close_pair(30, (12.0, 12.0, 12.0), 1, 1e-3)
+    # without the recovery ladder the KSP's failure is reported as it is
     with pytest.raises(fb.SolverError, match="DIVERGED_MAX_IT") as e:
-        terminal_velocity(x, 12.0, tol=1e-10, method="fast", max_iterations=2)
+        terminal_velocity(x, 12.0, tol=1e-10, method="fast", max_iterations=2, recovery=False)
     assert e.value.iterations == 2 and e.value.reason == "DIVERGED_MAX_IT"
 
 
