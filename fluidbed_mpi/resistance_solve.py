@@ -182,6 +182,10 @@ RECOVERY_RESTART = 500
 EXACT_RECOVERY_MAX_N = 20000
 DENSE_RECOVERY_MAX_N = 300
 RECOVERY_RUNGS = ("refine", "zero_guess", "exact_pc", "dense")
+#: the "refine" rung is repeated (iterative refinement with the KSP of the attempt before) while
+#: a round cuts the best true residual by REFINE_GAIN, at most REFINE_MAX_ROUNDS times a solve
+REFINE_GAIN = 0.5
+REFINE_MAX_ROUNDS = 4
 PRECONDITIONERS = ("auto", "near_field", "two_level")
 METHODS = ("fast", "direct", "auto")
 FORMULATIONS = ("mobility", "nested")
@@ -835,19 +839,20 @@ class TerminalVelocitySolver:
         if not ok and self.recovery:
             best = z.copy() if np.isfinite(res) and res < bn else None
             best_res = res if best is not None else bn
-            rungs = []
+            rungs = []                      # (rung, its KSP or None), in order
             converged = isinstance(reason, str) or reason > 0
             if converged and np.isfinite(res):
                 # GMRES's recursive residual met the target, the true one did not: the two
                 # decouple by ~eps ||A|| ||z|| (R_lub ~ 1/gap: gaps of 1e-11 put that near the
                 # target); a correction solve from the answer, with its true residual, closes it
-                rungs.append("refine")
+                rungs.append(("refine", self.ksp))
             if used_guess and not converged:
-                rungs.append("zero_guess")
-            rungs.append("exact_pc")
+                rungs.append(("zero_guess", self.ksp))
+            rungs.append(("exact_pc", None))
             if 0 < lay.n_global <= self.dense_recovery_max_n:
-                rungs.append("dense")
-            for rung in rungs:
+                rungs.append(("dense", None))
+            while rungs:
+                rung, rksp = rungs.pop(0)
                 prev = attempts[-1]
                 if self.comm.getRank() == 0:
                     log.warning("terminal-velocity solve: %s attempt failed (%s after %d iterations, "
@@ -855,16 +860,17 @@ class TerminalVelocitySolver:
                                 prev["reason"], prev["iterations"], prev["residual"], target, rung)
                 recoveries[rung] = recoveries.get(rung, 0) + 1
                 if rung == "refine":
-                    reason, its, res = self._krylov(self.ksp, b, z, target)
+                    reason, its, res = self._krylov(rksp, b, z, target)
                 elif rung == "zero_guess":
                     z.set(0.0)
-                    reason, its, res = self._krylov(self.ksp, b, z, target)
+                    reason, its, res = self._krylov(rksp, b, z, target)
                 elif rung == "exact_pc":
                     if best is not None:
                         best.copy(z)
                     else:
                         z.set(0.0)
-                    reason, its, res = self._krylov(self._recovery_ksp(), b, z, target)
+                    rksp = self._recovery_ksp()
+                    reason, its, res = self._krylov(rksp, b, z, target)
                 else:
                     reason, rel = self._dense_rung(b, z, F, u_inf)
                     its = 0
@@ -890,12 +896,19 @@ class TerminalVelocitySolver:
                 ok = record(rung, reason, its, res)
                 if ok:
                     break
+                gained = np.isfinite(res) and res < REFINE_GAIN * best_res
                 if np.isfinite(res) and res < best_res:
                     if best is None:
                         best = z.copy()
                     else:
                         z.copy(best)
                     best_res = res
+                if ((isinstance(reason, str) or reason > 0) and gained
+                        and recoveries.get("refine", 0) < REFINE_MAX_ROUNDS):
+                    # iterative refinement: each correction solve cut the true residual by
+                    # 20-100x at gaps of 1e-14 (4.3 -> 0.23 -> 2.7e-3, measured); go on with the
+                    # same KSP while it pays, before a stronger (dearer) rung
+                    rungs.insert(0, ("refine", rksp))
             if best is not None:
                 best.destroy()
         if not ok:
