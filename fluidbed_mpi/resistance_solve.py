@@ -722,16 +722,20 @@ class TerminalVelocitySolver:
         r.aypx(-1.0, b)
         return r.norm()
 
-    def _krylov(self, ksp, b, z, target):
+    def _krylov(self, ksp, b, z, target, r0=None):
         """Improve z in place by one KSP solve of the correction, A d = b - A z, to the absolute
         target ||b - A (z + d)|| <= target.  Returns (reason, iterations, true residual of the new
         z).  Solving for the correction keeps the target that of the full problem: near contact a
         guess a little off in V has a residual ~1e5 ||b|| (R_lub ~ 1/gap), and PETSc's divergence
-        test would stop a solve from it at iteration 0 (DIVERGED_DTOL)."""
-        r = z.duplicate()
+        test would stop a solve from it at iteration 0 (DIVERGED_DTOL).  ``r0``: (vector b - A z,
+        its norm) when the caller has it (saves an apply of A); the vector is taken over."""
         d = z.duplicate()
-        try:
+        if r0 is None:
+            r = z.duplicate()
             rn = self._true_residual(b, z, r)
+        else:
+            r, rn = r0
+        try:
             if rn <= target:
                 return "CONVERGED_GUESS", 0, rn
             if not self._ksp_ready and ksp is self.ksp:
@@ -742,8 +746,8 @@ class TerminalVelocitySolver:
             ksp.solve(r, d)
             reason, its = ksp.getConvergedReason(), ksp.getIterationNumber()
             z.axpy(1.0, d)
-            # the answer's own residual: GMRES's recursion estimate drifts from it when the
-            # Arnoldi basis loses orthogonality (what PETSc's restart check calls a breakdown)
+            # the answer's own residual: GMRES's recursive estimate drifts from it by ~eps ||A||
+            # ||z|| (R_lub ~ 1/gap; PETSc's restart check calls a large drift a breakdown)
             rt = self._true_residual(b, z, r)
             return reason, its, rt
         finally:
@@ -812,15 +816,20 @@ class TerminalVelocitySolver:
         bn = b.norm()
         target = self.ksp_rtol * bn
         used_guess = False
+        r0 = None
         if guess is not None:
             z.getArray()[:] = lay.local_from_global(np.asarray(guess, float)).reshape(-1)
             r = z.duplicate()
             rn = self._true_residual(b, z, r)
-            r.destroy()
             if rn < bn:
                 used_guess = True
+                r0 = (r, rn)
             else:
+                r.destroy()
                 z.set(0.0)                  # a guess no better than zero is dropped
+        if r0 is None:
+            r = b.copy()                    # z = 0: the residual is b itself
+            r0 = (r, bn)
         attempts = []
 
         def record(rung, reason, its, res):
@@ -831,7 +840,7 @@ class TerminalVelocitySolver:
                                  accepted=bool(ok)))
             return ok
 
-        reason, its, res = self._krylov(self.ksp, b, z, target)
+        reason, its, res = self._krylov(self.ksp, b, z, target, r0)
         ok = record("default", reason, its, res)
         total_its = its
         krylov_reason = reason
