@@ -10,7 +10,8 @@ per solve at N = 266):
 * ``st1``: the issue's run (St = 1, u_inf = 0.3, settled start, t = 36.1, min gap 5.6e-8),
   reproduced with the code of commit 5fed70a (DIVERGED_BREAKDOWN after 400 iterations);
 * ``drift``: St = 0.1, u_inf = 0.05, min gap 1.4e-11: GMRES reports convergence but the
-  answer's true residual misses the target (docs/solver_benchmarks.md §10).
+  answer's true residual misses the target (docs/solver_benchmarks.md §10); ``drift2``: a later
+  solve of that run, 640x off.
 
 The fixed mask is shared (256 mobile first, then 10 fixed).
 """
@@ -186,5 +187,17 @@ def test_true_residual_drift_is_refined():
     assert first["reason"] == "CONVERGED_RTOL" and not first["accepted"]
     assert first["residual"] > info["residual_target"]
     assert info["recoveries"] == {"refine": 1}
+    assert info["true_residual"] <= info["residual_target"]
+    assert rel_err(V, Vd) < V_TOL
+
+
+def test_large_drift_is_refined_in_rounds():
+    # ``drift2``: St = 0.1, u_inf = 0.05, a later solve of the same run.  GMRES reports
+    # convergence with a true residual 0.14, 640x the target 2.3e-4; one refine round brings it
+    # to 2.4e-4 (still above), a second meets it: the refine rung repeats while it pays, and no
+    # dearer rung is needed.  Serial only, as test_true_residual_drift_is_refined.
+    V, info, Vd = _solve("drift2")
+    assert info["attempts"][0]["residual"] > 100 * info["residual_target"]
+    assert set(info["recoveries"]) == {"refine"} and info["recoveries"]["refine"] >= 2
     assert info["true_residual"] <= info["residual_target"]
     assert rel_err(V, Vd) < V_TOL
