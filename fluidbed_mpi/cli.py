@@ -306,7 +306,13 @@ def _solver_info(scene: Any, petsc_args: list[str], comm: Any) -> dict:
     from .resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE, derived_tolerances
     acc = scene.accuracy
     far_tol, info["krylov_rtol"] = derived_tolerances(acc.tol, acc.solver_tol)
-    info["ksp_defaults"] = ("gmres, restart 200, right-preconditioned; PC asm overlap 2, sub ILU(0) "
+    from .resistance_solve import EXACT_PC_MAX_N, TWO_LEVEL_MIN_N
+    n = scene.n_total
+    sub = (f"sub LU (N < {EXACT_PC_MAX_N})" if n < min(EXACT_PC_MAX_N, TWO_LEVEL_MIN_N) else
+           "sub ILU(0)" + (f", two-level FGMRES (N >= {TWO_LEVEL_MIN_N})" if n >= TWO_LEVEL_MIN_N
+                           else ""))
+    info["ksp_defaults"] = ("gmres, restart 200, right-preconditioned, true residual checked, "
+                            f"recovery ladder on (-fb_recovery 0 off); PC asm overlap 2, {sub} "
                             f"on K = (I + c R_lub) P_m - c_f P_f, c = {PC_MOBILITY_SCALE}, "
                             f"c_f = {PC_FIXED_SCALE} (prefix fb_; PETSc options override, "
                             "-fb_pc_mobility_scale / -fb_pc_fixed_scale for c / c_f)")
