@@ -288,8 +288,10 @@ def last_error_line(d: Path) -> str:
 
 def _summarize_function() -> Any:
     """``fluidbed_mpi.analysis.summarize`` if that module exists, else None."""
+    import importlib
     try:
-        from . import analysis  # optional: written by the analysis work (chapter 4 numbers)
+        # by module name (sys.modules first), so a test can stand in for the analysis
+        analysis = importlib.import_module(__name__.rpartition(".")[0] + ".analysis")
     except ImportError:
         return None
     return getattr(analysis, "summarize", None)
