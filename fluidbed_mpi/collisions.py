@@ -80,7 +80,6 @@ _PROJECTION_DRIFT = 0.5
 #: configuration), and its sweeps before the second phase is tried
 _PROJECTION_OMEGA = 1.0
 _PROJECTION_PHASE1_SWEEPS = 20000
-_DEBUG = False
 
 
 class CollisionError(RuntimeError):
@@ -393,6 +392,20 @@ def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps):
     return max_sweeps + 1
 
 
+def _without_contact_approach(x: np.ndarray, v: np.ndarray, box: Box, xf: np.ndarray,
+                              quasi2d: bool) -> np.ndarray:
+    """``v`` (N_m, 3) with the approaching normal part removed at every contact of the mobile
+    spheres at ``x`` (any periodic representative) among themselves and with the fixed ``xf``:
+    pairs closer than ``2 + 2 CONTACT_GAP`` (`_remove_approach`). Returns a new array."""
+    nm = x.shape[0]
+    x_all = np.ascontiguousarray(np.vstack([wrap(x, box), xf]))
+    pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
+    v_all = np.ascontiguousarray(np.vstack([v, np.zeros((xf.shape[0], 3))]))
+    _remove_approach(x_all, v_all, nm, pi, pj, np.ascontiguousarray(shift),
+                     CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS)
+    return v_all[:nm].copy()
+
+
 def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
     """CSR list of the pairs of each mobile sphere (as i or as mobile j)."""
     ends = np.concatenate([pi, pj])
@@ -475,8 +488,6 @@ def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None 
         if status == 0 or sweeps_left <= 0:
             break
         if status == 2 or phase_left <= 0:
-            if _DEBUG:
-                print("phase", phase, "not converged after", int(counts[0]), "sweeps, worst", counts[2])
             if phase == len(phases) - 1:
                 break
             phase += 1
@@ -486,13 +497,7 @@ def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None 
             f"overlap projection: {int(counts[0])} sweeps did not separate every pair (largest "
             f"overlap left {counts[2]:.3g} a); lower time.max_displacement or time.dt")
     if cv is not None and nm:
-        xw = wrap(x, box)
-        x_all = np.ascontiguousarray(np.vstack([xw, xf]))
-        pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
-        c_all = np.ascontiguousarray(np.vstack([cv, np.zeros((xf.shape[0], 3))]))
-        _remove_approach(x_all, c_all, nm, pi, pj, np.ascontiguousarray(shift),
-                         CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS)
-        cv = c_all[:nm].copy()
+        cv = _without_contact_approach(x, cv, box, xf, quasi2d)
     if quasi2d:
         x[:, 1] = x0[:, 1]
     return x, cv, int(counts[1]), int(counts[0])
@@ -588,15 +593,9 @@ def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback):
     jiggle of ~CONTACT_GAP per step); then the positions ``x0 + w dt`` are projected onto the
     non-overlap set (`project_overlaps`), which catches the contacts made during the sub-step.
     """
-    nm = x0.shape[0]
-    if nm:
+    if x0.shape[0]:
         xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
-        x_all = np.ascontiguousarray(np.vstack([wrap(x0, box), xf]))
-        pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
-        w_all = np.ascontiguousarray(np.vstack([w, np.zeros((xf.shape[0], 3))]))
-        _remove_approach(x_all, w_all, nm, pi, pj, np.ascontiguousarray(shift),
-                         CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS)
-        w = w_all[:nm].copy()
+        w = _without_contact_approach(x0, w, box, xf, quasi2d)
     x1, cv, corrections, sweeps = project_overlaps(x0 + w * dt, box, x_fixed,
                                                    quasi2d=quasi2d, carried=carried)
     wv = (x1 - x0) / dt if dt > 0.0 else np.zeros_like(x0)
