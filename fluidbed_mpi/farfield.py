@@ -142,13 +142,24 @@ class FarFieldMobility:
         self.mat.setUp()
         self.setup_time = time.perf_counter() - t0
 
-    def update_positions(self, positions: np.ndarray):
-        """Re-assemble for new positions with the same layout and parameters."""
+    def update_positions(self, positions: np.ndarray, pairs=None):
+        """Re-assemble for new positions (N, 3) with the same layout and parameters: the
+        real-space matrix anew, the reciprocal operator's spreading moved (its FFT plans and
+        k-space multiplier kept); ``mat`` stays the same object.  ``pairs`` as in the
+        constructor."""
         self.m_real.destroy()
         self.x_local = self.layout.local_from_global(positions)
+        if not reciprocal_fits(self.recip, self.params, positions, self.box, self.planar):
+            # e.g. spheres that started in one plane (the planar operator) and left it
+            if self._own_recip:
+                self.recip.destroy()
+            self.recip = reciprocal_operator(self.layout.comm, self.box, self.params, positions,
+                                             self.planar)
+            self._own_recip = True
         self.recip.set_positions(self.x_local)
         self.m_real = assemble_real_space(self.layout, positions, self.box, self.params,
-                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_")
+                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_",
+                                          pairs=pairs)
 
     def apply_local(self, f_local: np.ndarray) -> np.ndarray:
         """Velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""

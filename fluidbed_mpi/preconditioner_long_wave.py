@@ -331,6 +331,8 @@ class LongWaveCorrection:
         self.near_pc = near_pc
         self.bt_mult = bt_mult
         self.bt_modes = bt_modes
+        self.box_lengths = box_lengths
+        self.n2 = n2
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
         self.storage = np.dtype(storage)
@@ -339,6 +341,14 @@ class LongWaveCorrection:
         self.Einv = None
         self.setup_time = 0.0            # seconds of the set-up beyond K's own (setUp)
         self.setup_times = {}
+
+    def update_positions(self, x_local, bt_modes=None):
+        """New owned centres (n_local, 3), same ranks and modes: the modes are re-evaluated and
+        the set-up is redone on the next apply (the caller resets ``near_pc`` with the new K)."""
+        self.Q, self.s = long_wave_modes(np.asarray(x_local, float), self.box_lengths, self.n2)
+        self.n_modes = self.Q.shape[1]
+        self.bt_modes = bt_modes
+        self.ZT = self.WT = self.Einv = None
 
     def setUp(self, pc=None):
         """Z = K^-1 Q, W = B^T Q and E^-1 = (S^-1 + W^T Z)^-1; once per configuration."""

@@ -160,6 +160,15 @@ LONG_WAVE_MIN_N = 50000
 #: Measured at N = 1e5 (phi 0.3, tol 1e-4, 2 ranks, accurate rc 8.3): shared list search 1.8 s
 #: + BAIJ assembly 6.1 s, SpMV 0.20 s; own chunked SBAIJ assembly 3.6 s, SpMV 0.10 s.
 SHARED_PAIRS_MAX_N = 2000
+#: The near-field preconditioner K holds R_lub only for pairs closer than PC_LUB_CUTOFF (centre
+#: distance, a; capped at lub_cutoff): K is there for the stiff ~1/gap near-contact terms, and
+#: the far tail of R_lub (~s^-4) does not change the iterations but fills K's factorisation.
+#: Measured (thesis cell, lub_cutoff 10, colliding bed from random placement, 1 rank, 50 steps,
+#: bench_thesis_step.py): GMRES iterations per solve 22.7 with K from every R_lub pair (88k
+#: nonzeros, exact-LU fill 260k) and 22.6 / 22.7 / 22.7 / 22.7 with K cut at 2.5 / 3 / 4 / 6;
+#: the LU factorisation was 12 ms of the 47 ms step.  4 = DEFAULT_LUB_CUTOFF leaves the
+#: large-N figures (lub_cutoff 4) unchanged.
+PC_LUB_CUTOFF = 4.0
 #: Below this many spheres (and without the two-level preconditioner or the long-wave
 #: correction) K's ASM subdomains are factored exactly (LU) instead of by ILU(0).  Why: at the
 #: gaps a settled or channelling thesis cell reaches (1e-10 - 1e-8 a, K entries up to 1e8)
@@ -203,13 +212,14 @@ class _MobilityFormOperator:
     """MatPython: z -> P_m z + M (R_lub P_m z - P_f z), with M the solver's accurate far field
     or, for the inner solve of the two-level preconditioner, its cheap one (``minf``)."""
 
-    def __init__(self, solver, minf=None):
+    def __init__(self, solver, which="accurate"):
         self.s = solver
-        self.minf = minf
+        self.which = which                       # "accurate" or "inner" (the cheap far field)
 
     def mult(self, A, z, y):
         s = self.s
-        minf = s.minf if self.minf is None else self.minf
+        # looked up at every apply: `TerminalVelocitySolver.update` may replace the far field
+        minf = s.far_inner.mat if self.which == "inner" else s.minf
         s._b_mult(z, s.t)                        # t = B z; leaves w = P_m z
         minf.mult(s.t, y)
         y.axpy(1.0, s.w)
@@ -284,6 +294,9 @@ class TerminalVelocitySolver:
     inner_recip : like ``recip``, for the inner far field (`take_inner_reciprocal`)
     recovery : climb the recovery ladder (module docstring) when a solve misses its target
         (default True; ``-fb_recovery 0|1`` overrides)
+    pc_lub_cutoff : centre-distance cut-off (a, > 2) of the R_lub inside the near-field
+        preconditioner K (default PC_LUB_CUTOFF, capped at lub_cutoff; ``-fb_pc_lub_cutoff``
+        overrides).  Changes the iterations, not the answer.
     dense_recovery_max_n : largest N for the ladder's dense rung (default DENSE_RECOVERY_MAX_N;
         0 disables the rung)
     """
@@ -292,12 +305,21 @@ class TerminalVelocitySolver:
                  hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
                  max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
                  recip=None, preconditioner="auto", inner_far_tol=None, long_wave_modes=None,
-                 inner_recip=None, recovery=True, dense_recovery_max_n=None):
+                 inner_recip=None, recovery=True, dense_recovery_max_n=None, pc_lub_cutoff=None):
         if formulation not in FORMULATIONS:
             raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
         if hydrodynamics not in HYDRODYNAMICS:
             raise InputError(f"hydrodynamics = {hydrodynamics!r}: allowed {HYDRODYNAMICS}")
         t0 = time.perf_counter()
+        # what `update` needs to rebuild this solver on a new layout
+        self._init_args = ((comm, None, box, fixed), dict(
+            lubrication=lubrication, hydrodynamics=hydrodynamics, lub_cutoff=lub_cutoff, tol=tol,
+            solver_tol=solver_tol, max_iterations=max_iterations, formulation=formulation,
+            prefix=prefix, ewald_overrides=ewald_overrides, preconditioner=preconditioner,
+            inner_far_tol=inner_far_tol, long_wave_modes=long_wave_modes, recovery=recovery,
+            dense_recovery_max_n=dense_recovery_max_n, pc_lub_cutoff=pc_lub_cutoff))
+        self.updates = 0                         # `update` calls
+        self.rebuilds = 0                        # ... of which rebuilt the solver on a new layout
         self.comm = _resolve_comm(comm)          # a PETSc Comm (an mpi4py one is wrapped)
         comm = self.comm
         self.box = box
@@ -312,6 +334,13 @@ class TerminalVelocitySolver:
             raise InputError("formulation = 'nested' supports mobile spheres only (fixed = None); "
                              "use formulation = 'mobility' with fixed spheres")
         self.lub_cutoff = float(lub_cutoff)
+        pcc = PC_LUB_CUTOFF if pc_lub_cutoff is None else float(pc_lub_cutoff)
+        pcc = PETSc.Options(prefix).getReal("pc_lub_cutoff", pcc)
+        if not (np.isfinite(pcc) and pcc > 2.0):
+            raise InputError(f"pc_lub_cutoff = {pcc}: must be > 2 (a centre distance in a; "
+                             f"the near-field preconditioner's lubrication cut-off)")
+        # only the mobility form's K; capped at lub_cutoff (K never has more pairs than R_lub)
+        self.pc_lub_cutoff = min(pcc, self.lub_cutoff) if formulation == "mobility" else self.lub_cutoff
         self.tol = float(tol)
         # the velocity error is ~ (condition of the preconditioned operator) x
         # the residual.  Measured error of V / tol against the dense solve (N = 40,
@@ -336,6 +365,8 @@ class TerminalVelocitySolver:
         self.far = None
         self.far_inner = None
         self.op_inner = None
+        self.pcmat = None
+        self._rlub_pc = None
         self.two_level = False
         self.inner_far_tol = None
         self.inner_params = None
@@ -364,41 +395,7 @@ class TerminalVelocitySolver:
         self._ewald_overrides = dict(ewald_overrides or {})
         self.params = choose_parameters(box.L, N, self.far_tol, **self._ewald_overrides)
         self._choose_preconditioner(preconditioner, inner_far_tol, long_wave_modes, N, box)
-        pairs = None
-        if self.lubrication:
-            # one neighbour search serves all short-ranged operators while the pair list is
-            # small; beyond SHARED_PAIRS_MAX_N spheres R_lub gets its own search to lub_cutoff
-            # and the real-space far fields their chunked, symmetric (SBAIJ) assembly
-            shared = N <= SHARED_PAIRS_MAX_N
-            cut = self.lub_cutoff
-            if shared:
-                cut = max(cut, self.params.real_cutoff,
-                          self.inner_params.real_cutoff if self.two_level else 0.0)
-            pairs = image_pairs(positions, box, cut, rows=lay.owned)
-            far_pairs = pairs if shared else None
-        else:
-            far_pairs = None
-        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
-        self.far = FarFieldMobility(lay, positions, box, self.params, prefix=prefix + "minf_",
-                                    pairs=far_pairs, recip=recip)
-        self.minf = self.far.mat
-        if self.two_level:
-            self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
-                                              prefix=prefix + "inner_minf_", pairs=far_pairs,
-                                              recip=inner_recip)
-        if self.lubrication:
-            # with the long-wave correction R_lub's block rows are kept until its set-up, which
-            # multiplies them with all the modes at once (`_bt_modes`)
-            out = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
-                                       prefix=prefix + "rlub_", pairs=pairs,
-                                       return_csr=self.long_wave_modes > 0)
-            if self.long_wave_modes > 0:
-                self.rlub, self._rlub_rows = out
-                self._positions = positions
-            else:
-                self.rlub = out
-        del pairs, far_pairs
-        # masks and work vectors
+        # masks and work vectors (fixed by the layout and the fixed set; kept by `update`)
         fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
         self.mask_f = lay.create_vec()
         self.mask_f.getArray()[:] = fm
@@ -406,16 +403,16 @@ class TerminalVelocitySolver:
         self.mask_m.getArray()[:] = 1.0 - fm
         self.w, self.g, self.t = lay.create_vec(), lay.create_vec(), lay.create_vec()
         self.vecs = [self.mask_f, self.mask_m, self.w, self.g, self.t]
+        self._assemble(positions, recip=recip, inner_recip=inner_recip)
         n, nl = 3 * N, 3 * lay.n_local
         if formulation == "mobility":
             self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_MobilityFormOperator(self),
                                                comm=comm)
             self.op.setUp()
-            self.pcmat = self._near_field_preconditioner_matrix()
             if self.two_level:
                 # inner: GMRES on the cheap operator A_c, preconditioned by K (ASM/ILU as below)
                 self.op_inner = PETSc.Mat().createPython(
-                    ((nl, n), (nl, n)), context=_MobilityFormOperator(self, self.far_inner.mat), comm=comm)
+                    ((nl, n), (nl, n)), context=_MobilityFormOperator(self, "inner"), comm=comm)
                 self.op_inner.setUp()
                 inner = PETSc.KSP().create(comm=comm)
                 inner.setOptionsPrefix(prefix + "inner_")
@@ -444,7 +441,6 @@ class TerminalVelocitySolver:
             self.op = PETSc.Mat().createPython(((nl, n), (nl, n)), context=_ResistanceOperator(self),
                                                comm=comm)
             self.op.setUp()
-            self.pcmat = self._near_field_preconditioner_matrix()
             inner = PETSc.KSP().create(comm=comm)
             inner.setOptionsPrefix(prefix + "inner_")
             inner.setType(PETSc.KSP.Type.CG)
@@ -469,6 +465,153 @@ class TerminalVelocitySolver:
         self.ksp = ksp
         self.ksp_rtol = ksp.getTolerances()[0]       # -fb_ksp_rtol wins over solver_tol
         self.setup_time = time.perf_counter() - t0
+
+    def _assemble(self, positions, recip=None, inner_recip=None):
+        """The position-dependent operators: one pair search, the far field(s) (`FarFieldMobility`,
+        new or `update_positions`), R_lub and the near-field preconditioner matrix K.
+
+        Called by the constructor and by `update`; the layout, the masks, the Krylov solvers
+        and the FFT plans are not touched.
+        """
+        lay, box = self.layout, self.box
+        N = positions.shape[0]
+        self._x_global = positions
+        pairs = far_pairs = None
+        if self.lubrication:
+            # one neighbour search serves all short-ranged operators while the pair list is
+            # small; beyond SHARED_PAIRS_MAX_N spheres R_lub gets its own search to lub_cutoff
+            # and the real-space far fields their chunked, symmetric (SBAIJ) assembly
+            shared = N <= SHARED_PAIRS_MAX_N
+            cut = self.lub_cutoff
+            if shared:
+                cut = max(cut, self.params.real_cutoff,
+                          self.inner_params.real_cutoff if self.two_level else 0.0)
+            pairs = image_pairs(positions, box, cut, rows=lay.owned)
+            far_pairs = pairs if shared else None
+        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
+        if self.far is None:
+            self.far = FarFieldMobility(lay, positions, box, self.params, prefix=self.ksp_prefix + "minf_",
+                                        pairs=far_pairs, recip=recip)
+        else:
+            self.far.update_positions(positions, pairs=far_pairs)
+        self.minf = self.far.mat
+        if self.two_level:
+            if self.far_inner is None:
+                self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
+                                                  prefix=self.ksp_prefix + "inner_minf_",
+                                                  pairs=far_pairs, recip=inner_recip)
+            else:
+                self.far_inner.update_positions(positions, pairs=far_pairs)
+        for name in ("rlub", "_rlub_pc", "pcmat"):
+            old = getattr(self, name, None)
+            if old is not None:
+                old.destroy()
+            setattr(self, name, None)
+        if self.lubrication:
+            # with the long-wave correction R_lub's block rows are kept until its set-up, which
+            # multiplies them with all the modes at once (`_bt_modes`)
+            out = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
+                                       prefix=self.ksp_prefix + "rlub_", pairs=pairs,
+                                       return_csr=self.long_wave_modes > 0)
+            if self.long_wave_modes > 0:
+                self.rlub, self._rlub_rows = out
+                self._positions = positions
+            else:
+                self.rlub = out
+            if self.pc_lub_cutoff < self.lub_cutoff:
+                # K's own, shorter-ranged R_lub (PC_LUB_CUTOFF): the stiff near-contact pairs
+                # that K is there for, at a fraction of the fill
+                self._rlub_pc = assemble_lubrication(lay, positions, box, self.pc_lub_cutoff,
+                                                     self.fixed, prefix=None, pairs=pairs)
+        del pairs, far_pairs
+        self.pcmat = self._near_field_preconditioner_matrix()
+        if self._rlub_pc is not None:
+            self._rlub_pc.destroy()
+            self._rlub_pc = None
+
+    def update(self, positions) -> None:
+        """Move the spheres to ``positions`` (N, 3), validated, same spheres and fixed set
+        (collective): the next `solve` is that of the new configuration.
+
+        Re-assembles what depends on the positions (pair list, real-space far field, the
+        reciprocal operator's spreading, R_lub, K) and resets the preconditioners, which set
+        up again on the next solve; keeps the layout, the work vectors, the Krylov solvers and
+        their options, and the FFT plans.  The answer is that of a new solver at ``positions``
+        to the solver tolerance (tests/test_solver_update.py); what it saves per step is
+        measured in docs/solver_benchmarks.md ("One solver per run").
+
+        The layout (which rank owns which sphere, in which order) is the one a new solver would
+        choose (`ParticleLayout.from_positions`), so that the answer is bit for bit a new
+        solver's and a run restarted from a checkpoint continues bit-identically: while every
+        rank owns as many spheres as before, the new order is taken over in place (masks
+        refilled; vectors and Krylov solvers keep their sizes); when a sphere changes slab (2 or
+        more ranks) the solver is rebuilt on the new layout, only the FFT plans kept.
+        ``self.updates`` counts the calls, ``self.rebuilds`` those rebuilds.
+        """
+        x = np.asarray(positions, dtype=np.float64)
+        if x.shape != (self.layout.n_global, 3):
+            raise InputError(f"positions: expected shape ({self.layout.n_global}, 3), got {x.shape}")
+        t0 = time.perf_counter()
+        self.updates += 1
+        if self.hydrodynamics == "stokes_drag":
+            self._x_global = x
+            return
+        lay = ParticleLayout.from_positions(self.comm, x, self.box.L)
+        if not np.array_equal(lay.offsets, self.layout.offsets):
+            self._rebuild(x)
+            self.setup_time = time.perf_counter() - t0
+            return
+        self._set_layout(lay)
+        self._assemble(x)
+        self._rebind_operators()
+        self.setup_time = time.perf_counter() - t0
+
+    def _set_layout(self, lay: ParticleLayout) -> None:
+        """Take over a layout with the same ownership ranges (sphere order within the ranks may
+        differ): the far fields follow it, the masks are refilled in its order."""
+        self.layout = lay
+        for far in (self.far, self.far_inner):
+            if far is not None:
+                far.layout = lay
+        fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
+        self.mask_f.getArray()[:] = fm
+        self.mask_m.getArray()[:] = 1.0 - fm
+
+    def _rebind_operators(self):
+        """After `_assemble`: hand the new K to every KSP and PC that uses it, and reset them so
+        that they factor it afresh on the next solve (PCASM keeps its overlapping subdomains
+        across a plain operator change, which would freeze the first step's neighbour graph)."""
+        for k, op in ((self.ksp, self.op), (self.inner if self.two_level else None, self.op_inner),
+                      (self._rksp, self.op)):
+            if k is None:
+                continue
+            k.getPC().reset()
+            k.setOperators(op, self.pcmat)
+        for near in self.near_pcs:
+            near.reset()
+            near.setOperators(self.pcmat, self.pcmat)
+        if self.long_wave is not None:
+            self.long_wave.update_positions(self.far.x_local,
+                                            bt_modes=self._bt_modes if self._rlub_rows else None)
+        self._ksp_ready = False
+
+    def _rebuild(self, positions):
+        """A new solver on a new layout in place of this one (the FFT plans reused)."""
+        recip, inner_recip = self.take_reciprocal(), self.take_inner_reciprocal()
+        args, kwargs = self._init_args
+        updates, rebuilds = self.updates, self.rebuilds
+        self.destroy()
+        self.__init__(args[0], positions, *args[2:], **dict(kwargs, recip=recip, inner_recip=inner_recip))
+        # the new far fields own the reused plans only if they fit; the others are freed here
+        for r in (recip, inner_recip):
+            if r is not None and r is not (self.far.recip if self.far else None) and \
+                    r is not (self.far_inner.recip if self.far_inner else None):
+                r.destroy()
+        if self.far is not None and recip is self.far.recip:
+            self.far._own_recip = True
+        if self.far_inner is not None and inner_recip is self.far_inner.recip:
+            self.far_inner._own_recip = True
+        self.updates, self.rebuilds = updates, rebuilds + 1
 
     def _choose_preconditioner(self, preconditioner, inner_far_tol, long_wave_modes, N, box):
         """Near-field K alone, or the two-level preconditioner (sets ``two_level``,
@@ -602,7 +745,10 @@ class TerminalVelocitySolver:
                 raise InputError(f"-{self.ksp_prefix}pc_mobility_scale = {c_m}, -{self.ksp_prefix}pc_fixed_scale = "
                                  f"{c_f}: both must be > 0")
         self.pc_scales = (c_m, c_f)
-        if self.rlub is not None:
+        if self._rlub_pc is not None:
+            K = self._rlub_pc.copy()
+            K.scale(c_m)
+        elif self.rlub is not None:
             K = self.rlub.copy()
             K.scale(c_m)
         else:
@@ -643,7 +789,9 @@ class TerminalVelocitySolver:
                     preconditioner="two_level" if self.two_level else "near_field",
                     inner_far_tol=self.inner_far_tol, long_wave_modes=self.long_wave_modes,
                     long_wave_columns=0 if self.long_wave is None else self.long_wave.n_modes,
-                    inner_parameters=None if self.inner_params is None else self.inner_params.to_dict())
+                    inner_parameters=None if self.inner_params is None else self.inner_params.to_dict(),
+                    pc_lub_cutoff=self.pc_lub_cutoff if self.lubrication else None,
+                    updates=self.updates, rebuilds=self.rebuilds)
         if self.hydrodynamics == "stokes_drag":
             # R = I: every sphere on its own (free draining)
             W = F.copy()

@@ -197,8 +197,12 @@ class Simulation:
         self.z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
         self._its = 0
         self._res = float("nan")
-        self._recip = None                    # ReciprocalEwald shared by every solve of the run
-        self._inner_recip = None              # and the two-level preconditioner's cheap one
+        # one TerminalVelocitySolver for the run, created at the first solve and moved with
+        # `update` (``-fb_solver_reuse 0``: a new solver for every solve, the FFT plans handed
+        # on; the A/B of docs/solver_benchmarks.md and tests/test_solver_update.py)
+        self._solver: TerminalVelocitySolver | None = None
+        self.reuse_solver = PETSc.Options("fb_").getBool("solver_reuse", True)
+        self.solver_info: dict = {}           # the last solve's record (what the solver used)
         g = self.state.solver_guess
         self._guess = None if g is None else np.array(g, np.float64)
         g = self.state.solver_guess_prev
@@ -285,23 +289,38 @@ class Simulation:
                                            hydrodynamics=ph.hydrodynamics, lub_cutoff=lub_cutoff)
             its, res = 0, 0.0
         else:
-            s = TerminalVelocitySolver(self.comm, x, self.box, self.fixed,
-                                       lubrication=ph.lubrication, hydrodynamics=ph.hydrodynamics,
-                                       lub_cutoff=lub_cutoff, tol=acc.tol,
-                                       solver_tol=acc.solver_tol or None,
-                                       max_iterations=sc.solver.max_iterations,
-                                       ewald_overrides=acc.ewald_overrides(), recip=self._recip,
-                                       inner_recip=self._inner_recip)
-            # the FFT plans depend on the box, the tolerance and whether the spheres form one
-            # plane: keep them for the run, replaced only when the solver had to make new ones
-            # (the accurate far field's, and the two-level preconditioner's cheap one at large N)
-            self._keep_reciprocal("_recip", s.far, s.take_reciprocal)
-            self._keep_reciprocal("_inner_recip", s.far_inner, s.take_inner_reciprocal)
-            try:
-                # the previous solution is a good initial guess: positions move little per step
-                V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
-            finally:
-                s.destroy()
+            s = self._solver
+            if s is not None and self.reuse_solver:
+                # one solver for the run, moved to the new positions (its Krylov solvers, work
+                # vectors and FFT plans kept: docs/solver_benchmarks.md "One solver per run")
+                s.update(x)
+            else:
+                recip = inner_recip = None
+                if s is not None:
+                    # the FFT plans depend on the box, the tolerance and whether the spheres
+                    # form one plane: handed on, used by the new solver if they fit
+                    recip, inner_recip = s.take_reciprocal(), s.take_inner_reciprocal()
+                    s.destroy()
+                    self._solver = None
+                s = TerminalVelocitySolver(self.comm, x, self.box, self.fixed,
+                                           lubrication=ph.lubrication,
+                                           hydrodynamics=ph.hydrodynamics,
+                                           lub_cutoff=lub_cutoff, tol=acc.tol,
+                                           solver_tol=acc.solver_tol or None,
+                                           max_iterations=sc.solver.max_iterations,
+                                           ewald_overrides=acc.ewald_overrides(), recip=recip,
+                                           inner_recip=inner_recip)
+                for r, far in ((recip, s.far), (inner_recip, s.far_inner)):
+                    if r is not None:
+                        if far is not None and far.recip is r:
+                            far._own_recip = True     # the new solver owns the plans now
+                        else:
+                            r.destroy()
+                self._solver = s
+            # the previous solution is a good initial guess: positions move little per step
+            V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
+            self.solver_info = {k: v for k, v in info.items()
+                                if k not in ("solution", "fixed_forces", "attempts")}
             self._guess = info.get("solution")
             its, res = int(info["iterations"]), float(info["residual"])
             for rung, n in info.get("recoveries", {}).items():
@@ -422,23 +441,11 @@ class Simulation:
                      stats.min_gap, stats.wall_time)
         return stats
 
-    def _keep_reciprocal(self, name: str, far, take) -> None:
-        """Keep ``far``'s reciprocal operator (FFT plans) in attribute ``name`` if the solver made
-        a new one (``take`` hands it over), destroying the one kept before."""
-        if far is None or far.recip is getattr(self, name):
-            return
-        old = getattr(self, name)
-        if old is not None:
-            old.destroy()
-        setattr(self, name, take())
-
     def close(self) -> None:
-        """Free the FFT plans kept for the run (collective; idempotent)."""
-        for name in ("_recip", "_inner_recip"):
-            r = getattr(self, name)
-            if r is not None:
-                r.destroy()
-                setattr(self, name, None)
+        """Free the run's solver (its PETSc objects and FFT plans; collective; idempotent)."""
+        if self._solver is not None:
+            self._solver.destroy()
+            self._solver = None
 
     def run(self, n_steps: int | None = None,
             callback: Callable[[State, StepStats], Any] | None = None) -> State:

@@ -529,7 +529,7 @@ def test_scene_ewald_knobs_reach_the_solver():
     scene = make_scene(**SMALL_CELL, accuracy={"ewald_xi": 0.7, "real_cutoff": 5.0,
                                                 "window": "gaussian"})
     sim = Simulation(scene, log_steps=False)
-    p = sim._recip.params
+    p = sim._solver.far.recip.params
     assert (p.xi, p.real_cutoff, p.window) == (0.7, 5.0, "gaussian")
     assert {"xi", "real_cutoff"} <= set(p.by_hand)
     sim.close()

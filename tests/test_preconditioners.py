@@ -355,8 +355,8 @@ def test_two_level_with_an_initial_guess():
 @pytest.mark.mpi
 def test_simulation_with_the_large_n_preconditioners():
     # a dynamics run forced onto the two-level preconditioner with the long-wave correction
-    # follows the default run to the solver tolerance (tol 1e-8), and keeps the cheap far
-    # field's FFT plans from step to step
+    # follows the default run to the solver tolerance (tol 1e-8), and its one solver keeps the
+    # cheap far field's FFT plans from step to step
     from test_dynamics import SMALL_CELL, make_scene
     from fluidbed_mpi.simulation import Simulation
     scene = make_scene(**SMALL_CELL, accuracy={"tol": 1e-8, "solver_tol": 1e-9})
@@ -365,9 +365,10 @@ def test_simulation_with_the_large_n_preconditioners():
         # an mpi4py communicator, as the drivers pass it (the correction once failed on one)
         sim = Simulation(scene, comm=MPI.COMM_WORLD)
         sim.run(1)
-        first = sim._inner_recip
+        first = sim._solver.far_inner.recip
         s = sim.run(3)
-        assert first is not None and sim._inner_recip is first
+        assert first is not None and sim._solver.far_inner.recip is first
+        assert sim._solver.updates >= 3
     assert np.abs(s.positions - ref.positions).max() < 1e-6
     assert np.abs(s.U - ref.U).max() < 1e-6
 
