@@ -44,6 +44,7 @@ import numba
 import numpy as np
 
 from .geometry import Box, image_pairs, wrap
+from .profiling import profiled
 
 __all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "project_overlaps",
            "collision_pairs", "min_gap", "CONTACT", "CONTACT_GAP", "CONTACT_MODES"]
@@ -419,6 +420,7 @@ def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
     return adj_ptr, adj
 
 
+@profiled("FBOverlapProj")
 def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None = None, *,
                      quasi2d: bool = False, carried: np.ndarray | None = None,
                      max_sweeps: int = PROJECTION_MAX_SWEEPS):
@@ -503,6 +505,7 @@ def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None 
     return x, cv, int(counts[1]), int(counts[0])
 
 
+@profiled("FBCollide")
 def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, box: Box,
                        x_fixed: np.ndarray | None = None, *, quasi2d: bool = False,
                        carried: np.ndarray | None = None, contact: str = "elastic",

@@ -26,6 +26,7 @@ from .farfield_real import assemble_real_operator as assemble_real_space   # spa
 from .farfield_reciprocal import ReciprocalEwald
 from .farfield_reciprocal_planar import PlanarReciprocalEwald, common_plane
 from .geometry import Box, as_box, validate_positions, validate_vectors
+from .profiling import event
 
 #: up to this many spheres `method="auto"` uses the dense direct Ewald sum.
 #: Measured (1 rank, phi 0.2, tol 1e-6, one apply including the parameter
@@ -77,7 +78,8 @@ class _MobilityShell:
 
     def mult(self, A, x, y):
         op = self.op
-        op.m_real.mult(x, y)
+        with event("FBFarRealMult"):
+            op.m_real.mult(x, y)
         u = op.recip.apply(x.getArray(readonly=True).reshape(-1, 3))
         with y as ya:
             ya += u.reshape(-1)

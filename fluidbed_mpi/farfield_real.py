@@ -27,6 +27,7 @@ from .block_sparse import (build_block_csr, insert_block_rows, petsc_block_matri
 from .distribution import spatial_order
 from .ewald_parameters import EwaldParameters, self_term
 from .geometry import Box, image_pair_counts, image_pairs, pairs_within
+from .profiling import profiled
 
 
 @numba.njit(cache=True)
@@ -155,6 +156,7 @@ def assemble_real_operator(layout, positions: np.ndarray, box: Box, params: Ewal
     return assemble_real_space(layout, positions, box, params, prefix=prefix, pairs=pairs)
 
 
+@profiled("FBFarRealAsm")
 def assemble_real_space(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
                         prefix: str = "fb_mreal_", pairs=None):
     """Assemble M_real (including the Ewald self term) for the owned rows.

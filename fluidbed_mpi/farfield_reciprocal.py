@@ -36,6 +36,7 @@ import numpy as np
 from mpi4py import MPI
 
 from .ewald_parameters import EwaldParameters
+from .profiling import profiled
 from .slab_fft import make_fft
 from .windows import es_fourier
 
@@ -377,6 +378,7 @@ class ReciprocalEwald:
     (n_local, 3).  Free the FFT plans with `destroy()`.
     """
 
+    @profiled("FBFarRecipSetUp")
     def __init__(self, comm, box_lengths, params: EwaldParameters):
         self.mpi = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
         self.L = np.asarray(box_lengths, dtype=float)
@@ -505,6 +507,7 @@ class ReciprocalEwald:
             ext[plan["order"]] = recvbuf
 
     # -- the operator ---------------------------------------------------------------
+    @profiled("FBFarRecipSetUp")
     def set_positions(self, x_local: np.ndarray):
         """Prepare for the owned spheres' positions (n_local, 3) (collective).
 
@@ -539,6 +542,7 @@ class ReciprocalEwald:
             self._ext_buf.fill(0)                 # touched now (np.zeros would defer the faults)
         self._ext = self._ext_buf[:size].reshape(self._n_ext, self.M[1], self.M[2], 3)
 
+    @profiled("FBFarRecipApply")
     def apply(self, f_local: np.ndarray) -> np.ndarray:
         """Reciprocal-space velocities (n_local, 3) of the owned spheres (collective).
 

@@ -52,6 +52,7 @@ from mpi4py_fft import fftw
 from .errors import InputError
 from .ewald_parameters import EwaldParameters, reciprocal_scalar
 from .farfield_reciprocal import AxisWindows, _axis_points, _window_1d, window_starts
+from .profiling import profiled
 
 #: centres whose y differ by at most this (a) count as one plane.  Ignoring a
 #: y offset dy changes the result by O(k_max dy) relative, < 1e-12 here.
@@ -205,6 +206,7 @@ class PlanarReciprocalEwald:
 
     planar = True
 
+    @profiled("FBFarRecipSetUp")
     def __init__(self, comm, box_lengths, params: EwaldParameters, y0: float):
         self.mpi = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
         self.L = np.asarray(box_lengths, dtype=float)
@@ -235,6 +237,7 @@ class PlanarReciprocalEwald:
         self._sum = np.empty_like(self._grid) if self.mpi.Get_size() > 1 else None
         self._n = 0
 
+    @profiled("FBFarRecipSetUp")
     def set_positions(self, x_local: np.ndarray):
         """Prepare for the owned spheres' positions (n_local, 3); every y must equal y0."""
         x = np.ascontiguousarray(x_local, dtype=np.float64)
@@ -255,6 +258,7 @@ class PlanarReciprocalEwald:
                                    self._idx0, self._wt0, self._idx2, self._wt2)
         self._n = n
 
+    @profiled("FBFarPlanarApply")
     def apply(self, f_local: np.ndarray) -> np.ndarray:
         """Reciprocal-space velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""
         f = np.ascontiguousarray(f_local, dtype=np.float64)

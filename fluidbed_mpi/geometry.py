@@ -25,6 +25,7 @@ import numba
 import numpy as np
 
 from .errors import InputError
+from .profiling import profiled
 
 #: spheres closer than 2 * (1 - CONTACT_SLACK) are reported as overlapping.
 #: Touching spheres (gap 0 to round-off) are legal: a sphere touches its own
@@ -284,6 +285,7 @@ def _pair_row_counts(x, L, nc, D, cutoff, rows, head, nxt, cell_of, group, rank_
                         j = nxt[j]
 
 
+@profiled("FBPairSearch")
 def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, group,
                       upper_by=None) -> np.ndarray:
     """Per row, the number of image pairs within ``cutoff``, split by the partner's group.
@@ -310,6 +312,7 @@ def image_pair_counts(positions: np.ndarray, box: Box, cutoff: float, rows, grou
     return out
 
 
+@profiled("FBPairSearch")
 def image_pairs(positions: np.ndarray, box: Box, cutoff: float, rows=None, n_pairs=None,
                 upper_by=None):
     """All periodic image pairs closer than ``cutoff``.

@@ -43,6 +43,7 @@ from .config import Scene
 from .errors import InputError
 from .geometry import Box, image_pairs, wrap
 from .packing import random_hard_spheres
+from .profiling import profiled, stage
 
 __all__ = ["initial_positions", "fixed_layer_positions", "mobile_positions", "settle",
            "settle_bed", "SettleResult", "settle_cache_dir", "settle_key", "LATTICE_SPACING",
@@ -382,6 +383,8 @@ def _write_cache(path: Path, res: "SettleResult") -> None:
         log.warning("settled-bed cache %s not written: %s", path, exc)
 
 
+@stage("FB Settle")
+@profiled("FBSettle")
 def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
                max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
                progress=None, cache: bool = True) -> SettleResult:

@@ -35,6 +35,7 @@ import numpy as np
 
 from .block_sparse import build_block_csr, petsc_block_matrix
 from .geometry import Box, image_pairs, pairs_within
+from .profiling import profiled
 from .resistance_functions import lubrication_functions, lubrication_pair_sum_functions
 
 #: smallest surface gap used in the resistance functions (a)
@@ -48,6 +49,7 @@ GAP_FLOOR = 1e-12
 DEFAULT_LUB_CUTOFF = 4.0
 
 
+@profiled("FBLubAsm")
 def assemble_lubrication(layout, positions: np.ndarray, box: Box, lub_cutoff: float,
                          fixed: np.ndarray | None = None, prefix: str = "fb_rlub_", pairs=None,
                          return_csr: bool = False):

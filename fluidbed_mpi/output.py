@@ -96,6 +96,7 @@ import numpy as np
 
 from .config import ConfigError, Scene, scene_from_dict
 from .errors import InputError
+from fluidbed_mpi.profiling import profiled   # absolute: the module may move into io/
 
 __all__ = [
     "FORMAT",
@@ -1058,6 +1059,7 @@ class TrajectoryWriter:
                 out["H"] = float(np.mean(np.mod(z - z_ref, self.scene.box.size[2])))
         return out
 
+    @profiled("FBOutput")
     def write_step(self, state: Any, stats: Any = None) -> None:
         """Append one frame: the state's positions, U, V, t, step and the step's statistics.
 
@@ -1115,6 +1117,7 @@ class TrajectoryWriter:
             raise
         return step
 
+    @profiled("FBCheckpoint")
     def write_checkpoint(self, state: Any) -> None:
         """Replace the checkpoint with ``state`` (every field of it, arrays bit-exactly).
 

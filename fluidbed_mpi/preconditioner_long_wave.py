@@ -38,6 +38,7 @@ import numba
 import numpy as np
 
 from .errors import InputError
+from .profiling import event, profiled
 
 #: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube).  Measured
 #: (session 6, N = 1e5, phi 0.3, tol 1e-4, 2 ranks, /tmp timeline of one solve, runs
@@ -342,10 +343,14 @@ class LongWaveCorrection:
 
     def setUp(self, pc=None):
         """Z = K^-1 Q, W = B^T Q and E^-1 = (S^-1 + W^T Z)^-1; once per configuration."""
-        if self.ZT is not None:
-            return
+        if self.ZT is None:
+            self._build()
+
+    @profiled("FBLongWaveSetUp")
+    def _build(self):
         t0 = time.perf_counter()
-        self.near_pc.setUp()                     # K's factorisation: not the correction's cost
+        with event("FBNearPCSetUp"):
+            self.near_pc.setUp()                 # K's factorisation: not the correction's cost
         t1 = time.perf_counter()
         Q = self.Q
         x, y = self.near_pc.getOperators()[1].createVecs()
@@ -376,6 +381,7 @@ class LongWaveCorrection:
         self.setup_times = dict(near_setup=t1 - t0, z=t2 - t1, w=t3 - t2, e=t4 - t3)
         self.setup_time = t4 - t1
 
+    @profiled("FBLongWaveApply")
     def apply(self, pc, r, y):
         self.setUp()
         self.near_pc.apply(r, y)

@@ -84,6 +84,7 @@ from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
 from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
+from .profiling import event, profiled
 
 log = logging.getLogger(__name__)
 
@@ -288,6 +289,7 @@ class TerminalVelocitySolver:
         0 disables the rung)
     """
 
+    @profiled("FBSolverSetUp")
     def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
                  hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
                  max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
@@ -585,6 +587,7 @@ class TerminalVelocitySolver:
         W[fixed_rows] = -Q[fixed_rows]
         return W
 
+    @profiled("FBNearPCSetUp")
     def _near_field_preconditioner_matrix(self):
         """K = (I + c R_lub) P_m - c_f P_f (mobility form) or I + R_lub (nested), sparse.
 
@@ -619,6 +622,7 @@ class TerminalVelocitySolver:
             d.destroy()
         return K
 
+    @profiled("FBSolve")
     def solve(self, forces_mobile: np.ndarray, u_inf: np.ndarray, guess: np.ndarray | None = None):
         """V of the mobile spheres (N_m, 3) and info dict (collective).
 
@@ -697,6 +701,7 @@ class TerminalVelocitySolver:
 
     # -- the Krylov solve and its recovery ladder -----------------------------------------
 
+    @profiled("FBNearPCSetUp")
     def _set_up(self, ksp, defaults):
         """``ksp.setUp()`` with ``defaults`` ({option: value}) in the PETSc options database for
         the set-up only (the ASM subdomain solvers read their options there), each unless the
@@ -712,6 +717,7 @@ class TerminalVelocitySolver:
             added.append(k)
         try:
             ksp.setUp()
+            ksp.setUpOnBlocks()   # the subdomain factorisation now (KSPSolve would do it), in FBNearPCSetUp
         finally:
             for k in added:
                 opts.delValue(k)
@@ -846,6 +852,7 @@ class TerminalVelocitySolver:
         krylov_reason = reason
         recoveries = {}
         if not ok and self.recovery:
+            event("FBRecovery").begin()   # ended after the ladder (not on an exception from it)
             best = z.copy() if np.isfinite(res) and res < bn else None
             best_res = res if best is not None else bn
             rungs = []                      # (rung, its KSP or None), in order
@@ -920,6 +927,7 @@ class TerminalVelocitySolver:
                     rungs.insert(0, ("refine", rksp))
             if best is not None:
                 best.destroy()
+            event("FBRecovery").end()
         if not ok:
             tried = "; ".join(f"{a['rung']}: {a['reason']} after {a['iterations']} iterations, "
                               f"true residual {a['residual']:.3e}" for a in attempts)

@@ -39,6 +39,7 @@ from .config import Scene
 from .errors import InputError, NonFiniteStateError
 from .geometry import Box, validate_positions, wrap
 from .lubrication import DEFAULT_LUB_CUTOFF
+from .profiling import profiled, stage
 from .resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
 
 __all__ = ["State", "StepStats", "Simulation"]
@@ -351,6 +352,8 @@ class Simulation:
 
     # -- stepping -------------------------------------------------------------------------
 
+    @stage("FB Step")
+    @profiled("FBStep")
     def step(self) -> StepStats:
         """Advance one step of ``time.dt`` (collective); returns its `StepStats`."""
         t_start = time.perf_counter()
