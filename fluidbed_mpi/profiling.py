@@ -14,7 +14,7 @@ FBStep              ``simulation.Simulation.step``: one time step (its sub-steps
                     collision passes, and the trajectory frame / checkpoint written in it)
 FBSettle            ``initial_conditions.settle_bed``: the whole settling stage (a cache hit
                     counts as one short occurrence)
-FBSolverSetUp       ``resistance_solve.TerminalVelocitySolver.__init__``: one configuration's
+FBSolverSetUp       ``TerminalVelocitySolver.__init__`` and ``.update``: one configuration's
                     operators: Ewald parameters, pair search, M_real, the reciprocal operator's
                     positions, R_lub, K, the KSPs (one per solve, every sub-step)
 FBSolve             ``TerminalVelocitySolver.solve``: right-hand side, the Krylov solve(s)
@@ -91,7 +91,7 @@ LOG_CLASS = "fluidbed"
 EVENTS: dict[str, str] = {
     "FBStep": "Simulation.step: one time step",
     "FBSettle": "initial_conditions.settle_bed: the settling stage",
-    "FBSolverSetUp": "TerminalVelocitySolver.__init__: one configuration's operators",
+    "FBSolverSetUp": "TerminalVelocitySolver.__init__ and .update: one configuration's operators",
     "FBSolve": "TerminalVelocitySolver.solve: rhs, Krylov solve, recovery, true residual",
     "FBRecovery": "the recovery ladder of a solve that missed its target",
     "FBNearPCSetUp": "near-field preconditioner K: matrix and ASM set-up (subdomain LU/ILU)",

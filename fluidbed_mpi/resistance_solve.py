@@ -531,6 +531,7 @@ class TerminalVelocitySolver:
             self._rlub_pc.destroy()
             self._rlub_pc = None
 
+    @profiled("FBSolverSetUp")
     def update(self, positions) -> None:
         """Move the spheres to ``positions`` (N, 3), validated, same spheres and fixed set
         (collective): the next `solve` is that of the new configuration.
