@@ -294,34 +294,15 @@ def _with_output_and_steps(scene: Any, output: str | None, end_step: int | None)
 
 
 def _solver_info(scene: Any, petsc_args: list[str], comm: Any) -> dict:
-    """Solver settings known before the run starts (stored in the trajectory)."""
+    """The scene's solver settings and the PETSc command line (stored in the trajectory with
+    the solver's own record, see `_simulate`)."""
     info: dict[str, Any] = {
         "method": scene.solver.method, "options": scene.solver.options,
         "max_iterations": scene.solver.max_iterations, "accuracy": scene.accuracy.to_dict(),
         "petsc_command_line": list(petsc_args), "mpi_size": comm.getSize(),
     }
-    # the values the solver derives from the scene (so the file says what was used)
-    from .ewald_parameters import choose_parameters
-    from .lubrication import DEFAULT_LUB_CUTOFF
-    from .resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE, derived_tolerances
-    acc = scene.accuracy
-    far_tol, info["krylov_rtol"] = derived_tolerances(acc.tol, acc.solver_tol)
-    from .resistance_solve import EXACT_PC_MAX_N, TWO_LEVEL_MIN_N
-    n = scene.n_total
-    sub = (f"sub LU (N < {EXACT_PC_MAX_N})" if n < min(EXACT_PC_MAX_N, TWO_LEVEL_MIN_N) else
-           "sub ILU(0)" + (f", two-level FGMRES (N >= {TWO_LEVEL_MIN_N})" if n >= TWO_LEVEL_MIN_N
-                           else ""))
-    info["ksp_defaults"] = ("gmres, restart 200, right-preconditioned, true residual checked, "
-                            f"recovery ladder on (-fb_recovery 0 off); PC asm overlap 2, {sub} "
-                            f"on K = (I + c R_lub) P_m - c_f P_f, c = {PC_MOBILITY_SCALE}, "
-                            f"c_f = {PC_FIXED_SCALE} (prefix fb_; PETSc options override, "
-                            "-fb_pc_mobility_scale / -fb_pc_fixed_scale for c / c_f)")
-    if scene.physics.hydrodynamics != "stokes_drag" and scene.solver.method != "direct":
-        info["far_field_tol"] = far_tol
-        info["ewald_parameters"] = choose_parameters(scene.box.size, scene.n_total, far_tol,
-                                                     **acc.ewald_overrides()).to_dict()
-    if scene.physics.lubrication and scene.physics.hydrodynamics == "full":
-        info["lub_cutoff"] = acc.lub_cutoff or DEFAULT_LUB_CUTOFF
+    # what the solver derives and uses is its own record (`TerminalVelocitySolver.describe`,
+    # added as "solver" after the first solve): no restated defaults here
     return info
 
 
@@ -476,12 +457,25 @@ def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps
                    f"{scene.time.dt:g} a/U0 from step {start_step} on {comm.getSize()} rank(s) "
                    f"-> {path}")
         progress = Progress(total, start_step, scene.time.dt, enabled=rank == 0)
-        with TrajectoryWriter(path, scene, comm, solver_info=_solver_info(scene, petsc_args, comm),
+        # the Simulation (and its first solve) before the file, so that the file records what
+        # the solver actually uses (its own `describe`); a failure of that first solve is
+        # reported through the file like any other
+        sim = None
+        first_failure = None
+        try:
+            sim = Simulation(scene, comm, None, state=state)
+        except (SolverError, CollisionError, NonFiniteStateError) as exc:
+            first_failure = exc
+        solver_info = _solver_info(scene, petsc_args, comm)
+        if sim is not None:
+            solver_info["solver"] = sim.solver_record()
+        with TrajectoryWriter(path, scene, comm, solver_info=solver_info,
                               resume=resume, overwrite=overwrite,
                               run_info=None if resume else run_info) as writer:
-            sim = None
             try:
-                sim = Simulation(scene, comm, writer, state=state)
+                if first_failure is not None:
+                    raise first_failure
+                sim.writer = writer
                 if not resume and sim.state.step % scene.output.every == 0:
                     # The initial configuration as frame 0 (the simulation writes after each step).
                     writer.write_step(sim.state, None)
@@ -623,7 +617,22 @@ def _cmd_info(args: argparse.Namespace) -> int:
             out.append("resumed:     " + "; ".join(
                 f"at step {r['checkpoint_step']} ({r['at']}, {r['frames_dropped']} frames "
                 "dropped)" for r in resumes))
-        out.append(f"solver info: {json.dumps(tr.solver_info, sort_keys=True)}")
+        rec = dict(tr.solver_info)
+        used = rec.pop("solver", None)
+        if isinstance(used, dict) and "ksp_type" in used:
+            p = used.get("parameters") or {}
+            out.append(
+                f"solver:      {used['ksp_type']} + {used.get('pc')}, rtol {used['ksp_rtol']:.3g} "
+                f"of ||b||, tol {used['tol']:g}, {used['preconditioner']}"
+                + (f", lubrication to {used['lub_cutoff']:g} a (K to {used['pc_lub_cutoff']:g} a)"
+                   if used.get("lubrication") else "")
+                + (f"; far field {used.get('reciprocal')} xi {p['xi']:.4g}, real cut-off "
+                   f"{p['real_cutoff']:.4g} a, grid {'x'.join(str(g) for g in p['grid'])}"
+                   if p else "")
+                + f" (prefix {used['prefix']}, {used['ranks']} rank(s), as the run set it up)")
+        elif used is not None:
+            rec["solver"] = used
+        out.append(f"solver info: {json.dumps(rec, sort_keys=True)}")
         if n:
             it = series["iterations"]
             out.append(f"statistics over the {n} written frames (one step each):")

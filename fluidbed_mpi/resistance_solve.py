@@ -456,14 +456,13 @@ class TerminalVelocitySolver:
             ksp.setType(PETSc.KSP.Type.CG)
             ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setOperators(self.op, self.pcmat)
-        if formulation == "nested":
-            # as before session 4: the ASM overlap default also under the nested formulation
-            # (its block Jacobi ignores it; a -fb_pc_type asm given by hand gets overlap 2)
-            opts = PETSc.Options()
-            if not opts.hasName(prefix + "pc_asm_overlap"):
-                opts.setValue(prefix + "pc_asm_overlap", 2)
         ksp.setTolerances(rtol=self.solver_tol, atol=1e-50, max_it=int(max_iterations))
         ksp.setFromOptions()
+        if (formulation == "nested" and ksp.getPC().getType() == PETSc.PC.Type.ASM
+                and not PETSc.Options().hasName(prefix + "pc_asm_overlap")):
+            # as before session 4: a -fb_pc_type asm given by hand gets overlap 2 (the code's
+            # defaults go through the API, never into the global options database)
+            ksp.getPC().setASMOverlap(2)
         self.ksp = ksp
         self.ksp_rtol = ksp.getTolerances()[0]       # -fb_ksp_rtol wins over solver_tol
         self.setup_time = time.perf_counter() - t0
@@ -673,11 +672,11 @@ class TerminalVelocitySolver:
         # settled thesis-cell bed made GMRES break down with it (stagnation at
         # 3e-3 after 400 iterations) while ILU(0) converged (measured); a
         # default only: -fb_sub_pc_factor_levels on the command line wins
-        opts = PETSc.Options()
-        if not opts.hasName(prefix + "pc_asm_overlap"):
-            opts.setValue(prefix + "pc_asm_overlap", 2)
+        # (set through the API before setFromOptions, so -<prefix>pc_asm_overlap still wins and
+        # nothing is left in the global options database for later solvers)
         if self.long_wave_modes <= 0:
             ksp.getPC().setType(PETSc.PC.Type.ASM)
+            ksp.getPC().setASMOverlap(2)
             if not self.two_level and self.layout.n_global < EXACT_PC_MAX_N:
                 # exact subdomain factorisation (EXACT_PC_MAX_N: ILU(0) of K turns indefinite
                 # at gaps ~1e-10); applied at set-up unless -<prefix>sub_pc_type is given
@@ -687,6 +686,7 @@ class TerminalVelocitySolver:
         near.setOptionsPrefix(prefix)
         near.setOperators(self.pcmat, self.pcmat)
         near.setType(PETSc.PC.Type.ASM)
+        near.setASMOverlap(2)
         near.setFromOptions()
         self.near_pcs.append(near)
         self.long_wave = LongWaveCorrection(self.comm, self.far.x_local, self.box.L, near,
@@ -1104,6 +1104,56 @@ class TerminalVelocitySolver:
                 f"{its} iterations (residual {res:.3e}, rtol {self.solver_tol:.1e}); try "
                 "-fb_ksp_max_it, -fb_pc_type lu, or a larger tol", _reason_name(reason), its, res)
         return reason, its, res
+
+    def describe(self) -> dict:
+        """What this solver uses, read from its own PETSc objects (JSON-serialisable; the same on
+        every rank): Krylov and preconditioner types as set up (so options given on the command
+        line show), tolerances, the near-field matrix's constants, the far-field parameters.
+        Recorded in the trajectory by `fluidbed run` and printed by `fluidbed info`."""
+
+        def pc_text(pc) -> str:
+            t = pc.getType()
+            if t == PETSc.PC.Type.ASM:
+                try:
+                    subs = pc.getASMSubKSP()
+                except PETSc.Error:          # not set up yet
+                    subs = []
+                sub = subs[0].getPC().getType() if subs else "?"
+                return f"asm(sub {sub})"
+            return str(t)
+
+        out: dict = dict(hydrodynamics=self.hydrodynamics, formulation=self.formulation,
+                         lubrication=self.lubrication, prefix=self.ksp_prefix, tol=self.tol,
+                         n_spheres=self.layout.n_global, n_fixed=int(self.fixed.sum()),
+                         ranks=self.comm.getSize(), updates=self.updates, rebuilds=self.rebuilds)
+        if self.ksp is None:
+            return out
+        ksp = self.ksp
+        max_it = ksp.getTolerances()[3]
+        # ksp_rtol: the target relative to ||b|| (each solve's KSP gets the target relative to
+        # its initial residual, see `_krylov`)
+        out.update(ksp_type=ksp.getType(), ksp_rtol=self.ksp_rtol, max_iterations=int(max_it),
+                   far_field_tol=self.far_tol, recovery=self.recovery,
+                   lub_cutoff=self.lub_cutoff if self.lubrication else None,
+                   pc_lub_cutoff=self.pc_lub_cutoff if self.lubrication else None,
+                   pc_mobility_scale=self.pc_scales[0], pc_fixed_scale=self.pc_scales[1],
+                   preconditioner="two_level" if self.two_level else "near_field",
+                   long_wave_modes=self.long_wave_modes,
+                   parameters=None if self.params is None else self.params.to_dict())
+        pc = ksp.getPC()
+        if self.two_level:
+            out["pc"] = "two-level: inner " + self.inner.getType() + " on A_c, " + (
+                "long-wave correction of " + pc_text(self.near_pcs[0]) if self.long_wave is not None
+                else pc_text(self.inner.getPC()))
+            out.update(inner_far_tol=self.inner_far_tol,
+                       inner_parameters=self.inner_params.to_dict())
+        elif self.long_wave is not None and pc.getType() == PETSc.PC.Type.PYTHON:
+            out["pc"] = "long-wave correction of " + pc_text(self.near_pcs[0])
+        else:
+            out["pc"] = pc_text(pc)
+        if self.far is not None:
+            out["reciprocal"] = type(self.far.recip).__name__
+        return out
 
     def take_reciprocal(self):
         """Hand the reciprocal-space operator (FFT plans) to the caller, who destroys it, for

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import shlex
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -140,6 +141,40 @@ def _mpi(comm):
     return comm.tompi4py() if hasattr(comm, "tompi4py") else comm
 
 
+def _option_names(text: str) -> list[str]:
+    """Option names (without the dash) in a PETSc options string ("-a 1 -b -c x" -> a, b, c);
+    a token like "-1e-3" after a name is a value, not a name."""
+    names = []
+    for tok in shlex.split(text or ""):
+        if tok.startswith("-") and len(tok) > 1:
+            try:
+                float(tok)
+            except ValueError:
+                names.append(tok.lstrip("-"))
+    return names
+
+
+def _insert_options(text: str) -> dict:
+    """Insert a PETSc options string; returns {name: previous value or None} for
+    `_restore_options`."""
+    if not (text or "").strip():
+        return {}
+    opts = PETSc.Options()
+    before = {n: (opts.getString(n) if opts.hasName(n) else None) for n in _option_names(text)}
+    opts.insertString(text)
+    return before
+
+
+def _restore_options(before: dict) -> None:
+    opts = PETSc.Options()
+    for name, value in before.items():
+        if value is None:
+            if opts.hasName(name):
+                opts.delValue(name)
+        else:
+            opts.setValue(name, value)
+
+
 class Simulation:
     """Time stepping of a scene (collective over ``comm``).
 
@@ -181,8 +216,9 @@ class Simulation:
         self.u_inf = np.array([0.0, 0.0, float(ph.u_inf)])
         self.total_solves = 0
         self.recoveries: dict[str, int] = {}  # solver recovery rungs used, summed over the run
-        if scene.solver.options.strip():
-            PETSc.Options().insertString(scene.solver.options)
+        # the scene's PETSc options (solver.options) hold for this run only: inserted here,
+        # removed (or restored to their earlier values) by `close`
+        self._scene_options = _insert_options(scene.solver.options)
         if state is None:
             from .initial_conditions import initial_positions
             x, fixed = initial_positions(scene, self.comm)
@@ -444,11 +480,21 @@ class Simulation:
                      stats.min_gap, stats.wall_time)
         return stats
 
+    def solver_record(self) -> dict:
+        """What the run's solver uses (`TerminalVelocitySolver.describe`), after its first
+        solve; {"method": "direct"} for the dense path."""
+        if self._solver is None:
+            return {"method": self.scene.solver.method}
+        return self._solver.describe()
+
     def close(self) -> None:
-        """Free the run's solver (its PETSc objects and FFT plans; collective; idempotent)."""
+        """Free the run's solver (its PETSc objects and FFT plans; collective; idempotent) and
+        take the scene's ``solver.options`` out of the PETSc options database again."""
         if self._solver is not None:
             self._solver.destroy()
             self._solver = None
+        _restore_options(self._scene_options)
+        self._scene_options = {}
 
     def run(self, n_steps: int | None = None,
             callback: Callable[[State, StepStats], Any] | None = None) -> State:

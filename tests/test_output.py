@@ -123,6 +123,9 @@ class FakeSimulation:
     def close(self):
         pass
 
+    def solver_record(self):
+        return {"method": "fake"}
+
     def run(self, n_steps=None, callback=None):
         sc, w = self.scene, self.writer
         if n_steps is None:

@@ -194,3 +194,24 @@ def test_info_tells_a_killed_run_from_a_finished_one(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     with open_trajectory(a) as tr:
         assert tr.closed_cleanly and tr.run_status.startswith("finished")
+
+
+def test_info_reports_what_the_solver_used(tmp_path):
+    # the trajectory records the solver's own description after its first solve, so a PETSc
+    # option given on the command line shows in `fluidbed info` (it once printed a fixed
+    # "gmres ... ILU(0)" whatever the run used)
+    lines = {}
+    for name, extra in (("default", []), ("ilu", ["-fb_sub_pc_type", "ilu"])):
+        out = tmp_path / f"{name}.h5"
+        r = subprocess.run(fluidbed("run", "thesis_cell", "--output", out, *_small_scene_args(1),
+                                    *extra), env=env(), capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        r = subprocess.run(fluidbed("info", out), env=env(), capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0
+        lines[name] = next(ln for ln in r.stdout.splitlines() if ln.startswith("solver:"))
+        with open_trajectory(out) as tr:
+            rec = tr.solver_info["solver"]
+            assert rec["n_spheres"] == 266 and rec["pc_lub_cutoff"] == 4.0
+    assert "gmres + asm(sub lu)" in lines["default"], lines["default"]
+    assert "gmres + asm(sub ilu)" in lines["ilu"], lines["ilu"]

@@ -174,3 +174,22 @@ def test_simulation_with_one_solver_follows_the_rebuilt_trajectory():
     (x1, updates), (x2, _) = runs
     assert updates == 20                 # one solve a step (exp2ab), all by update
     assert np.array_equal(x1, x2)
+
+
+def test_scene_solver_options_hold_for_the_run_only():
+    """A scene's ``solver.options`` reach the run's solver and leave the PETSc options database
+    when the Simulation is closed (an option set before keeps its earlier value)."""
+    opts = PETSc.Options()
+    opts.setValue("fb_test_kept", "before")
+    try:
+        sc = apply_overrides(fb.load_scene("thesis_cell"), [
+            "particles.init=random", "particles.n_mobile=40",
+            'solver.options=-fb_pc_lub_cutoff 3 -fb_test_kept during -fb_test_flag'])
+        sim = fb.Simulation(sc, log_steps=False)
+        assert sim.solver_record()["pc_lub_cutoff"] == 3.0
+        assert opts.getString("fb_test_kept") == "during" and opts.hasName("fb_test_flag")
+        sim.close()
+        assert not opts.hasName("fb_pc_lub_cutoff") and not opts.hasName("fb_test_flag")
+        assert opts.getString("fb_test_kept") == "before"
+    finally:
+        opts.delValue("fb_test_kept")
