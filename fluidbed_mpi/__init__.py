@@ -27,13 +27,14 @@ from .config import ConfigError, Scene, list_scenes, load_scene
 from .resistance_functions import resistance_functions, two_sphere_mobility
 from .resistance_solve import terminal_velocity
 from .simulation import Simulation, State, StepStats
+from .initial_conditions import initial_state
 from .output import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
 
 __all__ = [
     "InputError", "SolverError", "ConfigError", "Box", "EwaldParameters", "choose_parameters",
     "apply_mobility", "mobility_matrix", "far_field_parameters", "random_hard_spheres",
     "volume_fraction", "Scene", "load_scene", "list_scenes", "resistance_functions",
-    "two_sphere_mobility", "terminal_velocity", "Simulation", "State", "StepStats",
+    "two_sphere_mobility", "terminal_velocity", "Simulation", "State", "StepStats", "initial_state",
     "TrajectoryWriter", "open_trajectory", "read_checkpoint", "write_xdmf",
 ]
 __version__ = "0.1.0"

@@ -40,6 +40,7 @@ from .config import Scene
 from .errors import InputError, NonFiniteStateError
 from .geometry import Box, validate_positions, wrap
 from .lubrication import DEFAULT_LUB_CUTOFF
+from .placement import placed_positions
 from .profiling import profiled, stage
 from .resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
 
@@ -186,8 +187,9 @@ class Simulation:
         ``output.every`` steps) and ``write_checkpoint(state)`` (every
         ``output.checkpoint_every`` steps), on every rank (the writer decides who writes)
     state : optional `State` to start from (a checkpoint, or chosen initial velocities);
-        default: the scene's initial positions (`initial_conditions.initial_positions`) at
-        rest, ``U = 0``.  A state without V gets one solve; St = 0 sets ``U = V``; quasi-2D
+        default: the scene's placement (`placement.placed_positions`) at rest, ``U = 0``; a
+        scene with ``particles.init = "settled"`` needs its state from the settling stage
+        (`initial_conditions.initial_state`), InputError otherwise.  A state without V gets one solve; St = 0 sets ``U = V``; quasi-2D
         motion zeroes ``U_y`` and keeps each sphere's y
     log_steps : log a line every ``output.every`` steps (rank 0)
 
@@ -220,8 +222,14 @@ class Simulation:
         # removed (or restored to their earlier values) by `close`
         self._scene_options = _insert_options(scene.solver.options)
         if state is None:
-            from .initial_conditions import initial_positions
-            x, fixed = initial_positions(scene, self.comm)
+            # the placement only: settling is its own stage, run before (it drives a Simulation
+            # of its own: `initial_conditions.initial_state`, `fluidbed run`)
+            if scene.particles.init == "settled" and scene.particles.n_mobile:
+                raise InputError(
+                    'particles.init = "settled": the settling stage runs before the Simulation; '
+                    "pass state=fluidbed_mpi.initial_state(scene, comm)[0] (or use "
+                    'particles.init = "random", "lattice" or "file")')
+            x, fixed = placed_positions(scene)
             nm = int((~fixed).sum())
             state = State(0, 0.0, x, np.zeros((nm, 3)), None, fixed)
         self.state = self._checked_state(state)

@@ -158,7 +158,7 @@ def test_quasi2d_run_uses_the_planar_operator_and_3d_does_not():
         sim = fb.Simulation(sc, log_steps=False)
         try:
             sim.run(1)
-            assert isinstance(sim._recip, kind)
+            assert isinstance(sim._solver.far.recip, kind)
             if motion == "quasi2d":
                 assert np.ptp(sim.state.positions[:, 1]) == 0.0
         finally:

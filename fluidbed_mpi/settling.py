@@ -1,0 +1,243 @@
+"""The settling stage: a scene's mobile spheres settled onto the fixed layer by the model itself
+(u_inf = 0, St = 0, pure Stokesian dynamics), as the thesis prepared its beds; its outcome
+(`SettleResult`) and the settled-bed cache.
+
+``particles.init = "settled"``: the random placement (`placement`) is settled until the mean
+speed of the constrained motion is below ``SETTLE_TOL`` or ``particles.settle_steps`` steps are
+done (a bounded cost; how it ended is logged and recorded); cached per scene
+(`settle_cache_dir`).  A `Simulation` drives it, so this module sits above `simulation` (and
+`simulation` never imports it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import Scene
+from .geometry import Box, wrap
+from .profiling import profiled, stage
+from .simulation import Simulation, State
+
+__all__ = ["settle", "settle_bed", "SettleResult", "settle_cache_dir", "settle_key",
+           "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT", "SETTLE_MAX_DISPLACEMENT"]
+
+log = logging.getLogger(__name__)
+
+#: "settled": stop when the mean speed (1/N) sum |dx_a|/dt of a step drops below this (U0)
+SETTLE_TOL = 1e-3
+#: "settled": at most this many settling steps of SETTLE_DT (the bound on its cost)
+SETTLE_MAX_STEPS = 500
+#: "settled": step (a/U0) and largest move per sub-step (a) of the settling run; collisions
+#: are exact at any step, and only the end state (a packed bed) matters, so both are coarse
+SETTLE_DT = 1.0
+SETTLE_MAX_DISPLACEMENT = 0.5
+#: "settled": version of the settling algorithm, part of the cache key (bump when the
+#: settled bed of a scene changes: 2 = the non-overlap constraint replaced elastic bounces,
+#: 3 = the criterion is the constrained motion's speed)
+SETTLE_VERSION = 3
+#: modules whose source is part of the cache key
+_SETTLE_CODE = ("settling.py", "placement.py", "packing.py", "collisions.py", "simulation.py", "integrator.py",
+                "lubrication.py", "resistance_functions.py", "resistance_solve.py")
+#: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
+SETTLE_MIN_TOL = 1e-3
+
+
+@dataclasses.dataclass
+class SettleResult:
+    """How a settling run ended (recorded in the trajectory's ``run_info_json``).
+
+    Attributes
+    ----------
+    positions : (N_mobile, 3) float64 -- settled centres (a)
+    status : str -- why it stopped (``converged: ...`` or ``step budget reached: ...``)
+    converged : bool -- mean terminal speed below the target
+    steps : int -- settling steps of ``SETTLE_DT`` (0 when read from the cache)
+    t : float -- settling time (a/U0)
+    mean_speed : float -- final mean speed (1/N) sum |dx_a| / dt of the constrained motion over
+        the last step (U0; before the first step: (1/N) sum |V_a|)
+    tol : float -- its target (U0)
+    height : float -- final mean height of the mobile spheres above the fixed layer (a)
+    solves : int -- resistance solves
+    wall_time : float -- seconds (of the run that settled it, also when cached)
+    cache_file : str -- where the settled bed is cached ("" when caching is off)
+    from_cache : bool -- this run read the bed from the cache instead of settling it
+    """
+
+    positions: np.ndarray
+    status: str
+    converged: bool
+    steps: int
+    t: float
+    mean_speed: float
+    tol: float
+    height: float
+    solves: int
+    wall_time: float
+    cache_file: str = ""
+    from_cache: bool = False
+
+    def record(self) -> dict:
+        """The JSON-serialisable outcome (everything but the positions)."""
+        d = dataclasses.asdict(self)
+        d.pop("positions")
+        return d
+
+
+def settle_cache_dir() -> Path | None:
+    """Folder of the settled-bed cache: ``$FLUIDBED_CACHE_DIR`` if set (``""`` or ``"off"``
+    turns caching off), else ``$XDG_CACHE_HOME/fluidbed_mpi/settled`` (``~/.cache/...``)."""
+    env = os.environ.get("FLUIDBED_CACHE_DIR")
+    if env is not None:
+        return None if env.strip() in ("", "off", "0") else Path(env) / "settled"
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "fluidbed_mpi" / "settled"
+
+
+def settle_key(scene: Scene, max_steps: int, tol: float) -> str:
+    """Hash of everything the settled bed depends on (and nothing it does not: u_inf, St, the
+    time section and the output are not used by the settling run)."""
+    d = scene.to_dict()
+    keyed = {"version": SETTLE_VERSION, "box": d["box"], "fixed_layer": d["fixed_layer"],
+             "particles": {k: v for k, v in d["particles"].items() if k not in ("init", "file")},
+             "physics": {k: d["physics"][k] for k in ("hydrodynamics", "lubrication", "motion",
+                                                      "gravity")},
+             "accuracy": d["accuracy"], "solver_method": d["solver"]["method"],
+             "settle": [SETTLE_DT, SETTLE_MAX_DISPLACEMENT, SETTLE_MIN_TOL, int(max_steps),
+                        float(tol)]}
+    # and the code that moves the spheres: an edit of these modules settles anew
+    h = hashlib.sha256(json.dumps(keyed, sort_keys=True, default=str).encode())
+    for mod in _SETTLE_CODE:
+        h.update(Path(__file__).with_name(mod).read_bytes())
+    return h.hexdigest()[:24]
+
+
+def _read_cache(path: Path, nm: int):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            x = np.array(z["positions"], np.float64)
+            rec = json.loads(str(z["record"]))
+        if x.shape == (nm, 3) and np.all(np.isfinite(x)):
+            return x, rec
+    except Exception as exc:   # a damaged cache entry is settled again, never trusted
+        log.warning("settled-bed cache %s unreadable (%s): settling again", path, exc)
+    return None
+
+
+def _write_cache(path: Path, res: "SettleResult") -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, positions=res.positions, record=json.dumps(res.record()))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:     # a cache is a convenience: a read-only home costs a re-settle
+        log.warning("settled-bed cache %s not written: %s", path, exc)
+
+
+@stage("FB Settle")
+@profiled("FBSettle")
+def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
+               max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
+               progress=None, cache: bool = True) -> SettleResult:
+    """Let the mobile spheres settle under gravity with the model itself (u_inf = 0, St = 0).
+
+    Pure Stokesian dynamics (exp1, U = V) with the scene's hydrodynamics; the hard core is the
+    non-overlap constraint of overdamped motion (`collisions.project_overlaps`: spheres come
+    to rest on each other, no bounces); steps of ``SETTLE_DT`` split so that no sphere moves
+    more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: the mean terminal speed
+    ``(1/N) sum_a |V_a|`` below ``tol`` (converged), else the step budget ``max_steps`` ends it
+    (status says so, ``converged`` False, a warning is logged).  Deterministic, so all ranks
+    stop together.
+
+    ``progress(dict)``, if given, is called on rank 0 after every step with ``step``,
+    ``max_steps``, ``t``, ``mean_speed``, ``tol``, ``height``.  With ``cache`` the settled bed
+    is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
+    gets rank 0's bytes), so the next run of the same scene does not settle again.
+    """
+    if comm is None:
+        from petsc4py import PETSc
+        comm = PETSc.COMM_WORLD
+    mcomm = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
+    rank0 = mcomm.Get_rank() == 0
+    s = scene
+    nm = x_mobile.shape[0]
+    folder = settle_cache_dir() if cache else None
+    path = None if folder is None else folder / f"{settle_key(s, max_steps, tol)}.npz"
+    hit = None
+    if path is not None:
+        hit = _read_cache(path, nm) if (rank0 and path.exists()) else None
+        hit = mcomm.bcast(hit, root=0)
+    if hit is not None:
+        x, rec = hit
+        rec = dict(rec, cache_file=str(path), from_cache=True)
+        res = SettleResult(positions=x, **{k: rec[k] for k in rec if k != "positions"})
+        if rank0:
+            log.info("settled initial bed read from the cache %s (%s after %d steps)", path,
+                     res.status, res.steps)
+        return res
+    t_start = time.perf_counter()
+    settle_scene = dataclasses.replace(
+        s,
+        physics=dataclasses.replace(s.physics, u_inf=0.0, stokes=0.0, collisions=True),
+        accuracy=dataclasses.replace(s.accuracy, tol=max(s.accuracy.tol, SETTLE_MIN_TOL)),
+        time=dataclasses.replace(s.time, scheme="exp1", dt=SETTLE_DT,
+                                 t_end=max(SETTLE_DT, max_steps * SETTLE_DT),
+                                 max_displacement=SETTLE_MAX_DISPLACEMENT),
+        particles=dataclasses.replace(s.particles, init="random"))
+    x = np.vstack([x_mobile, x_fixed])
+    fixed = np.r_[np.zeros(nm, bool), np.ones(x_fixed.shape[0], bool)]
+    state0 = State(step=0, t=0.0, positions=wrap(x, Box(s.box.size)), U=np.zeros((nm, 3)),
+                   V=None, fixed=fixed)
+    sim = Simulation(settle_scene, comm=comm, state=state0, log_steps=False)
+    box = Box(s.box.size)
+    try:
+        # The criterion is the speed the spheres actually move at, (1/N) sum |dx_a| / dt over a
+        # step (minimum image), not |V|: a sphere resting on others under the constraint keeps a
+        # terminal velocity into its contact (V ~ gap/lubrication) that the constraint cancels.
+        mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
+        steps = 0
+        while mean_v >= tol and steps < max_steps:
+            x_before = sim.state.positions[:nm].copy()
+            sim.step()
+            steps += 1
+            dx = sim.state.positions[:nm] - x_before
+            dx -= box.L * np.round(dx / box.L)
+            mean_v = float(np.mean(np.linalg.norm(dx, axis=1))) / SETTLE_DT
+            if progress is not None and rank0:
+                progress({"step": steps, "max_steps": int(max_steps), "t": sim.state.t,
+                          "mean_speed": mean_v, "tol": float(tol), "height": sim.height()})
+    finally:
+        sim.close()
+    converged = mean_v < tol
+    status = (f"converged: mean speed {mean_v:.3g} U0 below {tol:g}" if converged else
+              f"step budget reached: {max_steps} steps, mean speed {mean_v:.3g} U0 still above "
+              f"{tol:g}")
+    res = SettleResult(positions=np.ascontiguousarray(sim.state.positions[:nm]), status=status,
+                       converged=converged, steps=steps, t=float(sim.state.t),
+                       mean_speed=mean_v, tol=float(tol), height=float(sim.height()),
+                       solves=int(sim.total_solves),
+                       wall_time=float(mcomm.bcast(time.perf_counter() - t_start, root=0)),
+                       cache_file="" if path is None else str(path))
+    if rank0:
+        (log.info if converged else log.warning)(
+            "settled initial bed: %s after %d steps of %g a/U0 (t = %g), %d solves, mean height "
+            "%.3f a, %.1f s", status, steps, SETTLE_DT, res.t, res.solves, res.height,
+            res.wall_time)
+        if path is not None:
+            _write_cache(path, res)
+    return res
+
+
+def settle(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
+           max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL) -> np.ndarray:
+    """The settled centres ``(N_mobile, 3)`` of `settle_bed` (uncached)."""
+    return settle_bed(scene, x_mobile, x_fixed, comm, max_steps, tol, cache=False).positions
