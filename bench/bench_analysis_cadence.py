@@ -23,7 +23,7 @@ import numpy as np
 
 from fluidbed_mpi import analysis as A
 from fluidbed_mpi.errors import InputError
-from fluidbed_mpi.output import open_trajectory
+from fluidbed_mpi.io import open_trajectory
 
 
 def main() -> None:

@@ -40,7 +40,7 @@ from petsc4py import PETSc
 from fluidbed_mpi import cli
 from fluidbed_mpi.config import apply_overrides, load_scene
 from fluidbed_mpi.initial_conditions import initial_positions
-from fluidbed_mpi.output import open_trajectory
+from fluidbed_mpi.io import open_trajectory
 
 CASES = {
     "rest": ("thesis_cell_rest", "u_inf = 0.05, St = 10: expect a dead bed, E ~ 0"),

@@ -27,7 +27,7 @@ from .config import ConfigError, Scene, list_scenes, load_scene
 from .resistance_functions import resistance_functions, two_sphere_mobility
 from .resistance_solve import terminal_velocity
 from .simulation import Simulation, State, StepStats
-from .output import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
+from .io import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
 
 __all__ = [
     "InputError", "SolverError", "ConfigError", "Box", "EwaldParameters", "choose_parameters",

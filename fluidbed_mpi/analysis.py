@@ -1,7 +1,7 @@
 """Trajectory analysis of chapter 4 of the thesis: the observables of one run, with error bars.
 
 Pure functions on NumPy arrays (NumPy/SciPy only: no MPI, no PETSc), plus :func:`summarize`,
-which reads one trajectory file (``fluidbed_mpi.output.open_trajectory``) and applies them all.
+which reads one trajectory file (``fluidbed_mpi.io.open_trajectory``) and applies them all.
 Definitions are the thesis's (K. Ichiki 1996, ch. 4; equation numbers (4.x) are the thesis's;
 ``shared/docs/physics.md`` section 6).
 
@@ -775,7 +775,7 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     """All the chapter-4 observables of one trajectory file, as a JSON-ready dict.
 
     Reads ``/time``, ``/E``, ``/H``, ``/positions``, ``/U`` and ``/fixed`` through
-    :func:`fluidbed_mpi.output.open_trajectory`. Steps:
+    :func:`fluidbed_mpi.io.open_trajectory`. Steps:
 
     1. t0 = :func:`steady_state_start` (or the given ``t0``). If E has no first peak and its mean
        over the second half of the run is below ``dead_E``, the bed is dead and t0 is the middle
@@ -799,7 +799,7 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     ``"warnings"``. Raises InputError for a file that cannot be analysed at all: fewer than 5
     frames, no mobile spheres, NaN in E, H, positions or U (naming the frame), or no steady state.
     """
-    from .output import open_trajectory
+    from .io import open_trajectory
 
     with open_trajectory(path) as tr:
         scene = tr.scene

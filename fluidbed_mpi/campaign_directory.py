@@ -257,7 +257,7 @@ def checkpoint_step(d: Path) -> int | None:
     cached = _CKPT_CACHE.get(ck)
     if cached is not None and cached[0] == key:
         return cached[1]
-    from .output import read_checkpoint
+    from .io import read_checkpoint
     try:
         _, values = read_checkpoint(ck, state_cls=dict)
     except (InputError, OSError):

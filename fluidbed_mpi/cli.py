@@ -329,7 +329,7 @@ def _final_outputs(scene: Any, path: Path, rank: int) -> None:
     """XDMF index and plots (rank 0); a failure here never costs the run."""
     if rank != 0:
         return
-    from .output import write_xdmf
+    from .io import write_xdmf
     if scene.output.xdmf:
         try:
             _say(rank, f"XDMF index: {write_xdmf(path)}")
@@ -337,7 +337,7 @@ def _final_outputs(scene: Any, path: Path, rank: int) -> None:
             _say(rank, f"no XDMF index: {exc}")
     if scene.output.plots:
         try:
-            from .plots import plot_all
+            from .io.plots import plot_all
             for png in plot_all(path):
                 _say(rank, f"plot: {png}")
         except Exception as exc:  # plotting is a convenience; the data are safe on disk
@@ -459,7 +459,7 @@ def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps
     from .collisions import CollisionError
     from .errors import (EXIT_COLLISION, EXIT_INTERRUPTED, EXIT_NONFINITE, EXIT_SOLVER,
                          NonFiniteStateError, SolverError)
-    from .output import TrajectoryWriter
+    from .io import TrajectoryWriter
     from .simulation import Simulation
 
     comm = PETSc.COMM_WORLD
@@ -541,7 +541,7 @@ def _cmd_run(args: argparse.Namespace, petsc_args: list[str]) -> int:
 
 def _cmd_resume(args: argparse.Namespace, petsc_args: list[str]) -> int:
     PETSc = _init_petsc(petsc_args)  # before the simulation module is imported
-    from .output import read_checkpoint
+    from .io import read_checkpoint
     if args.steps is not None and args.steps < 1:
         raise InputError(f"--steps {args.steps}: must be >= 1")
     path = Path(args.file)
@@ -575,7 +575,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .output import open_trajectory
+    from .io import open_trajectory
     with open_trajectory(args.file) as tr:
         a, s, n = tr.attrs, tr.scene, tr.n_frames
         series = tr.series()
@@ -656,7 +656,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from .plots import plot_all
+    from .io.plots import plot_all
     for png in plot_all(args.file, args.out, n=args.snapshots):
         print(png)
     return 0

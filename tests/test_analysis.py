@@ -420,7 +420,7 @@ def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0, motion="q
     from the state as the simulation does (4.1, 4.2), so they are consistent with U and z.
     """
     from fluidbed_mpi.config import scene_from_dict
-    from fluidbed_mpi.output import TrajectoryWriter
+    from fluidbed_mpi.io import TrajectoryWriter
 
     T, M = z_mobile.shape
     dt = float(t[1] - t[0])
@@ -568,7 +568,7 @@ def test_summarize_real_trajectory(tmp_path):
     from pathlib import Path
 
     from fluidbed_mpi import cli
-    from fluidbed_mpi.output import open_trajectory
+    from fluidbed_mpi.io import open_trajectory
 
     d = np.load(Path(__file__).parent / "data" / "settled_thesis_cell.npz")
     start = tmp_path / "settled.npy"

@@ -32,7 +32,7 @@ from fluidbed_mpi import cli
 from fluidbed_mpi.campaign import (ATTEMPTS_FILE, campaign_from_dict, list_campaigns,
                                    load_campaign, load_resolved_campaign, point_id)
 from fluidbed_mpi.config import apply_overrides
-from fluidbed_mpi.output import open_trajectory, read_checkpoint
+from fluidbed_mpi.io import open_trajectory, read_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -640,7 +640,7 @@ def _fake_done_run(out: Path, point, n_steps: int) -> None:
     """A finished run in a point folder, written in-process by test_output's fake dynamics."""
     sys.path.insert(0, str(Path(__file__).parent))
     from test_output import FakeSimulation
-    from fluidbed_mpi.output import TrajectoryWriter
+    from fluidbed_mpi.io import TrajectoryWriter
     d = out / "points" / point.id
     with TrajectoryWriter(d / "run.h5", point.scene, None) as w:
         FakeSimulation(point.scene, None, w).run(n_steps)

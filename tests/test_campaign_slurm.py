@@ -121,7 +121,7 @@ def test_two_rank_job(slurm, tmp_path):
     _wait_until_idle(slurm, out)
     rows = _summary(out)
     assert [(r["point"], r["status"]) for r in rows] == [("seed5", "done")]
-    from fluidbed_mpi.output import open_trajectory
+    from fluidbed_mpi.io import open_trajectory
     with open_trajectory(out / "points" / "seed5" / "run.h5") as tr:
         assert tr.solver_info["mpi_size"] == 2
         assert int(tr.step[-1]) == 100

@@ -371,7 +371,7 @@ def test_restart_from_checkpoint_file_is_bit_identical(tmp_path):
     """Through the HDF5 checkpoint (not an in-memory copy): the solver's warm-start history
     (solver_guess, solver_guess_prev, prev_h) is part of the State, so a run resumed
     from the file repeats the uninterrupted one bit for bit."""
-    from fluidbed_mpi.output import TrajectoryWriter, read_checkpoint
+    from fluidbed_mpi.io import TrajectoryWriter, read_checkpoint
     scene = make_scene(**SMALL_CELL)
     ref = Simulation(scene, log_steps=False).run(6)
     first = Simulation(scene, log_steps=False)

@@ -1,4 +1,4 @@
-"""Tests of the trajectory/checkpoint files (fluidbed_mpi.output), the plots and the CLI.
+"""Tests of the trajectory/checkpoint files (fluidbed_mpi.io), the plots and the CLI.
 
 The simulation is faked here (``FakeSimulation``: random but deterministic dynamics that follow
 the ``Simulation`` interface: a step depends only on the state and the step number), so these
@@ -28,7 +28,7 @@ from mpi4py import MPI
 from fluidbed_mpi import InputError
 from fluidbed_mpi import cli
 from fluidbed_mpi.config import Scene, scene_from_dict
-from fluidbed_mpi.output import (
+from fluidbed_mpi.io import (
     CHECKPOINT_FORMAT,
     FORMAT,
     SERIES,
@@ -210,6 +210,16 @@ def test_round_trip_frames_and_metadata(tmp_path):
         assert f["positions"].shape == (6, 8, 3)
 
 
+def test_old_import_paths_still_work():
+    # fluidbed_mpi.output and fluidbed_mpi.plots are deprecated shims over fluidbed_mpi.io,
+    # kept for code written against the old paths: the very same objects
+    from fluidbed_mpi import io, output, plots
+    from fluidbed_mpi.io import plots as io_plots
+    assert output.__all__ == io.__all__
+    assert all(getattr(output, name) is getattr(io, name) for name in io.__all__)
+    assert all(getattr(plots, name) is getattr(io_plots, name) for name in io_plots.__all__)
+
+
 def test_writer_rejects_bad_input(tmp_path):
     scene = small_scene()
     path = tmp_path / "run.h5"
@@ -377,7 +387,7 @@ _KILLED_WRITER = """
 import sys
 sys.path.insert(0, {tests!r})
 from test_output import FakeSimulation, small_scene
-from fluidbed_mpi.output import TrajectoryWriter
+from fluidbed_mpi.io import TrajectoryWriter
 scene = small_scene(every=1, checkpoint_every=7)
 w = TrajectoryWriter({path!r}, scene, None)
 print("open", flush=True)

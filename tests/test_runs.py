@@ -21,7 +21,7 @@ from fluidbed_mpi.collisions import min_gap
 from fluidbed_mpi.config import list_scenes, load_scene
 from fluidbed_mpi.errors import EXIT_INTERRUPTED, EXIT_SOLVER
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.output import checkpoint_path, open_trajectory, read_checkpoint
+from fluidbed_mpi.io import checkpoint_path, open_trajectory, read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
