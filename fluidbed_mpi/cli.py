@@ -570,6 +570,36 @@ def _fmt_range(a: Any, fmt: str = "{:.6g}") -> str:
             f"max {fmt.format(a.max())}")
 
 
+def _status_text(run_status: str, writer: str, attrs: Any, series: dict[str, Any],
+                 ck: dict[str, Any] | None) -> str:
+    """The ``status:`` line of `fluidbed info`: the recorded ``run_status`` of a file closed
+    cleanly; for one whose HDF5 write flags are still set, whether its writer runs or was
+    killed (``Trajectory.writer_state``), up to which step and time the frames are complete,
+    and where `fluidbed resume` would continue."""
+    if writer == "closed":
+        return run_status or "closed cleanly"
+    if len(series["step"]):
+        frames = (f"frames complete up to step {int(series['step'][-1])}, "
+                  f"t = {float(series['time'][-1]):.6g} a/U0")
+    else:
+        frames = "no complete frame"
+    who = f"process {attrs.get('writer_pid', '?')} on {attrs.get('writer_host', '?')}"
+    if writer == "alive":
+        return f"still being written by {who}: {frames} so far"
+    if ck is not None and not ck["other_run"]:
+        then = (f"`fluidbed resume` continues from the checkpoint at step {ck['step']}, "
+                f"t = {ck['t']:.6g} a/U0")
+    else:
+        then = "no usable checkpoint: `fluidbed resume` cannot continue it"
+    # A status other than "running" with the flags set: killed while closing (it is kept).
+    last = "" if run_status.startswith("running") else f"; last recorded status: {run_status}"
+    if writer == "killed":
+        return (f"writer killed ({who} is gone; HDF5 write flags still set); file recovered: "
+                f"{frames}; {then}{last}")
+    return (f"still being written, or its writer was killed ({who}, another host: cannot tell "
+            f"from here; HDF5 write flags set): {frames}; if killed, {then}{last}")
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     import json
 
@@ -579,14 +609,6 @@ def _cmd_info(args: argparse.Namespace) -> int:
     with open_trajectory(args.file) as tr:
         a, s, n = tr.attrs, tr.scene, tr.n_frames
         series = tr.series()
-        rs = tr.run_status
-        if tr.closed_cleanly:
-            status = rs or "closed cleanly"
-        elif rs.startswith("running"):
-            status = ("still being written, or its writer was killed (HDF5 write flags set; "
-                      "`fluidbed resume` recovers it from its checkpoint)")
-        else:
-            status = f"{rs} (HDF5 write flags still set)"
         try:
             ck = tr.checkpoint_info()
             ck_text = ("none" if ck is None else
@@ -594,7 +616,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
                        f"({ck['path']})" + ("  [belongs to ANOTHER run]" if ck["other_run"]
                                             else ""))
         except InputError as exc:
-            ck_text = f"unreadable: {exc}"
+            ck, ck_text = None, f"unreadable: {exc}"
+        status = _status_text(tr.run_status, tr.writer_state, a, series, ck)
         out = [
             f"file:        {tr.path}",
             f"format:      {a.get('format')} v{a.get('format_version')}, code "

@@ -38,6 +38,7 @@ from fluidbed_mpi.io import (
     read_checkpoint,
     write_xdmf,
 )
+from fluidbed_mpi.io.h5repair import writer_state
 
 TESTS_DIR = Path(__file__).resolve().parent
 
@@ -395,7 +396,14 @@ FakeSimulation(scene, None, w).run(100000, callback=lambda s, *a: print(s.step, 
 """
 
 
-def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
+def _info_status(path: Path, capsys) -> str:
+    """The ``status:`` line `fluidbed info` prints for a file."""
+    capsys.readouterr()
+    assert cli.main(["info", str(path)]) == 0
+    return next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("status:"))
+
+
+def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path, capsys):
     path = tmp_path / "killed.h5"
     scene = small_scene(every=1, checkpoint_every=7)
     env = dict(os.environ, OMPI_MCA_rmaps_base_oversubscribe="1")
@@ -413,7 +421,8 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
                 # A reader can follow the running job (SWMR).
                 with open_trajectory(path) as tr:
                     seen_live = tr.n_frames
-                    assert not tr.closed_cleanly
+                    assert not tr.closed_cleanly and tr.writer_state == "alive"
+                live_status = _info_status(path, capsys)
             if last >= 40 or time.monotonic() > deadline:
                 break
         # Kill while it keeps writing: the kill lands anywhere, possibly inside a write.
@@ -425,6 +434,7 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
             proc.wait()
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
     assert last >= 40 and seen_live is not None and seen_live >= 16
+    assert f"still being written by process {proc.pid} on " in live_status, live_status
 
     ref = reference_states(scene, last + 50)
     with pytest.raises(OSError):  # plain h5py refuses: the writer's flags are still set ...
@@ -439,7 +449,18 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
         for k in range(n):
             assert pos[k].tobytes() == ref[k].positions.tobytes(), k
         ck = tr.checkpoint_info()
+        assert tr.writer_state == "killed"
+        # a writer on another host (a cluster node) cannot be checked from here
+        assert writer_state(path, dict(tr.attrs, writer_host="elsewhere")) == "unknown"
     assert ck is not None and ck["step"] % 7 == 0 and ck["step"] >= last - 7
+    # `fluidbed info` says the writer was killed, up to which step and time (dt = 0.1, one frame
+    # per step) the frames are complete, and where resume continues; never "closed cleanly"
+    status = _info_status(path, capsys)
+    assert f"writer killed (process {proc.pid} on " in status, status
+    assert (f"file recovered: frames complete up to step {n - 1}, t = {(n - 1) * 0.1:.6g} a/U0; "
+            f"`fluidbed resume` continues from the checkpoint at step {ck['step']}, "
+            f"t = {ck['step'] * 0.1:.6g} a/U0") in status, status
+    assert "closed cleanly" not in status
     sc, state = read_checkpoint(path, FakeState)
     assert_same_state(state, ref[state.step])
 
@@ -450,6 +471,7 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
     end = state.step + 20
     with h5py.File(path, "r") as f:  # closed cleanly again: plain h5py opens it
         assert f["step"].shape == (end + 1,)
+    assert _info_status(path, capsys) == "status:      closed cleanly (no end status recorded)"
     with open_trajectory(path) as tr:
         np.testing.assert_array_equal(tr.step, np.arange(end + 1))
         pos, U = tr.read("positions"), tr.read("U")

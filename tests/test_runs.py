@@ -171,8 +171,8 @@ def test_settled_bed_is_cached(tmp_path):
 
 
 def test_info_tells_a_killed_run_from_a_finished_one(tmp_path):
-    # SIGKILL leaves run_status "running" and HDF5's write flags set: `fluidbed info` must not
-    # call that file "closed cleanly" (it did), and `fluidbed resume` recovers it
+    # SIGKILL leaves run_status "running" and HDF5's write flags set: `fluidbed info` must say
+    # the writer was killed (it once said "closed cleanly"), and `fluidbed resume` recovers it
     a = tmp_path / "a.h5"
     p = subprocess.Popen(fluidbed("run", "thesis_cell", "--output", a, *_small_scene_args(400),
                                   "--set", "output.checkpoint_every=2"),
@@ -188,7 +188,11 @@ def test_info_tells_a_killed_run_from_a_finished_one(tmp_path):
     r = subprocess.run(fluidbed("info", a), env=env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0
     status = next(ln for ln in r.stdout.splitlines() if ln.startswith("status:"))
-    assert "killed" in status and "closed cleanly" not in status, status
+    assert "writer killed" in status and "closed cleanly" not in status, status
+    with open_trajectory(a) as tr:  # ... and says up to which step and time frames are complete
+        step, t, ck = int(tr.step[-1]), float(tr.time[-1]), tr.checkpoint_info()
+    assert f"frames complete up to step {step}, t = {t:.6g} a/U0" in status, status
+    assert f"continues from the checkpoint at step {ck['step']}," in status, status
     r = subprocess.run(fluidbed("resume", a, "--steps", "1"), env=env(), capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
