@@ -3,6 +3,7 @@
 #   1. Debian packages (PETSc/petsc4py, mpi4py, Open MPI, FFTW/mpi4py-fft, HDF5/h5py, numba, ...)
 #   2. a virtual environment at .venv/ made from /usr/bin/python3 --system-site-packages
 #   3. fluidbed_mpi installed (editable) into it
+#   4. test extras where possible: a one-node Slurm, EGL for offscreen VTK, VTK (PyPI) in .venv
 # Without root (and with packages missing) it prints what to install and stops.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -27,18 +28,20 @@ if [ -n "$missing" ]; then
   apt-get install -y -q $missing >/dev/null
 fi
 
-# The one-node Slurm cluster of tests/test_campaign_slurm.py (scripts/slurm_local.sh): only
-# where we can install as root; without it those tests are skipped with the reason.
-SLURM_PKGS="slurm-wlm munge"
-smissing=""
-for p in $SLURM_PKGS; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || smissing="$smissing $p"
+# The one-node Slurm cluster of tests/test_campaign_slurm.py (scripts/slurm_local.sh), and the
+# EGL/Mesa runtime that lets VTK render offscreen without a display or GPU
+# (tests/test_xdmf_reader.py; without it that test draws its picture with matplotlib): only
+# where we can install as root; without them those tests are skipped with the reason.
+TEST_PKGS="slurm-wlm munge libegl1 libegl-mesa0 libgl1-mesa-dri"
+tmissing=""
+for p in $TEST_PKGS; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || tmissing="$tmissing $p"
 done
-if [ -n "$smissing" ] && [ "$(id -u)" = "0" ]; then
-  echo "[setup] installing Debian packages (test Slurm cluster):$smissing"
+if [ -n "$tmissing" ] && [ "$(id -u)" = "0" ]; then
+  echo "[setup] installing Debian packages (test Slurm cluster, offscreen rendering):$tmissing"
   export DEBIAN_FRONTEND=noninteractive
   [ -n "$missing" ] || apt-get update -qq
-  apt-get install -y -q --no-install-recommends $smissing >/dev/null
+  apt-get install -y -q --no-install-recommends $tmissing >/dev/null
 fi
 
 VENV="$ROOT/.venv"
@@ -50,6 +53,16 @@ fi
 if ! (cd / && "$VENV/bin/python" -c "import fluidbed_mpi, sys; sys.exit(0 if fluidbed_mpi.__file__.startswith('$ROOT/') else 1)") 2>/dev/null; then
   echo "[setup] installing fluidbed_mpi into $VENV"
   (cd "$ROOT" && "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e . )
+fi
+# VTK with its XDMF reader, for tests/test_xdmf_reader.py (the run's .xdmf opened by a real
+# reader): PyPI's wheel, as Debian 12's python3-vtk9 (VTK 9.1) is built without the Xdmf
+# modules. 140 MB download, 565 MB installed; optional: if it cannot be installed, that test
+# skips with the reason.
+VTK_VERSION="9.7.2"
+if ! (cd / && "$VENV/bin/python" -c "import vtkmodules.vtkIOXdmf2") 2>/dev/null; then
+  echo "[setup] installing vtk $VTK_VERSION (PyPI) into $VENV for the XDMF reader test"
+  "$VENV/bin/python" -m pip install -q --no-deps "vtk==$VTK_VERSION" \
+    || echo "[setup] vtk not installed: tests/test_xdmf_reader.py will skip" >&2
 fi
 (cd / && "$VENV/bin/python" -c "import petsc4py, mpi4py, mpi4py_fft, numba, h5py, fluidbed_mpi") \
   || { echo "fluidbed_mpi: environment check failed" >&2; exit 1; }
