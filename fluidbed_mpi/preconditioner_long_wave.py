@@ -38,6 +38,7 @@ import numba
 import numpy as np
 
 from .errors import InputError
+from .profiling import event, profiled
 
 #: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube).  Measured
 #: (session 6, N = 1e5, phi 0.3, tol 1e-4, 2 ranks, /tmp timeline of one solve, runs
@@ -331,6 +332,8 @@ class LongWaveCorrection:
         self.near_pc = near_pc
         self.bt_mult = bt_mult
         self.bt_modes = bt_modes
+        self.box_lengths = box_lengths
+        self.n2 = n2
         self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
         self.n_modes = self.Q.shape[1]
         self.storage = np.dtype(storage)
@@ -340,12 +343,24 @@ class LongWaveCorrection:
         self.setup_time = 0.0            # seconds of the set-up beyond K's own (setUp)
         self.setup_times = {}
 
+    def update_positions(self, x_local, bt_modes=None):
+        """New owned centres (n_local, 3), same ranks and modes: the modes are re-evaluated and
+        the set-up is redone on the next apply (the caller resets ``near_pc`` with the new K)."""
+        self.Q, self.s = long_wave_modes(np.asarray(x_local, float), self.box_lengths, self.n2)
+        self.n_modes = self.Q.shape[1]
+        self.bt_modes = bt_modes
+        self.ZT = self.WT = self.Einv = None
+
     def setUp(self, pc=None):
         """Z = K^-1 Q, W = B^T Q and E^-1 = (S^-1 + W^T Z)^-1; once per configuration."""
-        if self.ZT is not None:
-            return
+        if self.ZT is None:
+            self._build()
+
+    @profiled("FBLongWaveSetUp")
+    def _build(self):
         t0 = time.perf_counter()
-        self.near_pc.setUp()                     # K's factorisation: not the correction's cost
+        with event("FBNearPCSetUp"):
+            self.near_pc.setUp()                 # K's factorisation: not the correction's cost
         t1 = time.perf_counter()
         Q = self.Q
         x, y = self.near_pc.getOperators()[1].createVecs()
@@ -376,6 +391,7 @@ class LongWaveCorrection:
         self.setup_times = dict(near_setup=t1 - t0, z=t2 - t1, w=t3 - t2, e=t4 - t3)
         self.setup_time = t4 - t1
 
+    @profiled("FBLongWaveApply")
     def apply(self, pc, r, y):
         self.setUp()
         self.near_pc.apply(r, y)

@@ -41,6 +41,7 @@ import numpy as np
 
 from ..config import Scene
 from ..errors import InputError
+from ..profiling import profiled
 from .checkpoint import (_read_checkpoint_raw, _remove_stale_temps, _write_checkpoint_file,
                          checkpoint_path)
 from .h5repair import _clear_write_flags, _open_h5_read, _write_flags, _writer_alive
@@ -411,6 +412,7 @@ class TrajectoryWriter:
                 out["H"] = float(np.mean(np.mod(z - z_ref, self.scene.box.size[2])))
         return out
 
+    @profiled("FBOutput")
     def write_step(self, state: Any, stats: Any = None) -> None:
         """Append one frame: the state's positions, U, V, t, step and the step's statistics.
 
@@ -436,6 +438,7 @@ class TrajectoryWriter:
                                solver_info_json=self._solver_info)
         return step
 
+    @profiled("FBCheckpoint")
     def write_checkpoint(self, state: Any) -> None:
         """Replace the checkpoint with ``state`` (every field of it, arrays bit-exactly).
 
