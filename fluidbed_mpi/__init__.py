@@ -28,7 +28,7 @@ from .resistance_functions import resistance_functions, two_sphere_mobility
 from .resistance_solve import terminal_velocity
 from .simulation import Simulation, State, StepStats
 from .initial_conditions import initial_state
-from .output import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
+from .io import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
 
 __all__ = [
     "InputError", "SolverError", "ConfigError", "Box", "EwaldParameters", "choose_parameters",

@@ -310,7 +310,7 @@ def _final_outputs(scene: Any, path: Path, rank: int) -> None:
     """XDMF index and plots (rank 0); a failure here never costs the run."""
     if rank != 0:
         return
-    from .output import write_xdmf
+    from .io import write_xdmf
     if scene.output.xdmf:
         try:
             _say(rank, f"XDMF index: {write_xdmf(path)}")
@@ -318,7 +318,7 @@ def _final_outputs(scene: Any, path: Path, rank: int) -> None:
             _say(rank, f"no XDMF index: {exc}")
     if scene.output.plots:
         try:
-            from .plots import plot_all
+            from .io.plots import plot_all
             for png in plot_all(path):
                 _say(rank, f"plot: {png}")
         except Exception as exc:  # plotting is a convenience; the data are safe on disk
@@ -440,7 +440,7 @@ def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps
     from .collisions import CollisionError
     from .errors import (EXIT_COLLISION, EXIT_INTERRUPTED, EXIT_NONFINITE, EXIT_SOLVER,
                          NonFiniteStateError, SolverError)
-    from .output import TrajectoryWriter
+    from .io import TrajectoryWriter
     from .simulation import Simulation
 
     comm = PETSc.COMM_WORLD
@@ -535,7 +535,7 @@ def _cmd_run(args: argparse.Namespace, petsc_args: list[str]) -> int:
 
 def _cmd_resume(args: argparse.Namespace, petsc_args: list[str]) -> int:
     PETSc = _init_petsc(petsc_args)  # before the simulation module is imported
-    from .output import read_checkpoint
+    from .io import read_checkpoint
     if args.steps is not None and args.steps < 1:
         raise InputError(f"--steps {args.steps}: must be >= 1")
     path = Path(args.file)
@@ -564,23 +564,45 @@ def _fmt_range(a: Any, fmt: str = "{:.6g}") -> str:
             f"max {fmt.format(a.max())}")
 
 
+def _status_text(run_status: str, writer: str, attrs: Any, series: dict[str, Any],
+                 ck: dict[str, Any] | None) -> str:
+    """The ``status:`` line of `fluidbed info`: the recorded ``run_status`` of a file closed
+    cleanly; for one whose HDF5 write flags are still set, whether its writer runs or was
+    killed (``Trajectory.writer_state``), up to which step and time the frames are complete,
+    and where `fluidbed resume` would continue."""
+    if writer == "closed":
+        return run_status or "closed cleanly"
+    if len(series["step"]):
+        frames = (f"frames complete up to step {int(series['step'][-1])}, "
+                  f"t = {float(series['time'][-1]):.6g} a/U0")
+    else:
+        frames = "no complete frame"
+    who = f"process {attrs.get('writer_pid', '?')} on {attrs.get('writer_host', '?')}"
+    if writer == "alive":
+        return f"still being written by {who}: {frames} so far"
+    if ck is not None and not ck["other_run"]:
+        then = (f"`fluidbed resume` continues from the checkpoint at step {ck['step']}, "
+                f"t = {ck['t']:.6g} a/U0")
+    else:
+        then = "no usable checkpoint: `fluidbed resume` cannot continue it"
+    # A status other than "running" with the flags set: killed while closing (it is kept).
+    last = "" if run_status.startswith("running") else f"; last recorded status: {run_status}"
+    if writer == "killed":
+        return (f"writer killed ({who} is gone; HDF5 write flags still set); file recovered: "
+                f"{frames}; {then}{last}")
+    return (f"still being written, or its writer was killed ({who}, another host: cannot tell "
+            f"from here; HDF5 write flags set): {frames}; if killed, {then}{last}")
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     import json
 
     import numpy as np
 
-    from .output import open_trajectory
+    from .io import open_trajectory
     with open_trajectory(args.file) as tr:
         a, s, n = tr.attrs, tr.scene, tr.n_frames
         series = tr.series()
-        rs = tr.run_status
-        if tr.closed_cleanly:
-            status = rs or "closed cleanly"
-        elif rs.startswith("running"):
-            status = ("still being written, or its writer was killed (HDF5 write flags set; "
-                      "`fluidbed resume` recovers it from its checkpoint)")
-        else:
-            status = f"{rs} (HDF5 write flags still set)"
         try:
             ck = tr.checkpoint_info()
             ck_text = ("none" if ck is None else
@@ -588,7 +610,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
                        f"({ck['path']})" + ("  [belongs to ANOTHER run]" if ck["other_run"]
                                             else ""))
         except InputError as exc:
-            ck_text = f"unreadable: {exc}"
+            ck, ck_text = None, f"unreadable: {exc}"
+        status = _status_text(tr.run_status, tr.writer_state, a, series, ck)
         out = [
             f"file:        {tr.path}",
             f"format:      {a.get('format')} v{a.get('format_version')}, code "
@@ -665,7 +688,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from .plots import plot_all
+    from .io.plots import plot_all
     for png in plot_all(args.file, args.out, n=args.snapshots):
         print(png)
     return 0

@@ -1,4 +1,4 @@
-"""Tests of the trajectory/checkpoint files (fluidbed_mpi.output), the plots and the CLI.
+"""Tests of the trajectory/checkpoint files (fluidbed_mpi.io), the plots and the CLI.
 
 The simulation is faked here (``FakeSimulation``: random but deterministic dynamics that follow
 the ``Simulation`` interface: a step depends only on the state and the step number), so these
@@ -28,7 +28,7 @@ from mpi4py import MPI
 from fluidbed_mpi import InputError
 from fluidbed_mpi import cli
 from fluidbed_mpi.config import Scene, scene_from_dict
-from fluidbed_mpi.output import (
+from fluidbed_mpi.io import (
     CHECKPOINT_FORMAT,
     FORMAT,
     SERIES,
@@ -38,6 +38,7 @@ from fluidbed_mpi.output import (
     read_checkpoint,
     write_xdmf,
 )
+from fluidbed_mpi.io.h5repair import writer_state
 
 TESTS_DIR = Path(__file__).resolve().parent
 
@@ -213,6 +214,16 @@ def test_round_trip_frames_and_metadata(tmp_path):
         assert f["positions"].shape == (6, 8, 3)
 
 
+def test_old_import_paths_still_work():
+    # fluidbed_mpi.output and fluidbed_mpi.plots are deprecated shims over fluidbed_mpi.io,
+    # kept for code written against the old paths: the very same objects
+    from fluidbed_mpi import io, output, plots
+    from fluidbed_mpi.io import plots as io_plots
+    assert output.__all__ == io.__all__
+    assert all(getattr(output, name) is getattr(io, name) for name in io.__all__)
+    assert all(getattr(plots, name) is getattr(io_plots, name) for name in io_plots.__all__)
+
+
 def test_writer_rejects_bad_input(tmp_path):
     scene = small_scene()
     path = tmp_path / "run.h5"
@@ -380,7 +391,7 @@ _KILLED_WRITER = """
 import sys
 sys.path.insert(0, {tests!r})
 from test_output import FakeSimulation, small_scene
-from fluidbed_mpi.output import TrajectoryWriter
+from fluidbed_mpi.io import TrajectoryWriter
 scene = small_scene(every=1, checkpoint_every=7)
 w = TrajectoryWriter({path!r}, scene, None)
 print("open", flush=True)
@@ -388,7 +399,14 @@ FakeSimulation(scene, None, w).run(100000, callback=lambda s, *a: print(s.step, 
 """
 
 
-def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
+def _info_status(path: Path, capsys) -> str:
+    """The ``status:`` line `fluidbed info` prints for a file."""
+    capsys.readouterr()
+    assert cli.main(["info", str(path)]) == 0
+    return next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("status:"))
+
+
+def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path, capsys):
     path = tmp_path / "killed.h5"
     scene = small_scene(every=1, checkpoint_every=7)
     env = dict(os.environ, OMPI_MCA_rmaps_base_oversubscribe="1")
@@ -406,7 +424,8 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
                 # A reader can follow the running job (SWMR).
                 with open_trajectory(path) as tr:
                     seen_live = tr.n_frames
-                    assert not tr.closed_cleanly
+                    assert not tr.closed_cleanly and tr.writer_state == "alive"
+                live_status = _info_status(path, capsys)
             if last >= 40 or time.monotonic() > deadline:
                 break
         # Kill while it keeps writing: the kill lands anywhere, possibly inside a write.
@@ -418,6 +437,7 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
             proc.wait()
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
     assert last >= 40 and seen_live is not None and seen_live >= 16
+    assert f"still being written by process {proc.pid} on " in live_status, live_status
 
     ref = reference_states(scene, last + 50)
     with pytest.raises(OSError):  # plain h5py refuses: the writer's flags are still set ...
@@ -432,7 +452,18 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
         for k in range(n):
             assert pos[k].tobytes() == ref[k].positions.tobytes(), k
         ck = tr.checkpoint_info()
+        assert tr.writer_state == "killed"
+        # a writer on another host (a cluster node) cannot be checked from here
+        assert writer_state(path, dict(tr.attrs, writer_host="elsewhere")) == "unknown"
     assert ck is not None and ck["step"] % 7 == 0 and ck["step"] >= last - 7
+    # `fluidbed info` says the writer was killed, up to which step and time (dt = 0.1, one frame
+    # per step) the frames are complete, and where resume continues; never "closed cleanly"
+    status = _info_status(path, capsys)
+    assert f"writer killed (process {proc.pid} on " in status, status
+    assert (f"file recovered: frames complete up to step {n - 1}, t = {(n - 1) * 0.1:.6g} a/U0; "
+            f"`fluidbed resume` continues from the checkpoint at step {ck['step']}, "
+            f"t = {ck['step'] * 0.1:.6g} a/U0") in status, status
+    assert "closed cleanly" not in status
     sc, state = read_checkpoint(path, FakeState)
     assert_same_state(state, ref[state.step])
 
@@ -443,6 +474,7 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path):
     end = state.step + 20
     with h5py.File(path, "r") as f:  # closed cleanly again: plain h5py opens it
         assert f["step"].shape == (end + 1,)
+    assert _info_status(path, capsys) == "status:      closed cleanly (no end status recorded)"
     with open_trajectory(path) as tr:
         np.testing.assert_array_equal(tr.step, np.arange(end + 1))
         pos, U = tr.read("positions"), tr.read("U")

@@ -18,7 +18,7 @@ from petsc4py import PETSc
 
 from fluidbed_mpi import profiling
 from fluidbed_mpi.config import scene_from_dict
-from fluidbed_mpi.output import TrajectoryWriter, open_trajectory
+from fluidbed_mpi.io import TrajectoryWriter, open_trajectory
 from fluidbed_mpi.profiling import EVENTS, STAGES, event, event_info, profiled, stage
 from fluidbed_mpi.simulation import Simulation
 
