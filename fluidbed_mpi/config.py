@@ -40,6 +40,11 @@ from pathlib import Path
 from typing import Any, ClassVar, Iterable, Mapping
 
 from .errors import InputError
+# the choice tuples of the modules that own them (none of these imports PETSc)
+from .ewald_parameters import PRECISIONS
+from .integrator import SCHEMES
+from .solver_settings import HYDRODYNAMICS, METHODS, PRECONDITIONERS
+from .windows import WINDOWS
 
 __all__ = [
     "ConfigError",
@@ -419,7 +424,7 @@ class PhysicsConfig(_Section):
 
     section: ClassVar[str] = "physics"
     hydrodynamics: str = _spec("full", "hydrodynamic interactions",
-                               choices=("full", "farfield", "stokes_drag"))
+                               choices=HYDRODYNAMICS)
     lubrication: bool = _spec(True, "pairwise lubrication; requires hydrodynamics = \"full\"")
     u_inf: float = _spec(0.3, "inflow velocity along +z, U0",
                          rule=_Range(lo=0.0, hi=100.0, hi_open=True))
@@ -484,9 +489,9 @@ class AccuracyConfig(_Section):
                                        rule=_Range(lo=4, auto_zero=True))
     support: int = _spec(0, "window support points per axis",
                          rule=_Range(lo=3, hi=32, auto_zero=True))
-    window: str = _spec("es", "far-field spreading window", choices=("es", "gaussian"))
+    window: str = _spec("es", "far-field spreading window", choices=WINDOWS)
     precision: str = _spec("auto", "precision of the reciprocal-space far field",
-                           choices=("auto", "single", "double"))
+                           choices=PRECISIONS)
     lub_cutoff: float = _spec(0.0, "centre distance below which lubrication is added, a",
                               rule=_Range(lo=2.0, lo_open=True, auto_zero=True))
     solver_tol: float = _spec(0.0, "relative KSP tolerance; 0 = derived from accuracy.tol",
@@ -518,12 +523,34 @@ class SolverConfig(_Section):
         options: extra PETSc options, e.g. ``"-fb_ksp_type gmres -fb_ksp_monitor"``; applied
             before ``setFromOptions()`` so they override the code's defaults. Default ``""``.
         max_iterations: Krylov iteration limit (int >= 1); default 1000.
+        preconditioner: ``"auto"`` (near-field K below 1000 spheres, two-level above),
+            ``"near_field"`` or ``"two_level"`` (`resistance_solve`); default ``"auto"``.
+        long_wave_modes: n2 of the long-wave correction of K (``preconditioner_long_wave``);
+            negative = automatic (on from 50000 spheres), 0 = off; default -1.
+        inner_far_tol: far-field tolerance of the two-level inner operator, 1e-12 .. 0.5;
+            0 = automatic (0.5); default 0.
+        pc_lub_cutoff: centre distance (a, > 2) up to which K holds R_lub (iterations, not the
+            answer); 0 = automatic (4 a, capped at the lubrication cut-off); default 0.
+        recovery: climb the recovery ladder (refine, zero guess, exact LU, dense) when a solve
+            misses its target; default true.
+        Together with the accuracy section these make the run's
+        `solver_settings.SolverSettings`; PETSc options (``-fb_*``) still override them.
     """
 
     section: ClassVar[str] = "solver"
-    method: str = _spec("auto", "solver method", choices=("auto", "fast", "direct"))
+    method: str = _spec("auto", "solver method", choices=("auto",) + tuple(
+        m for m in METHODS if m != "auto"))
     options: str = _spec("", "extra PETSc options string")
     max_iterations: int = _spec(1000, "Krylov iteration limit", rule=_Range(lo=1))
+    preconditioner: str = _spec("auto", "preconditioner of the mobility-form GMRES",
+                                choices=PRECONDITIONERS)
+    long_wave_modes: float = _spec(-1.0, "long-wave correction n2; negative = automatic, 0 = off",
+                                   rule=_Range(lo=-1.0))
+    inner_far_tol: float = _spec(0.0, "far-field tolerance of the two-level inner operator",
+                                 rule=_Range(lo=1e-12, hi=0.5, auto_zero=True))
+    pc_lub_cutoff: float = _spec(0.0, "lubrication cut-off inside the preconditioner K, a",
+                                 rule=_Range(lo=2.0, lo_open=True, auto_zero=True))
+    recovery: bool = _spec(True, "climb the recovery ladder when a solve misses its target")
 
 
 @dataclass(frozen=True)
@@ -553,7 +580,7 @@ class TimeConfig(_Section):
     dt: float = _spec(0.1, "time step, a/U0", rule=_Range(lo=0.0, lo_open=True))
     t_end: float = _spec(100.0, "end time, a/U0; t_end >= dt", rule=_Range(lo=0.0, lo_open=True))
     scheme: str = _spec("exp2ab", "time integration scheme",
-                        choices=("exp1", "exp2", "exp2ab", "rk4"))
+                        choices=SCHEMES)
     max_displacement: float = _spec(
         0.25, "largest move of a sphere per (sub)step, a",
         rule=_Range(lo=0.0, hi=2.0, lo_open=True, hi_open=True))

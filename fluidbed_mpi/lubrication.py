@@ -37,16 +37,12 @@ from .block_sparse import build_block_csr, petsc_block_matrix
 from .geometry import Box, image_pairs, pairs_within
 from .profiling import profiled
 from .resistance_functions import lubrication_functions, lubrication_pair_sum_functions
+# the default cut-off is one of the solver's settings (stated there, with why)
+from .solver_settings import DEFAULT_LUB_CUTOFF  # noqa: F401  (re-exported)
 
 #: smallest surface gap used in the resistance functions (a)
 GAP_FLOOR = 1e-12
 
-#: default lubrication cut-off (centre distance, a).  This is a model parameter:
-#: the translation-only pair correction decays like s^-4, so V converges only
-#: like 1/cutoff (docs/solver_benchmarks.md: cubic box 12 %, thesis cell 56 %
-#: from the value at 12 when the cut-off is 4).  Scenes set it explicitly
-#: (thesis cells 10, the 3D bed 6); 4 keeps the API cheap for large N.
-DEFAULT_LUB_CUTOFF = 4.0
 
 
 @profiled("FBLubAsm")

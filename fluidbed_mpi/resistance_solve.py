@@ -83,6 +83,8 @@ from .farfield import FarFieldMobility, _check_tol, _resolve_comm
 from .farfield_direct import ewald_mobility_matrix
 from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
+from .solver_settings import (FORMULATIONS, HYDRODYNAMICS, METHODS, PRECONDITIONERS,  # noqa: F401
+                              SolverSettings)
 from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
 from .profiling import event, profiled
 
@@ -196,10 +198,6 @@ RECOVERY_RUNGS = ("refine", "zero_guess", "exact_pc", "dense")
 #: a round cuts the best true residual by REFINE_GAIN, at most REFINE_MAX_ROUNDS times a solve
 REFINE_GAIN = 0.5
 REFINE_MAX_ROUNDS = 4
-PRECONDITIONERS = ("auto", "near_field", "two_level")
-METHODS = ("fast", "direct", "auto")
-FORMULATIONS = ("mobility", "nested")
-HYDRODYNAMICS = ("full", "farfield", "stokes_drag")
 
 
 def _reason_name(reason: int) -> str:
@@ -273,53 +271,47 @@ class TerminalVelocitySolver:
 
     Parameters
     ----------
-    comm : communicator
+    comm : communicator (petsc4py or mpi4py)
     positions : (N, 3) float64, validated centres (a)
     box : Box
-    fixed : (N,) bool mask of fixed spheres
-    lubrication : add R_lub (hydrodynamics "full")
-    hydrodynamics : "full", "farfield" (R = M_inf^-1) or "stokes_drag" (R = I)
-    lub_cutoff : centre-distance cut-off of R_lub (a)
-    tol : far-field tolerance; the Krylov relative tolerance is ``solver_tol`` or tol/10
-    formulation : "mobility" (default) or "nested"
-    prefix : PETSc options prefix ("fb_": -fb_ksp_type, -fb_pc_type, ...)
+    fixed : (N,) bool mask of fixed spheres (None: none)
+    settings : `solver_settings.SolverSettings`, every knob (tolerance, cut-offs, formulation,
+        preconditioner, long-wave modes, inner tolerance, recovery, PETSc prefix); keyword
+        arguments with the names of its fields build one or change the given one.  PETSc
+        options under the prefix override at set-up (``-fb_two_level``, ``-fb_inner_far_tol``,
+        ``-fb_pc_long_wave_modes``, ``-fb_pc_lub_cutoff``, ``-fb_recovery``, ``-fb_ksp_*``,
+        ``-fb_pc_*``, ``-fb_sub_*``); `describe` says what was used
     recip : optional ReciprocalEwald of an earlier solver on the same comm and box (see
         `take_reciprocal`): reused when its parameters equal this solve's, which saves the FFT
         planning and the k-space multiplier (~3 ms a solve in the thesis cell)
-    preconditioner : "auto" (two-level from TWO_LEVEL_MIN_N spheres), "near_field" (K,
-        GMRES) or "two_level" (FGMRES over an inner GMRES with the far field at
-        ``inner_far_tol``); ``-fb_two_level 0|1`` overrides
-    inner_far_tol : far-field tolerance of the two-level inner operator (default INNER_FAR_TOL)
-    long_wave_modes : n2 of the long-wave correction (0 = off; default LONG_WAVE_MODES from
-        LONG_WAVE_MIN_N spheres on, else 0); ``-fb_pc_long_wave_modes`` overrides
-    inner_recip : like ``recip``, for the inner far field (`take_inner_reciprocal`)
-    recovery : climb the recovery ladder (module docstring) when a solve misses its target
-        (default True; ``-fb_recovery 0|1`` overrides)
-    pc_lub_cutoff : centre-distance cut-off (a, > 2) of the R_lub inside the near-field
-        preconditioner K (default PC_LUB_CUTOFF, capped at lub_cutoff; ``-fb_pc_lub_cutoff``
-        overrides).  Changes the iterations, not the answer.
-    dense_recovery_max_n : largest N for the ladder's dense rung (default DENSE_RECOVERY_MAX_N;
-        0 disables the rung)
+    inner_recip : like ``recip``, for the two-level preconditioner's cheap far field
+        (`take_inner_reciprocal`)
+
+    A solver is built once and moved to new positions with `update` (what a run does).
     """
 
     @profiled("FBSolverSetUp")
-    def __init__(self, comm, positions, box: Box, fixed=None, *, lubrication=True,
-                 hydrodynamics="full", lub_cutoff=DEFAULT_LUB_CUTOFF, tol=1e-6, solver_tol=None,
-                 max_iterations=1000, formulation="mobility", prefix="fb_", ewald_overrides=None,
-                 recip=None, preconditioner="auto", inner_far_tol=None, long_wave_modes=None,
-                 inner_recip=None, recovery=True, dense_recovery_max_n=None, pc_lub_cutoff=None):
-        if formulation not in FORMULATIONS:
-            raise InputError(f"formulation = {formulation!r}: allowed {FORMULATIONS}")
-        if hydrodynamics not in HYDRODYNAMICS:
-            raise InputError(f"hydrodynamics = {hydrodynamics!r}: allowed {HYDRODYNAMICS}")
+    def __init__(self, comm, positions, box: Box, fixed=None, settings: SolverSettings | None = None,
+                 *, recip=None, inner_recip=None, **changes):
+        # one typed, validated object holds every knob (InputError naming the field); keyword
+        # arguments (the SolverSettings fields) build it or change a given one
+        if settings is None:
+            settings = SolverSettings(**changes)
+        elif not isinstance(settings, SolverSettings):
+            raise InputError(f"settings: expected a SolverSettings, got {type(settings).__name__}")
+        elif changes:
+            settings = settings.replace(**changes)
+        self.settings = settings
+        st = settings
+        lubrication, hydrodynamics, lub_cutoff = st.lubrication, st.hydrodynamics, st.lub_cutoff
+        tol, solver_tol, max_iterations = st.tol, st.solver_tol, st.max_iterations
+        formulation, prefix, ewald_overrides = st.formulation, st.prefix, st.ewald_overrides
+        preconditioner, inner_far_tol = st.preconditioner, st.inner_far_tol
+        long_wave_modes, recovery = st.long_wave_modes, st.recovery
+        dense_recovery_max_n, pc_lub_cutoff = st.dense_recovery_max_n, st.pc_lub_cutoff
         t0 = time.perf_counter()
         # what `update` needs to rebuild this solver on a new layout
-        self._init_args = ((comm, None, box, fixed), dict(
-            lubrication=lubrication, hydrodynamics=hydrodynamics, lub_cutoff=lub_cutoff, tol=tol,
-            solver_tol=solver_tol, max_iterations=max_iterations, formulation=formulation,
-            prefix=prefix, ewald_overrides=ewald_overrides, preconditioner=preconditioner,
-            inner_far_tol=inner_far_tol, long_wave_modes=long_wave_modes, recovery=recovery,
-            dense_recovery_max_n=dense_recovery_max_n, pc_lub_cutoff=pc_lub_cutoff))
+        self._init_args = ((comm, None, box, fixed), dict(settings=settings))
         self.updates = 0                         # `update` calls
         self.rebuilds = 0                        # ... of which rebuilt the solver on a new layout
         self.comm = _resolve_comm(comm)          # a PETSc Comm (an mpi4py one is wrapped)

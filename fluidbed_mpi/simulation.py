@@ -43,6 +43,7 @@ from .lubrication import DEFAULT_LUB_CUTOFF
 from .placement import placed_positions
 from .profiling import profiled, stage
 from .resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
+from .solver_settings import SolverSettings
 
 __all__ = ["State", "StepStats", "Simulation"]
 
@@ -246,6 +247,9 @@ class Simulation:
         # `update` (``-fb_solver_reuse 0``: a new solver for every solve, the FFT plans handed
         # on; the A/B of docs/solver_benchmarks.md and tests/test_solver_update.py)
         self._solver: TerminalVelocitySolver | None = None
+        # every knob of the solve from the scene, typed and validated here (InputError naming
+        # the field) rather than at the first solve
+        self.solver_settings = SolverSettings.from_scene(scene)
         self.reuse_solver = PETSc.Options("fb_").getBool("solver_reuse", True)
         self.solver_info: dict = {}           # the last solve's record (what the solver used)
         g = self.state.solver_guess
@@ -348,12 +352,7 @@ class Simulation:
                     s.destroy()
                     self._solver = None
                 s = TerminalVelocitySolver(self.comm, x, self.box, self.fixed,
-                                           lubrication=ph.lubrication,
-                                           hydrodynamics=ph.hydrodynamics,
-                                           lub_cutoff=lub_cutoff, tol=acc.tol,
-                                           solver_tol=acc.solver_tol or None,
-                                           max_iterations=sc.solver.max_iterations,
-                                           ewald_overrides=acc.ewald_overrides(), recip=recip,
+                                           self.solver_settings, recip=recip,
                                            inner_recip=inner_recip)
                 for r, far in ((recip, s.far), (inner_recip, s.far_inner)):
                     if r is not None:

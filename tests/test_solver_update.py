@@ -193,3 +193,35 @@ def test_scene_solver_options_hold_for_the_run_only():
         assert opts.getString("fb_test_kept") == "before"
     finally:
         opts.delValue("fb_test_kept")
+
+
+def test_solver_settings_are_typed_validated_and_reach_the_solver():
+    """SolverSettings names the field and the allowed values of a bad knob; the scene's solver
+    section builds the run's settings (validated when the Simulation is made), and what the
+    solver set up (`describe`) follows them."""
+    from fluidbed_mpi.solver_settings import PRECONDITIONERS, SolverSettings
+    for kw, field in ((dict(tol=0.0), "tol"), (dict(preconditioner="jacobi"), "preconditioner"),
+                      (dict(lub_cutoff=1.5), "lub_cutoff"), (dict(max_iterations=0), "max_iterations"),
+                      (dict(long_wave_modes=-1.0), "long_wave_modes"),
+                      (dict(inner_far_tol=0.9), "inner_far_tol"),
+                      (dict(hydrodynamics="stokes"), "hydrodynamics"),
+                      (dict(formulation="nested", preconditioner="two_level"), "two_level")):
+        with pytest.raises(fb.InputError, match=field):
+            SolverSettings(**kw)
+    assert SolverSettings().preconditioner in PRECONDITIONERS
+    sc = apply_overrides(fb.load_scene("thesis_cell"), [
+        "particles.init=random", "particles.n_mobile=40", "solver.preconditioner=two_level",
+        "solver.pc_lub_cutoff=3", "solver.inner_far_tol=0.3", "solver.recovery=false"])
+    st = SolverSettings.from_scene(sc)
+    assert (st.preconditioner, st.pc_lub_cutoff, st.inner_far_tol, st.recovery, st.lub_cutoff,
+            st.tol) == ("two_level", 3.0, 0.3, False, 10.0, 1e-4)
+    sim = fb.Simulation(sc, log_steps=False)
+    try:
+        rec = sim.solver_record()
+        assert rec["preconditioner"] == "two_level" and rec["ksp_type"] == "fgmres"
+        assert rec["pc_lub_cutoff"] == 3.0 and rec["inner_far_tol"] == 0.3
+        assert rec["recovery"] is False
+    finally:
+        sim.close()
+    with pytest.raises(fb.ConfigError, match="solver.preconditioner"):
+        apply_overrides(fb.load_scene("thesis_cell"), ["solver.preconditioner=jacobi"])
