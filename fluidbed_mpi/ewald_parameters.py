@@ -60,6 +60,7 @@ Units: lengths in sphere radii a, xi in 1/a, k in 1/a.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -138,6 +139,7 @@ def _factor_counts(n: int):
     return tuple(e) if n == 1 else None
 
 
+@functools.lru_cache(maxsize=None)
 def fft_size_factor(n: int) -> float:
     """FFTW time per point and log2(points) of a size-n axis relative to a power of 2.
 
@@ -152,12 +154,22 @@ def fft_size_factor(n: int) -> float:
 
 def apply_cost(n_blocks: float, grid, n_particles: int, window_points: float) -> float:
     """Modelled seconds of one far-field apply (real-space SpMV + reciprocal part); grid (3,) sizes."""
-    grid = [int(g) for g in np.atleast_1d(grid)]
+    return _grid_cost(n_blocks, tuple(int(g) for g in np.atleast_1d(grid))) + _spread_cost(
+        n_particles, window_points)
+
+
+@functools.lru_cache(maxsize=4096)
+def _grid_cost(n_blocks: float, grid: tuple) -> float:
+    """The part of `apply_cost` that does not depend on the window: SpMV, FFTs, grid passes (s)."""
     grid_points = float(np.prod(grid))
     speed = float(np.mean([fft_size_factor(g) if _factor_counts(g) else 3.0 for g in grid]))
     fft = COST_FFT * speed * 6 * grid_points * np.log2(max(grid_points, 2.0))
-    spread = 2 * n_particles * (COST_SPREAD_PARTICLE + COST_SPREAD * window_points)
-    return COST_BLOCK * n_blocks + fft + COST_GRID * grid_points + spread
+    return COST_BLOCK * n_blocks + fft + COST_GRID * grid_points
+
+
+def _spread_cost(n_particles: int, window_points: float) -> float:
+    """The window's part of `apply_cost`: spreading and gathering (s)."""
+    return 2 * n_particles * (COST_SPREAD_PARTICLE + COST_SPREAD * window_points)
 
 
 @dataclass(frozen=True)
@@ -333,6 +345,7 @@ def nice_fft_size(m: int) -> int:
 _FAST = None
 
 
+@functools.lru_cache(maxsize=None)
 def fast_fft_size(m: int) -> int:
     """Size n >= m (of the form 2^a 3^b 5^c 7^d) with the smallest modelled FFT time n * fft_size_factor(n).
 
@@ -340,12 +353,10 @@ def fast_fft_size(m: int) -> int:
     """
     global _FAST
     if _FAST is None:
-        ok = []
-        for v in range(1, 20001):
-            e = _factor_counts(v)
-            if e is not None and e[3] <= 1 and not (e[1] >= 3 and e[3] >= 1):
-                ok.append(v)
-        _FAST = np.array(ok)
+        # every 2^a 3^b 5^c 7^d <= 20000 with d <= 1 and not (b >= 3 and d = 1)
+        ok = {2**a * 3**b * 5**c * 7**d for a in range(15) for b in range(10) for c in range(7)
+              for d in range(2) if not (b >= 3 and d == 1)}
+        _FAST = np.array(sorted(v for v in ok if v <= 20000))
     m = max(int(m), 1)
     cands = _FAST[(_FAST >= m) & (_FAST <= max(1.25 * m, m + 2))]
     if cands.size == 0:
@@ -394,14 +405,34 @@ def es_window_error(P: int, beta: float, kmax: float, hmax: float, xi: float, de
     P points, shape beta, modes |k| <= kmax (1/a) kept on a grid of largest
     spacing hmax (a); random forces at number density ``density`` (1/a^3).
     """
-    u, _, e2_mean = es_alias_table(int(P), float(beta))
+    return _es_window_error(P, beta, _es_error_weights(kmax, hmax, xi), density)
+
+
+def _es_error_weights(kmax: float, hmax: float, xi: float):
+    """The part of `es_window_error` shared by every window shape: the k grid (400,) (1/a),
+    k h_max, its spacing (399,) and the weight 4 pi k^2 (2/3) m(k)^2 * 6 of each mode
+    (2: spreading and interpolation; 3: three axes, each with its own images)."""
     k = np.linspace(kmax / 400.0, kmax, 400)
     m = reciprocal_scalar(k * k, xi)
-    kh = np.minimum(k * hmax, u[-1])
-    # 2: spreading and interpolation; 3: three axes, each with its own images
-    w = 4 * np.pi * k**2 * (2.0 / 3.0) * m**2 * 6.0 * np.interp(kh, u, e2_mean)
-    integral = float(np.sum(0.5 * (w[1:] + w[:-1]) * np.diff(k)))
-    return ES_PREFACTOR * float(np.sqrt(density * integral / (8 * np.pi**3)))
+    return k * hmax, np.diff(k), 4 * np.pi * k**2 * (2.0 / 3.0) * m**2 * 6.0
+
+
+def _es_window_error(P: int, beta: float, weights, density: float) -> float:
+    """`es_window_error` of shape (P, beta) with `_es_error_weights`' ``weights``."""
+    u, _, e2_mean = es_alias_table(int(P), float(beta))
+    kh_raw, dk, base = weights
+    w = base * np.interp(np.minimum(kh_raw, u[-1]), u, e2_mean)
+    integral = float((0.5 * (w[1:] + w[:-1]) * dk).sum())
+    # (the scalar operations of math: this runs ~8000 times per parameter choice)
+    return ES_PREFACTOR * math.sqrt(density * integral / (8 * np.pi**3))
+
+
+def es_scan_shapes() -> list:
+    """Every ES window shape (P, beta) the automatic choice can try: P in ES_SUPPORTS, beta =
+    f * es_beta(P, sigma) for f in ES_BETA_FACTORS, sigma in ES_UPSAMPLING (the aliasing
+    tables the set-up command precomputes, `windows.write_es_tables`)."""
+    return [(P, float(f * es_beta(P, sigma))) for P in ES_SUPPORTS for sigma in ES_UPSAMPLING
+            for f in ES_BETA_FACTORS]
 
 
 #: the loosest tolerance the parameter choice accepts (see `_choose`)
@@ -538,12 +569,13 @@ def _choose(box_lengths, n_particles: int, tol: float = 1e-6, *,
                               for Li in L])
             hmax = float(np.max(L / M))
             ek = float(np.interp(kmax, k, e)) if kmax < k[-1] else 0.0
-            Mtot = float(np.prod(M))
+            weights = _es_error_weights(kmax, hmax, x)     # shared by every (P, beta) below
+            fixed_cost = _grid_cost(nblock, tuple(int(v) for v in M))
             for P in ([int(support)] if support else ES_SUPPORTS):
                 # the most accurate of the scanned shapes for this P
-                ew, beta = min((es_window_error(P, f * es_beta(P, sigma), kmax, hmax, x, n),
+                ew, beta = min((_es_window_error(P, f * es_beta(P, sigma), weights, n),
                                 float(f * es_beta(P, sigma))) for f in ES_BETA_FACTORS)
-                cost = apply_cost(nblock, M, N_eff, float(P) ** 3)
+                cost = fixed_cost + _spread_cost(N_eff, float(P) ** 3)
                 options.append(dict(xi=float(x), real_cutoff=rc, grid=tuple(int(v) for v in M),
                                     k_max=kmax, est_real=er, est_recip=ek, est_window=ew, eta=0.0,
                                     cost=cost, support=P, shape=0.0, beta=beta,

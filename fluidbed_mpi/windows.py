@@ -23,10 +23,18 @@ Units: lengths in a, wave numbers in 1/a; in the error helpers, grid units
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
+from pathlib import Path
 
 import numpy as np
 
 WINDOWS = ("es", "gaussian")
+
+#: the ES aliasing tables of the shapes `ewald_parameters` scans, precomputed by the set-up
+#: command (``python -m fluidbed_mpi.warmup``, run by scripts/setup_env.sh) next to the numba
+#: cache; each takes 10-40 ms to compute and one parameter choice needs ~170 of them
+ES_TABLE_FILE = Path(__file__).with_name("__pycache__") / "es_alias_tables.npz"
 
 #: Gauss-Legendre nodes for the ES transform.  After the substitution
 #: x = w sin(theta) the integrand is analytic and periodic-like, so the rule
@@ -87,6 +95,55 @@ def es_beta(support: int, upsampling: float) -> float:
     return 0.97 * np.pi * (1.0 - 0.5 / upsampling) * support
 
 
+def es_table_key() -> str:
+    """Identity of the code the tables are computed with: this module's source and NumPy's
+    version (`es_fourier` sums with a matrix product, whose last bits depend on the BLAS);
+    a table file with another key is ignored."""
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(np.__version__.encode())
+    return h.hexdigest()[:24]
+
+
+@functools.lru_cache(maxsize=1)
+def _precomputed_tables() -> dict:
+    """{(support, beta): (u, e2, e2_mean)} from ES_TABLE_FILE, or {} without a valid file."""
+    path = Path(os.environ.get("FLUIDBED_ES_TABLES", ES_TABLE_FILE))
+    try:
+        with np.load(path) as f:
+            if str(f["key"]) != es_table_key():
+                return {}
+            u = f["u"]
+            return {(int(P), float(b)): (u, e2, m)
+                    for P, b, e2, m in zip(f["support"], f["beta"], f["e2"], f["e2_mean"])}
+    except (OSError, KeyError, ValueError):
+        return {}
+
+
+def write_es_tables(shapes, path=None) -> Path:
+    """Compute `es_alias_table` (default n_u and images) for every (support, beta) in
+    ``shapes`` and store them, keyed by `es_table_key`, in ``path`` (default ES_TABLE_FILE;
+    written atomically).  Returns the path."""
+    path = Path(path if path is not None else ES_TABLE_FILE)
+    shapes = sorted({(int(P), float(b)) for P, b in shapes})
+    rows = [_alias_table(P, b, 257, 8) for P, b in shapes]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
+    np.savez(tmp, key=np.array(es_table_key()), u=rows[0][0],
+             support=np.array([P for P, _ in shapes], dtype=np.int64),
+             beta=np.array([b for _, b in shapes]), e2=np.array([r[1] for r in rows]),
+             e2_mean=np.array([r[2] for r in rows]))
+    os.replace(tmp, path)
+    _precomputed_tables.cache_clear()
+    es_alias_table.cache_clear()
+    return path
+
+
+def es_tables_complete(shapes) -> bool:
+    """Whether the precomputed tables (valid key) hold every (support, beta) in ``shapes``."""
+    have = _precomputed_tables()
+    return all((int(P), float(b)) in have for P, b in shapes)
+
+
 @functools.lru_cache(maxsize=512)
 def es_alias_table(support: int, beta: float, n_u: int = 257, images: int = 8):
     """Squared relative aliasing error of the ES window on a unit grid, and its running mean.
@@ -100,7 +157,17 @@ def es_alias_table(support: int, beta: float, n_u: int = 257, images: int = 8):
     component of k in [0, u] (used for the average over directions).
     The image sum is cut at ``images``: psi_hat decays like exp(-beta)/k
     beyond the main lobe, so the omitted tail is a few per cent of the sum.
+    Read from the precomputed tables (ES_TABLE_FILE, the same numbers) when they hold it.
     """
+    if n_u == 257 and images == 8:
+        hit = _precomputed_tables().get((int(support), float(beta)))
+        if hit is not None:
+            return hit
+    return _alias_table(int(support), float(beta), int(n_u), int(images))
+
+
+def _alias_table(support: int, beta: float, n_u: int, images: int):
+    """`es_alias_table` computed (the quadrature behind it)."""
     u = np.linspace(0.0, np.pi, n_u)
     w = 0.5 * support
     j = np.concatenate([np.arange(-images, 0), np.arange(1, images + 1)])

@@ -3,6 +3,9 @@
 #   1. Debian packages (PETSc/petsc4py, mpi4py, Open MPI, FFTW/mpi4py-fft, HDF5/h5py, numba, ...)
 #   2. a virtual environment at .venv/ made from /usr/bin/python3 --system-site-packages
 #   3. fluidbed_mpi installed (editable) into it
+#   4. the warm-up (python -m fluidbed_mpi.warmup): the numba kernels compiled into their caches
+#      and the Ewald choice's ES window tables, next to the sources, so that a user's first
+#      run does not build them (~1 min once; then a stamp check, ~1 s)
 # Without root (and with packages missing) it prints what to install and stops.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -53,3 +56,5 @@ if ! (cd / && "$VENV/bin/python" -c "import fluidbed_mpi, sys; sys.exit(0 if flu
 fi
 (cd / && "$VENV/bin/python" -c "import petsc4py, mpi4py, mpi4py_fft, numba, h5py, fluidbed_mpi") \
   || { echo "fluidbed_mpi: environment check failed" >&2; exit 1; }
+(cd / && OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 "$VENV/bin/python" -m fluidbed_mpi.warmup) \
+  || { echo "fluidbed_mpi: warm-up failed (python -m fluidbed_mpi.warmup --force to retry)" >&2; exit 1; }
