@@ -53,9 +53,10 @@ def _env(root: Path) -> dict:
     return env
 
 
-def solve_times(root: Path) -> list:
-    out = subprocess.run([sys.executable, "-c", SOLVE], env=_env(root), capture_output=True,
-                         text=True, check=True).stdout
+def solve_times(root: Path, workdir: str) -> list:
+    # (run from an empty folder: python -c puts the current folder first on sys.path)
+    out = subprocess.run([sys.executable, "-c", SOLVE], env=_env(root), cwd=workdir,
+                         capture_output=True, text=True, check=True).stdout
     return [float(v) for v in re.search(r"TIMES (.*)", out).group(1).split()]
 
 
@@ -92,11 +93,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as wd:
         for name, root in trees:
             print(f"[{name}] {root}: priming (numba caches, settled bed)", flush=True)
-            solve_times(root)
+            if (root / "fluidbed_mpi" / "warmup.py").exists():      # the set-up command's step
+                subprocess.run([sys.executable, "-m", "fluidbed_mpi.warmup"], env=_env(root),
+                               cwd=wd, check=True)
+            solve_times(root, wd)
             run_times(root, args.ranks, wd)
         for i in range(args.repeat):          # interleaved, so that a load change hits all trees
             for name, root in trees:
-                rows[name].append(solve_times(root) + run_times(root, args.ranks, wd))
+                rows[name].append(solve_times(root, wd) + run_times(root, args.ranks, wd))
                 print(f"[{name}] repeat {i + 1}: " + "  ".join(
                     f"{c} {v:.2f}" for c, v in zip(COLUMNS, rows[name][-1])), flush=True)
     print(f"\nfresh processes, thesis cell, {args.repeat} repeats, `fluidbed run` on "

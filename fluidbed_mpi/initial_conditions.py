@@ -45,8 +45,9 @@ from .geometry import Box, image_pairs, wrap
 from .packing import random_hard_spheres
 
 __all__ = ["initial_positions", "fixed_layer_positions", "mobile_positions", "settle",
-           "settle_bed", "SettleResult", "settle_cache_dir", "settle_key", "LATTICE_SPACING",
-           "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT", "SETTLE_MAX_DISPLACEMENT"]
+           "settle_bed", "cached_settled_bed", "SettleResult", "settle_cache_dir", "settle_key",
+           "LATTICE_SPACING", "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT",
+           "SETTLE_MAX_DISPLACEMENT"]
 
 log = logging.getLogger(__name__)
 
@@ -238,15 +239,18 @@ def mobile_positions(scene: Scene, comm=None, *, progress=None, settle_record=No
     """
     xf = fixed_layer_positions(scene)
     init = scene.particles.init
+    if init == "settled" and scene.particles.n_mobile:
+        # the cache first: on a hit the random placement the settling starts from is not needed
+        # (it costs ~0.4 s of hard-sphere Monte Carlo in the thesis cell)
+        res = cached_settled_bed(scene, comm, max_steps=scene.particles.settle_steps)
+        if res is None:
+            res = settle_bed(scene, _random(scene, xf), xf, comm,
+                             max_steps=scene.particles.settle_steps, progress=progress)
+        if settle_record is not None:
+            settle_record.update(res.record())
+        return res.positions
     if init == "random" or init == "settled":
-        xm = _random(scene, xf)
-        if init == "settled" and scene.particles.n_mobile:
-            res = settle_bed(scene, xm, xf, comm, max_steps=scene.particles.settle_steps,
-                             progress=progress)
-            if settle_record is not None:
-                settle_record.update(res.record())
-            xm = res.positions
-        return xm
+        return _random(scene, xf)
     if init == "lattice":
         return _lattice(scene)
     if init == "file":
@@ -382,6 +386,37 @@ def _write_cache(path: Path, res: "SettleResult") -> None:
         log.warning("settled-bed cache %s not written: %s", path, exc)
 
 
+def _comms(comm):
+    """(petsc4py or mpi4py comm as given, default PETSc.COMM_WORLD; its mpi4py communicator)."""
+    if comm is None:
+        from petsc4py import PETSc
+        comm = PETSc.COMM_WORLD
+    return comm, (comm.tompi4py() if hasattr(comm, "tompi4py") else comm)
+
+
+def cached_settled_bed(scene: Scene, comm=None, max_steps: int = SETTLE_MAX_STEPS,
+                       tol: float = SETTLE_TOL) -> "SettleResult | None":
+    """The `settle_bed` result of ``scene`` from the cache (rank 0 reads it, every rank gets its
+    bytes; collective), or None when caching is off or the cache has no valid entry."""
+    comm, mcomm = _comms(comm)
+    rank0 = mcomm.Get_rank() == 0
+    folder = settle_cache_dir()
+    if folder is None:
+        return None
+    path = folder / f"{settle_key(scene, max_steps, tol)}.npz"
+    hit = _read_cache(path, scene.particles.n_mobile) if (rank0 and path.exists()) else None
+    hit = mcomm.bcast(hit, root=0)
+    if hit is None:
+        return None
+    x, rec = hit
+    rec = dict(rec, cache_file=str(path), from_cache=True)
+    res = SettleResult(positions=x, **{k: rec[k] for k in rec if k != "positions"})
+    if rank0:
+        log.info("settled initial bed read from the cache %s (%s after %d steps)", path,
+                 res.status, res.steps)
+    return res
+
+
 def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
                max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
                progress=None, cache: bool = True) -> SettleResult:
@@ -402,27 +437,16 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=Non
     """
     from .simulation import Simulation, State   # the dynamics drives the settling
 
-    if comm is None:
-        from petsc4py import PETSc
-        comm = PETSc.COMM_WORLD
-    mcomm = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
+    comm, mcomm = _comms(comm)
     rank0 = mcomm.Get_rank() == 0
     s = scene
     nm = x_mobile.shape[0]
+    if cache:
+        res = cached_settled_bed(s, comm, max_steps, tol)
+        if res is not None:
+            return res
     folder = settle_cache_dir() if cache else None
     path = None if folder is None else folder / f"{settle_key(s, max_steps, tol)}.npz"
-    hit = None
-    if path is not None:
-        hit = _read_cache(path, nm) if (rank0 and path.exists()) else None
-        hit = mcomm.bcast(hit, root=0)
-    if hit is not None:
-        x, rec = hit
-        rec = dict(rec, cache_file=str(path), from_cache=True)
-        res = SettleResult(positions=x, **{k: rec[k] for k in rec if k != "positions"})
-        if rank0:
-            log.info("settled initial bed read from the cache %s (%s after %d steps)", path,
-                     res.status, res.steps)
-        return res
     t_start = time.perf_counter()
     settle_scene = dataclasses.replace(
         s,
