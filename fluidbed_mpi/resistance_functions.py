@@ -121,14 +121,15 @@ Interface and speed
 -------------------
 All functions take s as a scalar or an ndarray of any shape and return
 float64 arrays of that shape (0-d input gives numpy float64 scalars); bad s
-raises `InputError` (a ValueError) naming s and the allowed range.  They
-are vectorised: Python loops run only over series terms, table intervals
-and fixed-size chunks, never over separations.  Measured (one core of a
-loaded 2-core Xeon): 1e6 separations in ~0.10 s (resistance_functions,
-2 < s < 10), ~0.05 s (s >= 8), ~0.07 s (pair sums).  The two lubrication
-functions, which the R_lub assembly evaluates for every image pair of every
-solve, run as compiled per-pair kernels (`_lubrication_kernel`: ~70 ns per
-separation, 1.3-1.8x the NumPy path, which stays as the tested reference).
+raises `InputError` (a ValueError) naming s and the allowed range.  Each
+formula above is written once, compiled (numba): the near-contact forms
+(`_near_resistance`, `_near_pair_sums`), the far-field series (`_far_series`),
+the remainder table (`_cheb_rows`) and the RPY two-body inverse
+(`_rpy_two_body`); the kernels `_resistance_kernel` and `_pair_sum_kernel`
+evaluate them per separation, for the resistance functions and, with the RPY
+part subtracted, for the lubrication correction (the R_lub assembly's hot
+path, ~70 ns per separation).  The tests check them against independent
+NumPy evaluations of the published forms (tests/test_resistance_functions.py).
 """
 from __future__ import annotations
 
@@ -398,87 +399,6 @@ class _Tables:
             out += self._tail(-lt)
         return out
 
-    def table_remainders(self, x: np.ndarray, rows: slice = slice(0, 4)) -> np.ndarray:
-        """Rows `rows` of [R^X_e, R^X_o, R^Y_e, R^Y_o, R^X_e - R^X_o, R^Y_e - R^Y_o]
-        from the Chebyshev table.
-
-        x: ndarray (n,), ln(s - 2) (may be -inf: clamped).  Returns (nrows, n).
-        """
-        n = x.size
-        xc = np.clip(x, _X_MIN, _X_MAX)
-        v = (xc - _X_MIN) / self.h
-        idx = np.minimum(v.astype(np.int16), _N_INT - 1)
-        y = 2.0 * (v - idx) - 1.0
-        cheb = self.cheb[:, rows]
-        nr = cheb.shape[1]
-        counts = np.bincount(idx, minlength=_N_INT)
-        present = np.flatnonzero(counts)
-        if present.size == 1:
-            out = np.empty((nr, n))
-            _cheb_eval(cheb[present[0]], y, out)
-            return out
-        # group the elements by interval (stable argsort of int16 is a radix
-        # sort), evaluate each group on a contiguous slice, and un-permute
-        # with one gather (measured faster than scattering per group)
-        order = np.argsort(idx, kind="stable")
-        ys = y[order]
-        ends = np.cumsum(counts)
-        outs = np.empty((nr, n))
-        for i in present:
-            lo, hi = ends[i] - counts[i], ends[i]
-            _cheb_eval(cheb[i], ys[lo:hi], outs[:, lo:hi])
-        inv = np.empty_like(order)
-        inv[order] = np.arange(n)
-        return np.take(outs, inv, axis=1)
-
-
-def _cheb_eval(coef: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
-    """out[f] = sum_k coef[f, k] T_k(y) for several functions f at once.
-
-    coef: (nf, d+1); y: (n,) in [-1, 1]; out: (nf, n), written in place.  The
-    basis rows T_k(y) come from the three-term recurrence (stable on [-1, 1])
-    and are contracted with one small matrix product per chunk; chunks keep
-    the (d+1, chunk) basis block in cache.
-    """
-    d1 = coef.shape[1]
-    n = y.size
-    chunk = 16384
-    T = np.empty((d1, min(chunk, n)))
-    for a in range(0, n, chunk):
-        yc = y[a:a + chunk]
-        m = yc.size
-        Tm = T[:, :m]
-        Tm[0] = 1.0
-        Tm[1] = yc
-        y2 = 2.0 * yc
-        for k in range(2, d1):
-            np.multiply(y2, Tm[k - 1], out=Tm[k])
-            Tm[k] -= Tm[k - 2]
-        out[:, a:a + m] = coef @ Tm
-
-
-def _power_eval(coef: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """sum_k coef[f, k] w^k for several functions f at once (w small: far field).
-
-    coef: (nf, d+1); w: (n,).  Returns (nf, n).  Same chunked basis-times-matrix
-    scheme as `_cheb_eval`.
-    """
-    nf, d1 = coef.shape
-    n = w.size
-    out = np.empty((nf, n))
-    chunk = 16384
-    W = np.empty((d1, min(chunk, n)))
-    for a in range(0, n, chunk):
-        wc = w[a:a + chunk]
-        m = wc.size
-        Wm = W[:, :m]
-        Wm[0] = 1.0
-        Wm[1] = wc
-        for k in range(2, d1):
-            np.multiply(Wm[k - 1], wc, out=Wm[k])
-        out[:, a:a + m] = coef @ Wm
-    return out
-
 
 _TABLES: _Tables | None = None
 
@@ -514,117 +434,182 @@ def _shape(vals: tuple, shape: tuple, scalar: bool) -> tuple:
     return tuple(v.reshape(shape) for v in vals)
 
 
-def _far_parts(s: np.ndarray, C: np.ndarray) -> tuple:
-    """Far-field series sums E_X, O_X, E_Y, O_Y for s >= S_FAR.
+# --------------------------------------------------------------------------
+# the formulas, compiled (each stated once; every public function evaluates them)
+# --------------------------------------------------------------------------
+# One pass per separation, no temporaries: the assembly of R_lub evaluates the lubrication
+# functions for every image pair in every resistance solve (~70 ns per separation).
+@numba.njit(cache=True, inline="always")
+def _cheb_rows(cheb, x, h, first, nrows, out):
+    """out[f] = remainder row first+f at x = ln(s - 2) from the Chebyshev table.
 
-    C: (4, J) coefficients of w^j = (2/s)^(2j) for [X even, X odd, Y even,
-    Y odd]; the odd sums carry their leading factor t = 2/s, so that
-    F11 = E and F12 = -O.
+    Rows of ``cheb`` (interval, row, degree): R^X_e, R^X_o, R^Y_e, R^Y_o, R^X_e - R^X_o,
+    R^Y_e - R^Y_o; x below _X_MIN (also -inf, s = 2) is clamped to it, above _X_MAX to that.
     """
-    t = 2.0 / s
-    v = _power_eval(C, t * t)
-    return v[0], t * v[1], v[2], t * v[3]
+    xc = min(max(x, _X_MIN), _X_MAX)
+    v = (xc - _X_MIN) / h
+    i = min(int(v), _N_INT - 1)
+    y = 2.0 * (v - i) - 1.0
+    for f in range(nrows):
+        out[f] = 0.0
+    t0 = 1.0
+    t1 = y
+    for f in range(nrows):
+        out[f] += cheb[i, first + f, 0] * t0 + cheb[i, first + f, 1] * t1
+    for k in range(2, cheb.shape[2]):
+        t2 = 2.0 * y * t1 - t0
+        for f in range(nrows):
+            out[f] += cheb[i, first + f, k] * t2
+        t0 = t1
+        t1 = t2
 
 
-class _Near:
-    """Near-contact ingredients on a subset of separations 2 <= s < S_FAR."""
-
-    def __init__(self, s: np.ndarray):
-        xi = s - 2.0                                   # exact (Sterbenz) for s in [2, 4]
-        self.s = s
-        self.xi = xi
-        self.t = 2.0 / s
-        with np.errstate(divide="ignore"):
-            self.x = np.log(xi)                        # -inf at contact: table clamps
-
-    def singular_resistance(self):
-        """X11A, X12A, Y11A, Y12A (requires s > 2)."""
-        s, xi, t = self.s, self.xi, self.t
-        u = xi * (s + 2.0) / (s * s)                   # 1 - 4/s^2 without cancellation
-        lnu = np.log(u)
-        L = np.log((s + 2.0) / xi)
-        RXe, RXo, RYe, RYo = _tables().table_remainders(self.x, slice(0, 4))
-        X11 = G1X / u - G2X * lnu - G3X * u * lnu + (1.0 - G1X) + RXe
-        X12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + RXo)
-        Y11 = -G2Y * lnu + 1.0 + RYe
-        Y12 = -(G2Y * L + RYo)
-        return X11, X12, Y11, Y12
-
-    def pair_sums(self):
-        """X11A + X12A, Y11A + Y12A: singular parts combined analytically
-        (g1/u - g1 t/u = g1/(1+t); ln u + L = 2 ln(1+t)), finite at s = 2."""
-        s, xi, t = self.s, self.xi, self.t
-        u = xi * (s + 2.0) / (s * s)
-        l1t = np.log1p(t)
-        RXd, RYd = _tables().table_remainders(self.x, slice(4, 6))     # R_e - R_o
-        Xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
-              + (1.0 - G1X) + RXd)
-        Ys = -2.0 * G2Y * l1t + 1.0 + RYd
-        return Xs, Ys
+@numba.njit(cache=True, inline="always")
+def _far_series(coef, t, out):
+    """out[f] = sum_j coef[f, j] (t^2)^j (Horner), f = 0..3: the far-field sums E_X, O_X / t,
+    E_Y, O_Y / t (so X11 = out[0], X12 = -t out[1], ...), t = 2/s."""
+    w = t * t
+    J = coef.shape[1]
+    for f in range(4):
+        acc = 0.0
+        for j in range(J - 1, -1, -1):
+            acc = acc * w + coef[f, j]
+        out[f] = acc
 
 
-def _rpy_xy(s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+@numba.njit(cache=True, inline="always")
+def _near_resistance(sp, cheb, h, R):
+    """(X11A, X12A, Y11A, Y12A) in the near-contact form (thesis 3.70-3.73, module docstring),
+    2 < sp < S_FAR; R: (4,) work array (the tabulated remainders)."""
+    t = 2.0 / sp
+    xi = sp - 2.0                                   # exact (Sterbenz) for s in [2, 4]
+    u = xi * (sp + 2.0) / (sp * sp)                 # 1 - 4/s^2 without cancellation
+    lnu = math.log(u)
+    L = math.log((sp + 2.0) / xi)
+    _cheb_rows(cheb, math.log(xi), h, 0, 4, R)
+    x11 = G1X / u - G2X * lnu - G3X * u * lnu + (1.0 - G1X) + R[0]
+    x12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + R[1])
+    y11 = -G2Y * lnu + 1.0 + R[2]
+    y12 = -(G2Y * L + R[3])
+    return x11, x12, y11, y12
+
+
+@numba.njit(cache=True, inline="always")
+def _near_pair_sums(sp, cheb, h, R):
+    """(X11A + X12A, Y11A + Y12A) in the near-contact form, 2 <= sp < S_FAR: the singular parts
+    combined in closed form (g1/u - g1 t/u = g1/(1+t); ln u + L = 2 ln(1+t)), finite at s = 2.
+    R: (2,) work array."""
+    t = 2.0 / sp
+    xi = sp - 2.0
+    u = xi * (sp + 2.0) / (sp * sp)
+    l1t = math.log1p(t)
+    x_ln = math.log(xi) if xi > 0.0 else -math.inf     # contact: the table clamps
+    _cheb_rows(cheb, x_ln, h, 4, 2, R)
+    xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
+          + (1.0 - G1X) + R[0])
+    ys = -2.0 * G2Y * l1t + 1.0 + R[1]
+    return xs, ys
+
+
+@numba.njit(cache=True, inline="always")
+def _rpy_pair_mobility(s):
+    """RPY pair mobility along (x = 3/(2s) - 1/s^3) and across (y = 3/(4s) + 1/(2s^3)) e."""
     inv = 1.0 / s
     inv3 = inv * inv * inv
     return 1.5 * inv - inv3, 0.75 * inv + 0.5 * inv3
 
 
-def _dispatch(flat: np.ndarray, near_fn, far_fn, nout: int) -> list:
-    """Evaluate near_fn on the elements with s < S_FAR and far_fn on the rest.
-
-    near_fn, far_fn: callables taking a 1-D array of s and returning a tuple
-    of `nout` arrays of that length.  When all elements fall on one side no
-    gather/scatter copies are made.
-    """
-    if flat.size == 0:
-        return [np.empty(0) for _ in range(nout)]
-    near = flat < S_FAR
-    if near.all():
-        return list(near_fn(flat))
-    if not near.any():
-        return list(far_fn(flat))
-    i_near = np.flatnonzero(near)
-    i_far = np.flatnonzero(~near)
-    out = [np.empty_like(flat) for _ in range(nout)]
-    for o, v in zip(out, near_fn(flat[i_near])):
-        o[i_near] = v
-    for o, v in zip(out, far_fn(flat[i_far])):
-        o[i_far] = v
-    return out
-
-
-def _far_resistance(s: np.ndarray) -> tuple:
-    EX, OX, EY, OY = _far_parts(s, _tables().far)
-    return EX, -OX, EY, -OY
-
-
-def _far_lubrication(s: np.ndarray) -> tuple:
-    EX, OX, EY, OY = _far_parts(s, _tables().lub)
-    return EX, -OX, EY, -OY
-
-
-def _near_lubrication(s: np.ndarray) -> tuple:
-    X11, X12, Y11, Y12 = _Near(s).singular_resistance()
-    x, y = _rpy_xy(s)
+@numba.njit(cache=True, inline="always")
+def _rpy_two_body(s):
+    """(X11inf, X12inf, Y11inf, Y12inf): [[1, x], [x, 1]]^-1 = [[1, -x], [-x, 1]] / (1 - x^2)
+    per direction (thesis 3.88-3.96), x, y of `_rpy_pair_mobility`."""
+    x, y = _rpy_pair_mobility(s)
     dx = 1.0 / (1.0 - x * x)
     dy = 1.0 / (1.0 - y * y)
-    return X11 - dx, X12 + x * dx, Y11 - dy, Y12 + y * dy
+    return dx, -(x * dx), dy, -(y * dy)
 
 
-def _far_pair_sums(s: np.ndarray) -> tuple:
-    EX, OX, EY, OY = _far_parts(s, _tables().far)
-    return EX - OX, EY - OY
+@numba.njit(cache=True)
+def _resistance_kernel(s, cheb, h, coef, lub):
+    """(X11, X12, Y11, Y12), each (n,), for s (n,) > 2.
+
+    lub False: the resistance functions X11A ... (``coef``: the far-field series, `_Tables.far`);
+    lub True: the lubrication correction, X11A - X11inf ... (``coef``: the far-field series with
+    the RPY Taylor coefficients subtracted, `_Tables.lub`, so it keeps its relative accuracy at
+    large s).
+    """
+    n = s.shape[0]
+    X11 = np.empty(n)
+    X12 = np.empty(n)
+    Y11 = np.empty(n)
+    Y12 = np.empty(n)
+    R = np.empty(4)
+    for p in range(n):
+        sp = s[p]
+        if sp < S_FAR:
+            x11, x12, y11, y12 = _near_resistance(sp, cheb, h, R)
+            if lub:
+                a11, a12, b11, b12 = _rpy_two_body(sp)
+                x11 = x11 - a11
+                x12 = x12 - a12
+                y11 = y11 - b11
+                y12 = y12 - b12
+            X11[p] = x11
+            X12[p] = x12
+            Y11[p] = y11
+            Y12[p] = y12
+        else:
+            t = 2.0 / sp
+            _far_series(coef, t, R)
+            X11[p] = R[0]
+            X12[p] = -t * R[1]
+            Y11[p] = R[2]
+            Y12[p] = -t * R[3]
+    return X11, X12, Y11, Y12
 
 
-def _near_lub_pair_sums(s: np.ndarray) -> tuple:
-    Xs, Ys = _Near(s).pair_sums()
-    x, y = _rpy_xy(s)
-    return Xs - 1.0 / (1.0 + x), Ys - 1.0 / (1.0 + y)
+@numba.njit(cache=True)
+def _pair_sum_kernel(s, cheb, h, coef, lub):
+    """(X11 + X12, Y11 + Y12), each (n,), for s (n,) >= 2; ``coef`` and ``lub`` as in
+    `_resistance_kernel` (lub True: minus the RPY pair sums 1/(1 + x), 1/(1 + y))."""
+    n = s.shape[0]
+    Xs = np.empty(n)
+    Ys = np.empty(n)
+    R = np.empty(4)
+    for p in range(n):
+        sp = s[p]
+        if sp < S_FAR:
+            xs, ys = _near_pair_sums(sp, cheb, h, R)
+            if lub:
+                x, y = _rpy_pair_mobility(sp)
+                xs = xs - 1.0 / (1.0 + x)
+                ys = ys - 1.0 / (1.0 + y)
+            Xs[p] = xs
+            Ys[p] = ys
+        else:
+            t = 2.0 / sp
+            _far_series(coef, t, R)
+            Xs[p] = R[0] - t * R[1]
+            Ys[p] = R[2] - t * R[3]
+    return Xs, Ys
 
 
-def _far_lub_pair_sums(s: np.ndarray) -> tuple:
-    EX, OX, EY, OY = _far_parts(s, _tables().lub)
-    return EX - OX, EY - OY
+@numba.njit(cache=True)
+def _rpy_two_body_kernel(s):
+    """`_rpy_two_body` of each s (n,): four (n,) arrays."""
+    n = s.shape[0]
+    out = np.empty((4, n))
+    for p in range(n):
+        out[0, p], out[1, p], out[2, p], out[3, p] = _rpy_two_body(s[p])
+    return out[0], out[1], out[2], out[3]
+
+
+def _evaluate(kernel, s: Any, allow_contact: bool, lub: bool) -> tuple:
+    """Validate s, run a compiled kernel on it, give the results s's shape."""
+    flat, shape, scalar = _as_s(s, allow_contact=allow_contact)
+    tb = _tables()
+    out = kernel(np.ascontiguousarray(flat), tb.cheb, tb.h, tb.lub if lub else tb.far, lub)
+    return _shape(tuple(out), shape, scalar)
 
 
 # --------------------------------------------------------------------------
@@ -650,9 +635,7 @@ def resistance_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np
     InputError (a ValueError)
         if any s <= 2 or NaN.
     """
-    flat, shape, scalar = _as_s(s, allow_contact=False)
-    out = _dispatch(flat, lambda v: _Near(v).singular_resistance(), _far_resistance, 4)
-    return _shape(tuple(out), shape, scalar)
+    return _evaluate(_resistance_kernel, s, allow_contact=False, lub=False)
 
 
 def pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
@@ -673,9 +656,8 @@ def pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
         absolute error <= 5e-13 for X^A (measured against the exact
         Stimson-Jeffery solution) and ~1e-11 for Y^A (series convergence).
     """
-    flat, shape, scalar = _as_s(s, allow_contact=True)
-    out = _dispatch(flat, lambda v: _Near(v).pair_sums(), _far_pair_sums, 2)
-    return _shape(tuple(out), shape, scalar)
+    return _evaluate(_pair_sum_kernel, s, allow_contact=True, lub=False)
+
 
 
 def resistance_sums_at_contact() -> Tuple[float, float]:
@@ -733,126 +715,7 @@ def rpy_two_body_resistance(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray,
     X11inf, X12inf, Y11inf, Y12inf : ndarray, shape of `s`, float64.
     """
     flat, shape, scalar = _as_s(s, allow_contact=True)
-    x, y = _rpy_xy(flat)
-    dx = 1.0 / (1.0 - x * x)
-    dy = 1.0 / (1.0 - y * y)
-    return _shape((dx, -x * dx, dy, -y * dy), shape, scalar)
-
-
-# --------------------------------------------------------------------------
-# compiled evaluation of the lubrication correction (the per-step hot path)
-# --------------------------------------------------------------------------
-# The same formulas as `_near_lubrication` / `_far_lubrication` and the pair
-# sums, in one pass per separation (no temporaries, no sorting by table
-# interval): the assembly of R_lub evaluates them for every image pair in
-# every resistance solve.  Agreement with the NumPy path: <= 2e-15 relative
-# (tests/test_resistance_functions.py).
-@numba.njit(cache=True, inline="always")
-def _cheb_rows(cheb, x, h, first, nrows, out):
-    """out[f] = remainder row first+f at x = ln(s - 2) from the Chebyshev table."""
-    xc = min(max(x, _X_MIN), _X_MAX)
-    v = (xc - _X_MIN) / h
-    i = min(int(v), _N_INT - 1)
-    y = 2.0 * (v - i) - 1.0
-    for f in range(nrows):
-        out[f] = 0.0
-    t0 = 1.0
-    t1 = y
-    for f in range(nrows):
-        out[f] += cheb[i, first + f, 0] * t0 + cheb[i, first + f, 1] * t1
-    for k in range(2, cheb.shape[2]):
-        t2 = 2.0 * y * t1 - t0
-        for f in range(nrows):
-            out[f] += cheb[i, first + f, k] * t2
-        t0 = t1
-        t1 = t2
-
-
-@numba.njit(cache=True, inline="always")
-def _far_series(coef, t, out):
-    """out[f] = sum_j coef[f, j] (t^2)^j (Horner), f = 0..3."""
-    w = t * t
-    J = coef.shape[1]
-    for f in range(4):
-        acc = 0.0
-        for j in range(J - 1, -1, -1):
-            acc = acc * w + coef[f, j]
-        out[f] = acc
-
-
-@numba.njit(cache=True, inline="always")
-def _rpy_pair_mobility(s):
-    """RPY pair mobility along (x = 3/(2s) - 1/s^3) and across (y = 3/(4s) + 1/(2s^3)) e."""
-    inv = 1.0 / s
-    inv3 = inv * inv * inv
-    return 1.5 * inv - inv3, 0.75 * inv + 0.5 * inv3
-
-
-@numba.njit(cache=True)
-def _lubrication_kernel(s, cheb, h, lub):
-    """(X11, X12, Y11, Y12) of the lubrication correction, each (n,), for s > 2."""
-    n = s.shape[0]
-    X11 = np.empty(n)
-    X12 = np.empty(n)
-    Y11 = np.empty(n)
-    Y12 = np.empty(n)
-    R = np.empty(4)
-    for p in range(n):
-        sp = s[p]
-        t = 2.0 / sp
-        if sp < S_FAR:
-            xi = sp - 2.0
-            u = xi * (sp + 2.0) / (sp * sp)
-            lnu = math.log(u)
-            L = math.log((sp + 2.0) / xi)
-            _cheb_rows(cheb, math.log(xi), h, 0, 4, R)
-            x11 = G1X / u - G2X * lnu - G3X * u * lnu + (1.0 - G1X) + R[0]
-            x12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + R[1])
-            y11 = -G2Y * lnu + 1.0 + R[2]
-            y12 = -(G2Y * L + R[3])
-            x, y = _rpy_pair_mobility(sp)
-            dx = 1.0 / (1.0 - x * x)
-            dy = 1.0 / (1.0 - y * y)
-            X11[p] = x11 - dx
-            X12[p] = x12 + x * dx
-            Y11[p] = y11 - dy
-            Y12[p] = y12 + y * dy
-        else:
-            _far_series(lub, t, R)
-            X11[p] = R[0]
-            X12[p] = -t * R[1]
-            Y11[p] = R[2]
-            Y12[p] = -t * R[3]
-    return X11, X12, Y11, Y12
-
-
-@numba.njit(cache=True)
-def _lubrication_pair_sum_kernel(s, cheb, h, lub):
-    """(X11 + X12, Y11 + Y12) of the lubrication correction, each (n,), for s >= 2."""
-    n = s.shape[0]
-    Xs = np.empty(n)
-    Ys = np.empty(n)
-    R = np.empty(4)
-    for p in range(n):
-        sp = s[p]
-        t = 2.0 / sp
-        if sp < S_FAR:
-            xi = sp - 2.0
-            u = xi * (sp + 2.0) / (sp * sp)
-            l1t = math.log1p(t)
-            x_ln = math.log(xi) if xi > 0.0 else -math.inf
-            _cheb_rows(cheb, x_ln, h, 4, 2, R)
-            xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
-                  + (1.0 - G1X) + R[0])
-            ys = -2.0 * G2Y * l1t + 1.0 + R[1]
-            x, y = _rpy_pair_mobility(sp)
-            Xs[p] = xs - 1.0 / (1.0 + x)
-            Ys[p] = ys - 1.0 / (1.0 + y)
-        else:
-            _far_series(lub, t, R)
-            Xs[p] = R[0] - t * R[1]
-            Ys[p] = R[2] - t * R[3]
-    return Xs, Ys
+    return _shape(_rpy_two_body_kernel(np.ascontiguousarray(flat)), shape, scalar)
 
 
 def lubrication_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -872,16 +735,7 @@ def lubrication_functions(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, n
     -------
     X11, X12, Y11, Y12 : ndarray, shape of `s`, float64 (units of 6 pi mu a).
     """
-    flat, shape, scalar = _as_s(s, allow_contact=False)
-    tb = _tables()
-    out = _lubrication_kernel(np.ascontiguousarray(flat), tb.cheb, tb.h, tb.lub)
-    return _shape(tuple(out), shape, scalar)
-
-
-def _lubrication_functions_numpy(s: np.ndarray) -> tuple:
-    """Vectorised NumPy evaluation of `lubrication_functions` (the reference of the kernel)."""
-    flat, shape, scalar = _as_s(s, allow_contact=False)
-    return _shape(tuple(_dispatch(flat, _near_lubrication, _far_lubrication, 4)), shape, scalar)
+    return _evaluate(_resistance_kernel, s, allow_contact=False, lub=True)
 
 
 def lubrication_pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
@@ -899,17 +753,8 @@ def lubrication_pair_sum_functions(s: Any) -> Tuple[np.ndarray, np.ndarray]:
     -------
     XA_lub_sum, YA_lub_sum : ndarray, shape of `s`, float64.
     """
-    flat, shape, scalar = _as_s(s, allow_contact=True)
-    tb = _tables()
-    out = _lubrication_pair_sum_kernel(np.ascontiguousarray(flat), tb.cheb, tb.h, tb.lub)
-    return _shape(tuple(out), shape, scalar)
+    return _evaluate(_pair_sum_kernel, s, allow_contact=True, lub=True)
 
-
-def _lubrication_pair_sum_functions_numpy(s: np.ndarray) -> tuple:
-    """Vectorised NumPy evaluation of `lubrication_pair_sum_functions` (kernel reference)."""
-    flat, shape, scalar = _as_s(s, allow_contact=True)
-    return _shape(tuple(_dispatch(flat, _near_lub_pair_sums, _far_lub_pair_sums, 2)), shape,
-                  scalar)
 
 
 def two_sphere_mobility(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -116,6 +116,18 @@ def _bed3d_paths(comm) -> None:
     apply_mobility(x, scene.box.size, np.ones_like(x), tol=1e-4, method="fast", comm=comm)
 
 
+def _resistance_api() -> None:
+    """The public two-sphere functions' kernels (the lubrication ones run in every solve)."""
+    import numpy as np
+
+    from .resistance_functions import (resistance_functions, rpy_two_body_resistance,
+                                       two_sphere_mobility)
+    s = np.array([2.0, 2.5, 9.0])
+    resistance_functions(s[1:])
+    two_sphere_mobility(s)                 # also the pair sums
+    rpy_two_body_resistance(s)
+
+
 def warm_up(force: bool = False, say=print) -> bool:
     """Build the ES tables and the numba caches unless `up_to_date`; returns whether it ran."""
     if not force and up_to_date():
@@ -129,6 +141,7 @@ def warm_up(force: bool = False, say=print) -> bool:
     t0 = time.perf_counter()
     _thesis_cell_paths(comm)
     _bed3d_paths(comm)
+    _resistance_api()
     say(f"numba kernels compiled or loaded from their caches ({time.perf_counter() - t0:.1f} s)")
     STAMP_FILE.parent.mkdir(parents=True, exist_ok=True)
     tmp = STAMP_FILE.with_name(f".{STAMP_FILE.name}.{os.getpid()}")

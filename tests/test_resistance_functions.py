@@ -113,6 +113,90 @@ def pair_matrix(a11, a12, b11, b12, e):
     return np.block([[A11, A12], [A12, A11]])
 
 
+def compiled_table_remainders(tab, x):
+    """The six tabulated remainders (6, n) at x = ln(s - 2), by the module's compiled
+    Chebyshev evaluation (the one its kernels use), one x at a time."""
+    out = np.empty((6, x.size))
+    row = np.empty(6)
+    for i, v in enumerate(x):
+        rf._cheb_rows(tab.cheb, float(v), tab.h, 0, 6, row)
+        out[:, i] = row
+    return out
+
+
+def compiled_far_form(coef, s):
+    """(X11, X12, Y11, Y12) at one s from the module's compiled far-field series."""
+    t = 2.0 / s
+    R = np.empty(4)
+    rf._far_series(coef, t, R)
+    return R[0], -t * R[1], R[2], -t * R[3]
+
+
+def _rpy_inverse_series(c1, c3, n):
+    """Exact Taylor coefficients (orders 0..n in t = 2/s) of 1/(1 - x^2) and x/(1 - x^2) for
+    x = c1 t + c3 t^3: the RPY two-body inverse along (c1, c3 = 3/4, -1/8) or across
+    (3/8, 1/16) e, thesis 3.88-3.96."""
+    x = [Fraction(0)] * (n + 1)
+    x[1], x[3] = Fraction(c1), Fraction(c3)
+    x2 = [sum(x[i] * x[k - i] for i in range(k + 1)) for k in range(n + 1)]
+    inv = [Fraction(1)] + [Fraction(0)] * n          # 1/(1 - q) = 1 + q/(1 - q), q = x^2
+    for k in range(1, n + 1):
+        inv[k] = sum(x2[i] * inv[k - i] for i in range(1, k + 1))
+    return inv, [sum(x[i] * inv[k - i] for i in range(k + 1)) for k in range(n + 1)]
+
+
+def lubrication_reference(s, pair_sums=False):
+    """Lubrication correction R_2B - (M_2B_inf)^-1 (X11, X12, Y11, Y12; with ``pair_sums``
+    X11 + X12, Y11 + Y12), written from the published forms independently of the module's
+    evaluation (only its shipped coefficients and its direct remainder sums are used):
+
+    * s < S_FAR: the near-contact form of Jeffrey & Onishi (thesis 3.70-3.73) with the
+      remainders R summed over all coefficients (`_Tables.series_remainders`, no table),
+      minus the RPY two-body inverse in closed form;
+    * s >= S_FAR: sum_k (f_k / 4^k - r_k) t^k with the exact rational f_k and the exact Taylor
+      coefficients r_k of the RPY inverse, 60 terms (t <= 1/4: the omitted ones are < 1e-36).
+    """
+    s = np.asarray(s, dtype=float)
+    g1, g2, g3, g2y = 0.25, 9 / 40, 3 / 112, 1 / 6
+    out = np.empty((2 if pair_sums else 4, s.size))
+    near = s < rf.S_FAR
+    sn = s[near]
+    t = 2.0 / sn
+    xi = sn - 2.0
+    u = xi * (sn + 2.0) / sn ** 2
+    R = rf._tables().series_remainders(xi)
+    x = 1.5 / sn - 1.0 / sn ** 3
+    y = 0.75 / sn + 0.5 / sn ** 3
+    if pair_sums:
+        l1t = np.log1p(t)
+        out[0, near] = (g1 / (1 + t) - 2 * g2 * l1t - 2 * g3 * u * l1t - 2 * g3 * t + 1 - g1
+                        + R[4] - 1.0 / (1.0 + x))
+        out[1, near] = -2 * g2y * l1t + 1 + R[5] - 1.0 / (1.0 + y)
+    else:
+        L = np.log((sn + 2.0) / xi)
+        out[0, near] = g1 / u - g2 * np.log(u) - g3 * u * np.log(u) + 1 - g1 + R[0] - 1 / (1 - x * x)
+        out[1, near] = -(g1 * t / u + g2 * L + g3 * u * L + 2 * g3 * t + R[1]) + x / (1 - x * x)
+        out[2, near] = -g2y * np.log(u) + 1 + R[2] - 1 / (1 - y * y)
+        out[3, near] = -(g2y * L + R[3]) + y / (1 - y * y)
+    n = 60
+    fx, fy = rf.JO_COEFFICIENTS.fX_exact, rf.JO_COEFFICIENTS.fY_exact
+    tf = 2.0 / s[~near]
+    tk = tf[None, :] ** np.arange(n + 1)[:, None]                    # (n + 1, m)
+    cols = []
+    for f, (c1, c3) in ((fx, (Fraction(3, 4), Fraction(-1, 8))),
+                        (fy, (Fraction(3, 8), Fraction(1, 16)))):
+        inv, xinv = _rpy_inverse_series(c1, c3, n)
+        even = np.array([float(f[k] / 4 ** k - inv[k]) if k % 2 == 0 else 0.0 for k in range(n + 1)])
+        odd = np.array([float(f[k] / 4 ** k - xinv[k]) if k % 2 else 0.0 for k in range(n + 1)])
+        cols += [even @ tk, -(odd @ tk)]
+    if pair_sums:
+        out[0, ~near], out[1, ~near] = cols[0] + cols[1], cols[2] + cols[3]
+    else:
+        for i in range(4):
+            out[i, ~near] = cols[i]
+    return tuple(out)
+
+
 # --------------------------------------------------------------------------
 # coefficients
 # --------------------------------------------------------------------------
@@ -298,7 +382,7 @@ def test_table_matches_series():
     xi = np.concatenate([10 ** rng.uniform(-15, math.log10(rf.S_FAR - 2), 300),
                          [1e-15, 1e-3, 0.5, rf.S_FAR - 2 - 1e-12]])
     direct = tab.series_remainders(xi)
-    table = tab.table_remainders(np.log(xi), slice(0, 6))
+    table = compiled_table_remainders(tab, np.log(xi))
     assert np.abs(direct - table).max() < 1e-14
 
 
@@ -332,9 +416,9 @@ def test_continuity_at_switch_over():
     assert np.abs(near_direct / far_full - 1).max() < 1e-13
     # (b) run-time pieces at and just below the switch
     sw = np.array([7.5, 7.9, rf.S_FAR - 1e-9, rf.S_FAR])
-    near = np.array(rf._Near(sw).singular_resistance())
-    EX, OX, EY, OY = rf._far_parts(sw, tab.far)
-    far = np.array([EX, -OX, EY, -OY])
+    # the module's two forms, each evaluated at the switch (the kernels pick one by s)
+    near = np.array([rf._near_resistance(v, tab.cheb, tab.h, np.empty(4)) for v in sw]).T
+    far = np.array([compiled_far_form(tab.far, v) for v in sw]).T
     assert np.abs(near / far - 1).max() < 1e-13
     eps = 1e-13
     for f in (rf.resistance_functions, rf.lubrication_functions, rf.pair_sum_functions,
@@ -466,22 +550,25 @@ def test_bad_input_raises_contact_allowed(bad):
 
 
 def test_compiled_lubrication_kernel_matches_numpy_path():
-    """The compiled per-pair kernels (the R_lub assembly path) evaluate the same formulas as
-    the vectorised NumPy path.  They differ only in rounding: below S_FAR the correction is a
-    difference of O(1) terms (X11A - X11inf), whose cancellation the module docstring bounds by
-    4e-12 relative; the assertion allows 1e-11.  Covers contact-close gaps, the switch-over at
-    S_FAR, large s and s = inf (pair sums also s = 2 exactly)."""
+    """The compiled kernels (the R_lub assembly path) against `lubrication_reference`, a
+    plain NumPy evaluation of the published forms written here: near contact the closed-form
+    singular terms with the remainders summed directly over all coefficients (no Chebyshev
+    table), beyond S_FAR the exact rational series minus the RPY inverse's Taylor series.
+    Below S_FAR the correction is a difference of O(1) terms (X11A - X11inf), whose
+    cancellation the module docstring bounds by 4e-12 relative; the assertion allows 1e-11.
+    Covers contact-close gaps, the switch-over at S_FAR, large s and s = inf (pair sums also
+    s = 2 exactly)."""
     s = np.concatenate([2.0 + np.geomspace(1e-15, 0.1, 400), np.linspace(2.1, rf.S_FAR, 600),
                         [rf.S_FAR, np.nextafter(rf.S_FAR, 0.0), 1e6, np.inf],
                         np.linspace(rf.S_FAR, 40.0, 300)])
     fast = rf.lubrication_functions(s)
-    ref = rf._lubrication_functions_numpy(s)
+    ref = lubrication_reference(s)
     for a, b in zip(fast, ref):
         scale = np.maximum(np.abs(b), 1e-300)
         assert np.all(np.isfinite(a))
         assert np.max(np.abs(a - b) / scale) < 1e-11
     s2 = np.concatenate([[2.0], s])
     fast = rf.lubrication_pair_sum_functions(s2)
-    ref = rf._lubrication_pair_sum_functions_numpy(s2)
+    ref = lubrication_reference(s2, pair_sums=True)
     for a, b in zip(fast, ref):
         assert np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)) < 1e-11

@@ -133,7 +133,7 @@ def test_after_warmup_a_fresh_process_loads_everything(tmp_path):
     # the thesis cell's path reaches at least the pair search, the planar far field, the
     # lubrication kernels, the block assembly and the collision loop
     for k in ("geometry._pair_search", "farfield_reciprocal_planar._spread_plane",
-              "resistance_functions._lubrication_kernel", "block_sparse._block_csr",
+              "resistance_functions._resistance_kernel", "block_sparse._block_csr",
               "collisions._event_loop", "packing._mc_sweeps"):
         assert k in kernels, (k, sorted(kernels))
     compiled = {k: v for k, v in kernels.items() if v[1] > 0 or v[0] == 0}
