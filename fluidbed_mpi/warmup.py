@@ -17,10 +17,12 @@ numba's cache index checks), and the table key.  When it matches nothing is run 
 Nothing here is built at first use: a process without the tables computes them in memory (the
 same numbers, slower), and numba compiles what its cache lacks, as it would without a cache.
 
-What is not covered: kernels only reached on several ranks (the slab FFT's ghost-plane
-exchange) are compiled by the first multi-rank run; FFTW plans of the 3-D far field are
-measured per machine and kept in the wisdom file (`slab_fft`; the quasi-2D cell's planar
-operator plans with FFTW_ESTIMATE, no measuring).
+What is not covered: the warm-up runs on one rank (every kernel a one-rank run reaches,
+ghost-plane exchange included, had its signature then; a kernel reached only on several ranks
+would be compiled by the first multi-rank run: none is known, not checked under mpirun); FFTW
+plans of the 3-D far field are measured per machine and kept in the wisdom file (`slab_fft`;
+the quasi-2D cell's planar operator plans with FFTW_ESTIMATE, no measuring).
+``FLUIDBED_ES_TABLES`` points `windows` at another table file (tests).
 """
 from __future__ import annotations
 
