@@ -15,11 +15,12 @@ import numpy as np
 from .config import Scene
 from .placement import LATTICE_SPACING, fixed_layer_positions, placed_mobile_positions, placed_positions
 from .settling import (SETTLE_DT, SETTLE_MAX_DISPLACEMENT, SETTLE_MAX_STEPS, SETTLE_TOL,
-                       SettleResult, settle, settle_bed, settle_cache_dir, settle_key)
+                       SettleResult, cached_settled_bed, settle, settle_bed, settle_cache_dir,
+                       settle_key)
 from .simulation import State
 
 __all__ = ["initial_positions", "initial_state", "fixed_layer_positions", "mobile_positions",
-           "settle", "settle_bed", "SettleResult", "settle_cache_dir", "settle_key",
+           "settle", "settle_bed", "cached_settled_bed", "SettleResult", "settle_cache_dir", "settle_key",
            "LATTICE_SPACING", "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT",
            "SETTLE_MAX_DISPLACEMENT"]
 
@@ -31,14 +32,17 @@ def mobile_positions(scene: Scene, comm=None, *, progress=None, settle_record=No
     ``init = "settled"``: ``progress`` is passed to `settle_bed`; ``settle_record`` (a dict),
     if given, receives `SettleResult.record`.
     """
-    xm = placed_mobile_positions(scene)
     if scene.particles.init == "settled" and scene.particles.n_mobile:
-        res = settle_bed(scene, xm, fixed_layer_positions(scene), comm,
-                         max_steps=scene.particles.settle_steps, progress=progress)
+        # the cache first: on a hit the random placement the settling starts from is not needed
+        # (it costs ~0.4 s of hard-sphere Monte Carlo in the thesis cell)
+        res = cached_settled_bed(scene, comm, max_steps=scene.particles.settle_steps)
+        if res is None:
+            res = settle_bed(scene, placed_mobile_positions(scene), fixed_layer_positions(scene),
+                             comm, max_steps=scene.particles.settle_steps, progress=progress)
         if settle_record is not None:
             settle_record.update(res.record())
-        xm = res.positions
-    return xm
+        return res.positions
+    return placed_mobile_positions(scene)
 
 
 def initial_positions(scene: Scene, comm=None, *, progress=None, settle_record=None
