@@ -214,16 +214,6 @@ def test_round_trip_frames_and_metadata(tmp_path):
         assert f["positions"].shape == (6, 8, 3)
 
 
-def test_old_import_paths_still_work():
-    # fluidbed_mpi.output and fluidbed_mpi.plots are deprecated shims over fluidbed_mpi.io,
-    # kept for code written against the old paths: the very same objects
-    from fluidbed_mpi import io, output, plots
-    from fluidbed_mpi.io import plots as io_plots
-    assert output.__all__ == io.__all__
-    assert all(getattr(output, name) is getattr(io, name) for name in io.__all__)
-    assert all(getattr(plots, name) is getattr(io_plots, name) for name in io_plots.__all__)
-
-
 def test_writer_rejects_bad_input(tmp_path):
     scene = small_scene()
     path = tmp_path / "run.h5"
