@@ -11,7 +11,8 @@ setup(
     version="0.1.0",
     description="MPI-parallel Stokesian dynamics of the ideal fluidized bed (Ichiki 1996)",
     packages=find_packages(include=["fluidbed_mpi", "fluidbed_mpi.*"]),
-    package_data={"fluidbed_mpi": ["data/*.json", "scenes/*.toml", "campaigns/*.toml"]},
+    package_data={"fluidbed_mpi": ["data/*.json", "scenes/*.toml"],
+                  "fluidbed_mpi.campaign": ["campaigns/*.toml"]},
     python_requires=">=3.11",
     entry_points={"console_scripts": ["fluidbed=fluidbed_mpi.cli:main"]},
 )

@@ -15,7 +15,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import fluidbed_mpi as fb                                   # noqa: E402
 from accuracy_scan import cube, fast_apply                  # noqa: E402
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix   # noqa: E402
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix   # noqa: E402
 from fluidbed_mpi.geometry import Box                       # noqa: E402
 
 

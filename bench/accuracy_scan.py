@@ -7,7 +7,7 @@ phi 0.3 cube) and some larger or more anisotropic ones (the thesis cell
 windows, tol = 1e-2 ... 1e-8, random and equal (sedimentation) forces, it
 prints the relative 2-norm error of the fast path divided by tol, and per
 window and tol the worst ratio: the safety margin of the parameter choice
-(`ewald_parameters`).  One rank; the direct sums take a minute.
+(`farfield.parameters`).  One rank; the direct sums take a minute.
 
     python bench/accuracy_scan.py [--windows es gaussian] [--tols ...] [--quick]
 """
@@ -20,10 +20,10 @@ import numpy as np
 from petsc4py import PETSc
 
 import fluidbed_mpi as fb
-from fluidbed_mpi import ewald_parameters as ep
+from fluidbed_mpi.farfield import parameters as ep
 from fluidbed_mpi.distribution import ParticleLayout
-from fluidbed_mpi.farfield import FarFieldMobility
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+from fluidbed_mpi.farfield.mobility import FarFieldMobility
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
 from fluidbed_mpi.geometry import Box
 
 
@@ -61,7 +61,7 @@ def main():
     ap.add_argument("--verbose", action="store_true", help="one row per case")
     ap.add_argument("--cases", nargs="+", default=None, help="names of CASES to run (default all)")
     ap.add_argument("--shares", nargs=4, action="append", default=[], metavar=("WINDOW", "REAL", "RECIP", "WIN"),
-                    help="override ewald_parameters.SHARES[WINDOW] (fractions of tol), to explore")
+                    help="override farfield.parameters.SHARES[WINDOW] (fractions of tol), to explore")
     args = ap.parse_args()
     for w, *v in args.shares:
         ep.SHARES[w] = tuple(float(a) for a in v)

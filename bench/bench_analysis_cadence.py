@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from fluidbed_mpi import analysis as A
+from fluidbed_mpi.analysis import observables as A
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.io import open_trajectory
 

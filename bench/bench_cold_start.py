@@ -32,7 +32,7 @@ from pathlib import Path
 SOLVE = r"""
 import time; t0 = time.perf_counter()
 import fluidbed_mpi as fb
-from fluidbed_mpi.initial_conditions import initial_positions
+from fluidbed_mpi.dynamics.initial_conditions import initial_positions
 from fluidbed_mpi.config import apply_overrides
 t1 = time.perf_counter()
 sc = apply_overrides(fb.load_scene("thesis_cell"), ["particles.init=random"])

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark of the bed dynamics (`fluidbed_mpi.simulation`). Prints markdown tables; asserts nothing.
+"""Benchmark of the bed dynamics (`fluidbed_mpi.dynamics.simulation`). Prints markdown tables; asserts nothing.
 
 Table A (speed, thesis cell): steps/s, solves/s, s/solve, Krylov iterations per solve,
     sub-steps per step and collisions per step of scene ``thesis_cell`` (256 mobile + 10 fixed,
@@ -44,9 +44,9 @@ from petsc4py import PETSc
 
 from fluidbed_mpi.config import apply_overrides, load_scene
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.initial_conditions import fixed_layer_positions, initial_positions
-from fluidbed_mpi.packing import random_hard_spheres
-from fluidbed_mpi.simulation import Simulation, State
+from fluidbed_mpi.dynamics.initial_conditions import fixed_layer_positions, initial_positions
+from fluidbed_mpi.dynamics.packing import random_hard_spheres
+from fluidbed_mpi.dynamics.simulation import Simulation, State
 
 TARGET_S = 600.0          # the 10-minute target
 TARGET_T = 1000.0         # time units (a/U0)

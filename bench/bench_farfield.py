@@ -26,8 +26,8 @@ from petsc4py import PETSc
 
 import fluidbed_mpi as fb
 from fluidbed_mpi.distribution import ParticleLayout
-from fluidbed_mpi.farfield import FarFieldMobility
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+from fluidbed_mpi.farfield.mobility import FarFieldMobility
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
 from fluidbed_mpi.geometry import Box
 
 
@@ -97,7 +97,7 @@ def main():
         setup = time.perf_counter() - t0
         t_all, t_real, t_rec = timed_applies(op, layout.local_from_global(F), args.repeat, mpi)
         A = op.m_real
-        if A.getType() == "python":                      # spatially ordered wrapper (farfield_real)
+        if A.getType() == "python":                      # spatially ordered wrapper (farfield.real)
             A = A.getPythonContext().inner
         nnzb = A.getInfo()["nz_used"] / 9.0              # global sum over ranks
         if "sbaij" in A.getType():

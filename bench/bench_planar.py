@@ -7,7 +7,7 @@
 Random quasi-2D hard spheres (every centre at y = Ly/2).  For tol = 1e-2 ... 1e-8: the
 relative 2-norm error of the full far field M_inf F (real space + reciprocal) against the
 dense direct Ewald sum, and the time of one reciprocal apply, for the planar operator
-(`farfield_reciprocal_planar`, chosen automatically for such configurations) and the 3-D
+(`farfield.reciprocal_planar`, chosen automatically for such configurations) and the 3-D
 one (`-fb_minf_planar 0`).  Random forces with F_y = 0 (as in the quasi-2D runs).
 """
 from __future__ import annotations
@@ -21,8 +21,8 @@ from petsc4py import PETSc
 
 import fluidbed_mpi as fb
 from fluidbed_mpi.distribution import ParticleLayout
-from fluidbed_mpi.farfield import FarFieldMobility
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+from fluidbed_mpi.farfield.mobility import FarFieldMobility
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
 from fluidbed_mpi.geometry import Box
 
 

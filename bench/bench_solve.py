@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of the terminal-velocity solve R (V - u_inf) = F. Prints markdown tables; asserts nothing.
 
-R = M_inf^-1 + R_lub (fluidbed_mpi.resistance_solve).  Every table uses a
+R = M_inf^-1 + R_lub (fluidbed_mpi.solver.terminal).  Every table uses a
 "realistic" near-contact configuration: random_hard_spheres, then a fraction
 of the spheres is moved along the line of centres to a surface gap drawn
 log-uniformly in [gap_lo, gap_hi] from its nearest neighbour; every move that
@@ -53,11 +53,11 @@ from mpi4py import MPI           # noqa: E402
 from petsc4py import PETSc       # noqa: E402
 
 import fluidbed_mpi as fb                                        # noqa: E402
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
 from fluidbed_mpi.geometry import Box, image_pairs, wrap
-from fluidbed_mpi.lubrication import DEFAULT_LUB_CUTOFF, dense_lubrication
-from fluidbed_mpi.preconditioner_long_wave import LONG_WAVE_MODES        # noqa: E402
-from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
+from fluidbed_mpi.nearfield.lubrication import DEFAULT_LUB_CUTOFF, dense_lubrication
+from fluidbed_mpi.solver.long_wave import LONG_WAVE_MODES        # noqa: E402
+from fluidbed_mpi.solver.terminal import TerminalVelocitySolver, terminal_velocity
 
 
 # --------------------------------------------------------------------------- helpers
@@ -575,8 +575,8 @@ def main():
     # which library state produced the numbers (the package is edited concurrently)
     pkg = os.path.dirname(fb.__file__)
     tags = []
-    for f in ("resistance_solve.py", "lubrication.py", "farfield.py", "ewald_parameters.py",
-              "resistance_functions.py", "block_sparse.py"):
+    for f in ("solver/terminal.py", "nearfield/lubrication.py", "farfield/mobility.py",
+              "farfield/parameters.py", "nearfield/two_sphere.py", "block_sparse.py"):
         with open(os.path.join(pkg, f), "rb") as fh:
             tags.append(f"{f}:{hashlib.md5(fh.read()).hexdigest()[:8]}")
     s = TerminalVelocitySolver(comm, xt, bt, ft, tol=args.tol)

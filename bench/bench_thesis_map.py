@@ -15,7 +15,7 @@ covered).  Each point starts from the settled bed of tests/data/settled_thesis_c
 at rest, U = 0) and runs the thesis_cell scene (exp2ab, dt 0.1, tol 1e-4, lub_cutoff 10) to
 ``--t-end`` a/U0.  A point "fails" when the run raises (SolverError after every recovery, or any
 other error); the table then says where and why.  Recoveries: the rungs of the solver's
-recovery ladder (resistance_solve.py) summed over the run (`Simulation.recoveries`).
+recovery ladder (solver/terminal.py) summed over the run (`Simulation.recoveries`).
 """
 import argparse
 import os
@@ -26,7 +26,7 @@ from mpi4py import MPI
 
 import fluidbed_mpi as fb
 from fluidbed_mpi.config import apply_overrides
-from fluidbed_mpi.simulation import Simulation, State
+from fluidbed_mpi.dynamics.simulation import Simulation, State
 
 ST = [0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0]
 U_INF = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5]

@@ -3,7 +3,7 @@
 Prints a markdown table; asserts nothing.
 
 The time step of a run is ``dt`` split into sub-steps so that no sphere moves more than
-``max_displacement`` (a) per sub-step (`fluidbed_mpi.integrator.substeps`).  This benchmark
+``max_displacement`` (a) per sub-step (`fluidbed_mpi.dynamics.integrator.substeps`).  This benchmark
 measures what that limit buys in a bed that is moving and colliding, the regime where it binds:
 
 1. scene ``thesis_cell`` (256 mobile + 10 fixed, (34, 2, 100), quasi-2D, St 10, u_inf 0.3,
@@ -32,7 +32,7 @@ import numpy as np
 from mpi4py import MPI
 
 from fluidbed_mpi.config import apply_overrides, load_scene
-from fluidbed_mpi.simulation import Simulation
+from fluidbed_mpi.dynamics.simulation import Simulation
 
 
 def run(scene, state, n_steps, comm):

@@ -5,7 +5,7 @@ For the test boxes (N = 40 in 12^3, 34x2x100, 8x30x12; N = 60 and 400 at
 phi 0.3) and tol = 1e-2 ... 1e-8 it takes the parameters `choose_parameters`
 picks and measures
 
-* the total error against the direct sum (`farfield_direct`), and
+* the total error against the direct sum (`farfield.direct`), and
 * the window error alone: the difference to the same xi, cut-off and k_max
   evaluated with a far more accurate window (P = 16, sigma = 2),
 
@@ -24,12 +24,12 @@ import numpy as np
 from petsc4py import PETSc
 
 import fluidbed_mpi as fb
-from fluidbed_mpi import ewald_parameters as ep
+from fluidbed_mpi.farfield import parameters as ep
 from fluidbed_mpi.distribution import ParticleLayout
-from fluidbed_mpi.farfield import FarFieldMobility
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+from fluidbed_mpi.farfield.mobility import FarFieldMobility
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.windows import es_beta
+from fluidbed_mpi.farfield.windows import es_beta
 
 
 def fast_apply(x, L, params, F):

@@ -16,7 +16,7 @@ import numpy as np
 from petsc4py import PETSc
 
 import fluidbed_mpi as fb
-from fluidbed_mpi import farfield_reciprocal as fr
+from fluidbed_mpi.farfield import reciprocal as fr
 from fluidbed_mpi.distribution import ParticleLayout
 
 

@@ -27,7 +27,7 @@ from petsc4py import PETSc      # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_solve import cubic_box, near_contact_configuration   # noqa: E402
-from fluidbed_mpi.resistance_solve import TerminalVelocitySolver  # noqa: E402
+from fluidbed_mpi.solver.terminal import TerminalVelocitySolver  # noqa: E402
 
 
 def main():

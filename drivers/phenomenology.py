@@ -39,7 +39,7 @@ from petsc4py import PETSc
 
 from fluidbed_mpi import cli
 from fluidbed_mpi.config import apply_overrides, load_scene
-from fluidbed_mpi.initial_conditions import initial_positions
+from fluidbed_mpi.dynamics.initial_conditions import initial_positions
 from fluidbed_mpi.io import open_trajectory
 
 CASES = {

@@ -96,7 +96,7 @@ def main(argv=None) -> int:
         mean = float(np.mean(vals))
         err = float(np.std(vals, ddof=1) / np.sqrt(len(vals))) if len(vals) > 1 else float("nan")
         th = theory(phi)
-        th["py_far_field_mean"] = fb.packing.percus_yevick_far_field_mean(phi)
+        th["py_far_field_mean"] = fb.dynamics.packing.percus_yevick_far_field_mean(phi)
         th["py_finite_box"] = th["py_far_field_mean"] - hasimoto_correction(phi, args.n)
         say(f"{phi:6.3f} {mean:9.4f} {err:7.4f} {th['batchelor_3.83']:8.4f} "
             f"{th['brady_durlofsky_3.84']:8.4f} {th['hayakawa_ichiki_3.101']:8.4f} "

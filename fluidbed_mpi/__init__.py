@@ -20,14 +20,14 @@ Public API (stable):
 """
 from .errors import InputError, SolverError
 from .geometry import Box
-from .ewald_parameters import EwaldParameters, choose_parameters
-from .farfield import apply_mobility, far_field_parameters, mobility_matrix
-from .packing import random_hard_spheres, volume_fraction
+from .farfield.parameters import EwaldParameters, choose_parameters
+from .farfield.mobility import apply_mobility, far_field_parameters, mobility_matrix
+from .dynamics.packing import random_hard_spheres, volume_fraction
 from .config import ConfigError, Scene, list_scenes, load_scene
-from .resistance_functions import resistance_functions, two_sphere_mobility
-from .resistance_solve import terminal_velocity
-from .simulation import Simulation, State, StepStats
-from .initial_conditions import initial_state
+from .nearfield.two_sphere import resistance_functions, two_sphere_mobility
+from .solver.terminal import terminal_velocity
+from .dynamics.simulation import Simulation, State, StepStats
+from .dynamics.initial_conditions import initial_state
 from .io import TrajectoryWriter, open_trajectory, read_checkpoint, write_xdmf
 
 __all__ = [

@@ -201,10 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
     ana = sub.add_parser("analyze", allow_abbrev=False,
                          help="chapter-4 observables of a trajectory (T_bub, E_bar, D_p, ...)",
                          description="Steady-state observables of one trajectory with standard "
-                                     "errors (fluidbed_mpi.analysis.summarize).")
+                                     "errors (fluidbed_mpi.analysis.observables.summarize).")
     ana.add_argument("file", metavar="FILE", help="trajectory file")
     ana.add_argument("--json", action="store_true", help="print the summary as JSON")
-    from .campaign_runner import add_sweep_parser  # fluidbed sweep (fluidbed_mpi/campaign*.py)
+    from .campaign.runner import add_sweep_parser  # fluidbed sweep (fluidbed_mpi/campaign/)
     add_sweep_parser(sub)
     return p
 
@@ -407,8 +407,8 @@ def _initial_state(scene: Any, comm: Any, rank: int) -> tuple[Any, dict]:
     """The scene's initial state (settled first when the scene asks for it), and its record."""
     import numpy as np
 
-    from .initial_conditions import initial_positions
-    from .simulation import State
+    from .dynamics.initial_conditions import initial_positions
+    from .dynamics.simulation import State
     record: dict = {}
     if scene.particles.init == "settled":
         _say(rank, "settling the bed first (u_inf = 0, St = 0; cached per scene)")
@@ -437,11 +437,11 @@ def _simulate(PETSc: Any, scene: Any, path: Path, petsc_args: list[str], n_steps
     non-finite state) or a stop signal checkpoints the last good state, records how the run
     ended in the trajectory's ``run_status`` and raises `RunStopped` with the exit status.
     """
-    from .collisions import CollisionError
+    from .dynamics.collisions import CollisionError
     from .errors import (EXIT_COLLISION, EXIT_INTERRUPTED, EXIT_NONFINITE, EXIT_SOLVER,
                          NonFiniteStateError, SolverError)
     from .io import TrajectoryWriter
-    from .simulation import Simulation
+    from .dynamics.simulation import Simulation
 
     comm = PETSc.COMM_WORLD
     rank = comm.getRank()
@@ -681,7 +681,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_analyze(args: argparse.Namespace) -> int:
     import json
 
-    from .analysis import format_summary, summarize
+    from .analysis.observables import format_summary, summarize
     summary = summarize(args.file)
     print(json.dumps(summary, indent=1) if args.json else format_summary(summary))
     return 0
@@ -719,7 +719,7 @@ def _world_rank() -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .campaign_runner import sweep_command
+    from .campaign.runner import sweep_command
     return sweep_command(args)
 
 

@@ -41,10 +41,10 @@ from typing import Any, ClassVar, Iterable, Mapping
 
 from .errors import InputError
 # the choice tuples of the modules that own them (none of these imports PETSc)
-from .ewald_parameters import PRECISIONS
-from .integrator import SCHEMES
-from .solver_settings import HYDRODYNAMICS, METHODS, PRECONDITIONERS
-from .windows import WINDOWS
+from .farfield.parameters import PRECISIONS
+from .dynamics.integrator import SCHEMES
+from .solver.settings import HYDRODYNAMICS, METHODS, PRECONDITIONERS
+from .farfield.windows import WINDOWS
 
 __all__ = [
     "ConfigError",
@@ -470,7 +470,7 @@ class AccuracyConfig(_Section):
             docs/farfield_benchmarks.md).
         precision: floating-point precision of the reciprocal-space far field (grids, FFTs),
             ``"auto"`` (single from tol 1e-5 of the far field on, i.e. accuracy.tol >= 1e-4;
-            double below: `ewald_parameters.SINGLE_PRECISION_MIN_TOL`), ``"single"`` or
+            double below: `farfield.parameters.SINGLE_PRECISION_MIN_TOL`), ``"single"`` or
             ``"double"``; default ``"auto"``.
         lub_cutoff: centre distance in a below which lubrication is added; 0 = automatic, else
             > 2. Default 0.
@@ -499,7 +499,7 @@ class AccuracyConfig(_Section):
 
     def ewald_overrides(self) -> dict:
         """The far-field knobs set by hand here (0 = derived from tol), as keyword arguments
-        of `ewald_parameters.choose_parameters`."""
+        of `farfield.parameters.choose_parameters`."""
         out: dict = {"window": self.window, "precision": self.precision}
         if self.ewald_xi:
             out["xi"] = float(self.ewald_xi)
@@ -524,8 +524,8 @@ class SolverConfig(_Section):
             before ``setFromOptions()`` so they override the code's defaults. Default ``""``.
         max_iterations: Krylov iteration limit (int >= 1); default 1000.
         preconditioner: ``"auto"`` (near-field K below 1000 spheres, two-level above),
-            ``"near_field"`` or ``"two_level"`` (`resistance_solve`); default ``"auto"``.
-        long_wave_modes: n2 of the long-wave correction of K (``preconditioner_long_wave``);
+            ``"near_field"`` or ``"two_level"`` (`solver.terminal`); default ``"auto"``.
+        long_wave_modes: n2 of the long-wave correction of K (``solver.long_wave``);
             negative = automatic (on from 50000 spheres), 0 = off; default -1.
         inner_far_tol: far-field tolerance of the two-level inner operator, 1e-12 .. 0.5;
             0 = automatic (0.5); default 0.
@@ -534,7 +534,7 @@ class SolverConfig(_Section):
         recovery: climb the recovery ladder (refine, zero guess, exact LU, dense) when a solve
             misses its target; default true.
         Together with the accuracy section these make the run's
-        `solver_settings.SolverSettings`; PETSc options (``-fb_*``) still override them.
+        `solver.settings.SolverSettings`; PETSc options (``-fb_*``) still override them.
     """
 
     section: ClassVar[str] = "solver"

@@ -29,17 +29,17 @@ FBPairSearch        ``geometry.image_pairs`` and ``image_pair_counts``: the comp
                     searches (operators' neighbour lists, and inside FBCollide / FBOverlapProj)
 FBLubAsm            ``lubrication.assemble_lubrication``: the Jeffrey-Onishi pair sums and the
                     MATMPIBAIJ R_lub
-FBFarRealAsm        ``farfield_real.assemble_real_space``: the real-space Ewald blocks and
+FBFarRealAsm        ``farfield.real.assemble_real_space``: the real-space Ewald blocks and
                     their MATMPI(S)BAIJ
 FBFarRealMult       the real-space SpMV ``M_real x`` inside one M_inf apply
-                    (``farfield._MobilityShell.mult``)
+                    (``farfield.mobility._MobilityShell.mult``)
 FBFarRecipSetUp     the reciprocal operator's construction (FFT plans, k-space multiplier) and
                     ``set_positions`` (window weights), 3-D and planar
-FBFarRecipApply     ``farfield_reciprocal.ReciprocalEwald.apply`` (3-D: spread, FFT, multiply,
+FBFarRecipApply     ``farfield.reciprocal.ReciprocalEwald.apply`` (3-D: spread, FFT, multiply,
                     inverse FFT, gather)
-FBFarPlanarApply    ``farfield_reciprocal_planar.PlanarReciprocalEwald.apply`` (monolayer:
+FBFarPlanarApply    ``farfield.reciprocal_planar.PlanarReciprocalEwald.apply`` (monolayer:
                     exact k_y sum, 2-D FFTs; the thesis cell's reciprocal part)
-FBLongWaveSetUp     ``preconditioner_long_wave.LongWaveCorrection.setUp`` (K^-1 Q, B^T Q, E^-1;
+FBLongWaveSetUp     ``solver.long_wave.LongWaveCorrection.setUp`` (K^-1 Q, B^T Q, E^-1;
                     K's own set-up nested as FBNearPCSetUp)
 FBLongWaveApply     ``LongWaveCorrection.apply`` (K^-1 r and the Woodbury correction)
 FBCollide           ``collisions.resolve_collisions``: the collision pass of a (stage) move
@@ -97,7 +97,7 @@ EVENTS: dict[str, str] = {
     "FBNearPCSetUp": "near-field preconditioner K: matrix and ASM set-up (subdomain LU/ILU)",
     "FBPairSearch": "geometry.image_pairs / image_pair_counts",
     "FBLubAsm": "lubrication.assemble_lubrication",
-    "FBFarRealAsm": "farfield_real.assemble_real_space",
+    "FBFarRealAsm": "farfield.real.assemble_real_space",
     "FBFarRealMult": "M_real x inside an M_inf apply",
     "FBFarRecipSetUp": "reciprocal operator: FFT plans, multiplier, set_positions",
     "FBFarRecipApply": "ReciprocalEwald.apply (3-D)",

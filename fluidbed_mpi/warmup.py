@@ -4,7 +4,7 @@
 commands) builds, next to the sources (``fluidbed_mpi/__pycache__``):
 
 1. the ES window's aliasing tables of every shape the automatic Ewald choice scans
-   (`windows.write_es_tables` of `ewald_parameters.es_scan_shapes`: 378 shapes, ~15 s);
+   (`windows.write_es_tables` of `farfield.parameters.es_scan_shapes`: 378 shapes, ~15 s);
    without them the first parameter choice of a (box, N, tol) computes ~170 of them (~4 s);
 2. the numba kernels' on-disk caches (every kernel is ``cache=True``): small problems are run
    through the code paths of a run, so each kernel is compiled for the argument types a run
@@ -20,7 +20,7 @@ same numbers, slower), and numba compiles what its cache lacks, as it would with
 What is not covered: the warm-up runs on one rank (every kernel a one-rank run reaches,
 ghost-plane exchange included, had its signature then; a kernel reached only on several ranks
 would be compiled by the first multi-rank run: none is known, not checked under mpirun); FFTW
-plans of the 3-D far field are measured per machine and kept in the wisdom file (`slab_fft`;
+plans of the 3-D far field are measured per machine and kept in the wisdom file (`farfield.fft`;
 the quasi-2D cell's planar operator plans with FFTW_ESTIMATE, no measuring).
 ``FLUIDBED_ES_TABLES`` points `windows` at another table file (tests).
 """
@@ -42,19 +42,19 @@ def _stamp() -> dict:
     import numba
     import numpy as np
 
-    from .windows import es_table_key
+    from .farfield.windows import es_table_key
     mods = {}
-    for p in sorted(PACKAGE.glob("*.py")):
+    for p in sorted(PACKAGE.rglob("*.py")):          # every module, the subpackages' too
         st = p.stat()
-        mods[p.name] = [st.st_mtime_ns, st.st_size]
+        mods[p.relative_to(PACKAGE).as_posix()] = [st.st_mtime_ns, st.st_size]
     return {"python": sys.version, "numpy": np.__version__, "numba": numba.__version__,
             "es_table_key": es_table_key(), "modules": mods}
 
 
 def up_to_date() -> bool:
     """Whether the stamp matches the current sources and the ES tables are complete."""
-    from .ewald_parameters import es_scan_shapes
-    from .windows import es_tables_complete
+    from .farfield.parameters import es_scan_shapes
+    from .farfield.windows import es_tables_complete
     try:
         old = json.loads(STAMP_FILE.read_text())
     except (OSError, ValueError):
@@ -63,8 +63,8 @@ def up_to_date() -> bool:
 
 
 def _es_tables(say) -> None:
-    from .ewald_parameters import es_scan_shapes
-    from .windows import es_tables_complete, write_es_tables
+    from .farfield.parameters import es_scan_shapes
+    from .farfield.windows import es_tables_complete, write_es_tables
     shapes = es_scan_shapes()
     if es_tables_complete(shapes):
         say("ES aliasing tables: present")
@@ -79,8 +79,8 @@ def _thesis_cell_paths(comm) -> None:
     reciprocal), lubrication with fixed spheres, elastic collisions (St > 0) and the settling
     stage's non-overlap constraint (St = 0)."""
     from .config import apply_overrides, load_scene
-    from .initial_conditions import fixed_layer_positions, mobile_positions, settle_bed
-    from .simulation import Simulation
+    from .dynamics.initial_conditions import fixed_layer_positions, mobile_positions, settle_bed
+    from .dynamics.simulation import Simulation
     scene = apply_overrides(load_scene("thesis_cell"), ["particles.init=random"])
     Simulation(scene, comm, log_steps=False).run(n_steps=3).positions
     xf = fixed_layer_positions(scene)
@@ -90,14 +90,14 @@ def _thesis_cell_paths(comm) -> None:
 def _bed3d_paths(comm) -> None:
     """The 3-D far field in single (tol >= 1e-5) and double precision, the two-level
     preconditioner with the long-wave correction, 3-D collisions, the far field's own chunked
-    real-space assembly (large systems, `farfield.apply_mobility`): a small random bed."""
+    real-space assembly (large systems, `farfield.mobility.apply_mobility`): a small random bed."""
     import numpy as np
 
     from .config import apply_overrides, load_scene
-    from .farfield import apply_mobility
+    from .farfield.mobility import apply_mobility
     from .geometry import Box
-    from .resistance_solve import TerminalVelocitySolver
-    from .simulation import Simulation
+    from .solver.terminal import TerminalVelocitySolver
+    from .dynamics.simulation import Simulation
     scene = apply_overrides(load_scene("bed3d"), [
         "particles.n_mobile=120", "box.size=[12.0, 12.0, 30.0]", "fixed_layer.count=[4, 4]",
         "particles.region_z=[2.0, 20.0]", "particles.init=random"])
@@ -122,7 +122,7 @@ def _resistance_api() -> None:
     """The public two-sphere functions' kernels (the lubrication ones run in every solve)."""
     import numpy as np
 
-    from .resistance_functions import (resistance_functions, rpy_two_body_resistance,
+    from .nearfield.two_sphere import (resistance_functions, rpy_two_body_resistance,
                                        two_sphere_mobility)
     s = np.array([2.0, 2.5, 9.0])
     resistance_functions(s[1:])

@@ -1,4 +1,4 @@
-"""Chapter-4 estimators (fluidbed_mpi.analysis) on synthetic signals with known answers.
+"""Chapter-4 estimators (fluidbed_mpi.analysis.observables) on synthetic signals with known answers.
 
 Each estimator is checked for its value against the known truth and for its error bar: over many
 independent synthetic realisations the 1-sigma (and 2-sigma) intervals must cover the truth at
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from fluidbed_mpi import analysis as A
+from fluidbed_mpi.analysis import observables as A
 from fluidbed_mpi.errors import InputError
 
 

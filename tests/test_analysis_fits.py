@@ -1,4 +1,4 @@
-"""The chapter-4 fits (fluidbed_mpi.analysis_fits) on synthetic data with known parameters.
+"""The chapter-4 fits (fluidbed_mpi.analysis.fits) on synthetic data with known parameters.
 
 Data are drawn from each law with known Gaussian errors. A fit must return the parameters within
 4 of its standard errors, its covariance must be the exact weighted least-squares one where the
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from fluidbed_mpi import analysis_fits as F
+from fluidbed_mpi.analysis import fits as F
 from fluidbed_mpi.errors import InputError
 
 P1, P2 = 0.6826894921370859, 0.9544997361036416
@@ -172,7 +172,7 @@ def test_figures_from_a_summary_table(tmp_path):
 
 
 def test_velocity_histogram_figures(tmp_path):
-    from fluidbed_mpi.analysis import velocity_histogram
+    from fluidbed_mpi.analysis.observables import velocity_histogram
 
     rng = np.random.default_rng(7)
     summaries = [{"physics.stokes": St, "physics.u_inf": u,

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from fluidbed_mpi import cli
-from fluidbed_mpi.campaign import (ATTEMPTS_FILE, campaign_from_dict, list_campaigns,
+from fluidbed_mpi.campaign.spec import (ATTEMPTS_FILE, campaign_from_dict, list_campaigns,
                                    load_campaign, load_resolved_campaign, point_id)
 from fluidbed_mpi.config import apply_overrides
 from fluidbed_mpi.io import open_trajectory, read_checkpoint
@@ -633,7 +633,7 @@ def test_cluster_templates_for_one_large_run():
 
 
 # --------------------------------------------------------------------------------------------
-# Analysis columns (fluidbed_mpi.analysis.summarize, when it exists)
+# Analysis columns (fluidbed_mpi.analysis.observables.summarize, when it exists)
 
 
 def _fake_done_run(out: Path, point, n_steps: int) -> None:
@@ -651,7 +651,7 @@ def _fake_done_run(out: Path, point, n_steps: int) -> None:
 
 def test_summary_takes_the_analysis_numbers(tmp_path, monkeypatch):
     import types
-    from fluidbed_mpi.campaign_directory import prepare_directory, write_summary
+    from fluidbed_mpi.campaign.directory import prepare_directory, write_summary
     camp = load_campaign(make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
                                        '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2, 0.3]\n'))
     out = tmp_path / "out"
@@ -665,7 +665,7 @@ def test_summary_takes_the_analysis_numbers(tmp_path, monkeypatch):
         return {"E_bar": np.float64(0.125), "n_bubbles": 3, "regime": "bubbling",
                 "E_series": np.zeros(4)}             # not a scalar: not a column
 
-    monkeypatch.setitem(sys.modules, "fluidbed_mpi.analysis",
+    monkeypatch.setitem(sys.modules, "fluidbed_mpi.analysis.observables",
                         types.SimpleNamespace(summarize=summarize))
     for p in camp.points[:2]:
         _fake_done_run(out, p, p.scene.time.n_steps)
@@ -686,8 +686,8 @@ def test_eta_from_the_runs_progress_lines(tmp_path):
     """ETA = (points left, a running one counted by the fraction its log reports) x time per
     point / jobs. The time per point comes from finished points, else from the running ones'
     progress since they started (a resumed run from the fraction its checkpoint had)."""
-    from fluidbed_mpi.campaign_directory import prepare_directory
-    from fluidbed_mpi.campaign_runner import Sweep, _Running
+    from fluidbed_mpi.campaign.directory import prepare_directory
+    from fluidbed_mpi.campaign.runner import Sweep, _Running
     camp = load_campaign(make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
                                        '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2, 0.3, 0.4]\n'))
     out = tmp_path / "out"

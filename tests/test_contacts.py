@@ -7,10 +7,10 @@ lattice (the bed3d failure: >201000 elastic events in one sub-step of a settled 
 import numpy as np
 import pytest
 
-from fluidbed_mpi.collisions import (CONTACT_GAP, collision_pairs, min_gap, project_overlaps,
+from fluidbed_mpi.dynamics.collisions import (CONTACT_GAP, collision_pairs, min_gap, project_overlaps,
                                      resolve_collisions)
 from fluidbed_mpi.geometry import Box, wrap
-from fluidbed_mpi.packing import random_hard_spheres
+from fluidbed_mpi.dynamics.packing import random_hard_spheres
 
 # round-off overlap the constraint accepts (as the input checks do: distance >= 2 (1 - 1e-12))
 ROUND_OFF = 2.5e-12
@@ -154,7 +154,7 @@ def test_jammed_heap_steps_with_full_hydrodynamics(heap, stokes):
     # at St = 0 (constraint) and St = 10 (elastic, with fallback): a few steps at u_inf = 0.3
     # without CollisionError, without overlap, finite state
     from fluidbed_mpi.config import scene_from_dict
-    from fluidbed_mpi.simulation import Simulation, State
+    from fluidbed_mpi.dynamics.simulation import Simulation, State
     box, x, xf = heap
     n = x.shape[0]
     scene = scene_from_dict(dict(output={"every": 10**6, "checkpoint_every": 10**6},

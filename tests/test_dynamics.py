@@ -12,16 +12,16 @@ import pytest
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from fluidbed_mpi import integrator
-from fluidbed_mpi.collisions import min_gap, resolve_collisions
+from fluidbed_mpi.dynamics import integrator
+from fluidbed_mpi.dynamics.collisions import min_gap, resolve_collisions
 from fluidbed_mpi.config import ConfigError, apply_overrides, load_scene, scene_from_dict
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.geometry import Box, min_separation, wrap
-from fluidbed_mpi.initial_conditions import (fixed_layer_positions, initial_positions,
+from fluidbed_mpi.dynamics.initial_conditions import (fixed_layer_positions, initial_positions,
                                              settle)
-from fluidbed_mpi.packing import random_hard_spheres
-from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
-from fluidbed_mpi.simulation import Simulation, State, StepStats
+from fluidbed_mpi.dynamics.packing import random_hard_spheres
+from fluidbed_mpi.solver.terminal import TerminalVelocitySolver, terminal_velocity
+from fluidbed_mpi.dynamics.simulation import Simulation, State, StepStats
 
 
 def make_scene(**sections):
@@ -323,7 +323,7 @@ def test_settled_initial_bed(caplog):
                        physics={"hydrodynamics": "stokes_drag", "lubrication": False})
     xf = fixed_layer_positions(scene)
     x0 = initial_positions(apply_overrides(scene, ["particles.init=random"]))[0][:10]
-    with caplog.at_level(logging.INFO, logger="fluidbed_mpi.initial_conditions"):
+    with caplog.at_level(logging.INFO, logger="fluidbed_mpi.dynamics.initial_conditions"):
         x = settle(scene, x0, xf, PETSc.COMM_SELF, max_steps=4)
     assert "settled initial bed" in caplog.text and "step budget" in caplog.text
     assert x[:, 2].mean() < x0[:, 2].mean() - 1.0

@@ -10,7 +10,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import fluidbed_mpi as fb
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix, free_space_rpy_matrix
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix, free_space_rpy_matrix
 from fluidbed_mpi.geometry import Box
 
 from conftest import rel_err
@@ -139,7 +139,7 @@ def test_parameters_from_one_tolerance_and_by_hand():
     F = np.random.default_rng(0).standard_normal(x.shape)
     ref = ewald_mobility_matrix(x, Box(L)) @ F.reshape(-1)
     from fluidbed_mpi.distribution import ParticleLayout
-    from fluidbed_mpi.farfield import FarFieldMobility
+    from fluidbed_mpi.farfield.mobility import FarFieldMobility
     lay = ParticleLayout.from_positions(PETSc.COMM_SELF, x, L)
     op = FarFieldMobility(lay, x, Box(L), ph)
     try:
@@ -193,8 +193,8 @@ def test_bad_input(method):
 
 
 def test_compiled_real_space_kernel_matches_numpy():
-    from fluidbed_mpi.ewald_parameters import real_space_FG
-    from fluidbed_mpi.farfield_real import real_space_FG_pairs
+    from fluidbed_mpi.farfield.parameters import real_space_FG
+    from fluidbed_mpi.farfield.real import real_space_FG_pairs
     d = np.linspace(2.0, 15.0, 301)
     for xi in (0.2, 0.5, 1.3):
         F1, G1 = real_space_FG(d, xi)
@@ -221,7 +221,7 @@ def test_fast_matches_direct_dense_small_box(tol):
 
 def _fast_apply(x, L, F, params, comm):
     from fluidbed_mpi.distribution import ParticleLayout
-    from fluidbed_mpi.farfield import FarFieldMobility
+    from fluidbed_mpi.farfield.mobility import FarFieldMobility
     lay = ParticleLayout.from_positions(comm, x, L)
     op = FarFieldMobility(lay, x, Box(L), params)
     try:
@@ -232,7 +232,7 @@ def _fast_apply(x, L, F, params, comm):
 
 def test_es_fourier_transform_against_adaptive_quadrature():
     from scipy.integrate import quad
-    from fluidbed_mpi.windows import es_fourier, es_kernel
+    from fluidbed_mpi.farfield.windows import es_fourier, es_kernel
     for w, beta in [(0.5, 6.0), (3.5, 16.0), (7.0, 30.0)]:
         k = np.array([0.0, 0.3, 1.0 / w, 2.5 / w, 8.0 / w, 40.0 / w])
         got = es_fourier(k, w, beta)
@@ -246,7 +246,7 @@ def test_es_fourier_transform_against_adaptive_quadrature():
 
 
 def test_es_fourier_transform_large_beta_asymptotics():
-    from fluidbed_mpi.windows import es_fourier
+    from fluidbed_mpi.farfield.windows import es_fourier
     # Laplace's method: exp(beta (sqrt(1 - z^2) - 1)) ~ exp(-beta z^2/2) (1 - beta z^4/8 ...),
     # so psi_hat(0) / (w sqrt(2 pi / beta)) = 1 - 3/(8 beta) - (15/128)/beta^2 + O(beta^-3);
     # the bound 1/beta^3 covers the next term (the remainder measured at beta = 20 is -0.0055/beta^2 ~ -0.11/beta^3)
@@ -321,7 +321,7 @@ def test_both_windows_small_dense_box(window):
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("kind", ["auto", "pencil"])
 def test_distributed_fft_matches_numpy(kind, dtype):
-    from fluidbed_mpi.slab_fft import PencilFFT, make_fft
+    from fluidbed_mpi.farfield.fft import PencilFFT, make_fft
     mpi = MPI.COMM_WORLD
     M = (7, 5, 6)           # odd sizes: uneven slabs on 2 ranks
     data = np.random.default_rng(0).standard_normal((3,) + M)
@@ -351,7 +351,7 @@ def test_single_precision_reciprocal_operator():
     # below; single precision adds only float32 round-off (measured 1.6e-7 relative at N = 1e5),
     # so it still meets tol against the direct Ewald sum, on 1 or 2 ranks
     import dataclasses
-    from fluidbed_mpi.ewald_parameters import SINGLE_PRECISION_MIN_TOL
+    from fluidbed_mpi.farfield.parameters import SINGLE_PRECISION_MIN_TOL
     x, box = config("cube", n=40, seed=5)
     L = box.lengths
     F = np.random.default_rng(8).standard_normal((40, 3))
@@ -371,14 +371,14 @@ def test_single_precision_reciprocal_operator():
 
 @pytest.mark.mpi
 def test_real_space_assembly_in_chunks_matches_one_chunk(monkeypatch):
-    from fluidbed_mpi import farfield_real
+    from fluidbed_mpi.farfield import real
     from fluidbed_mpi.distribution import ParticleLayout
     x, box = config("slab", n=40, seed=4)
     params = fb.choose_parameters(box.lengths, 40, 1e-6)
     lay = ParticleLayout.from_positions(PETSc.COMM_WORLD, x, box.lengths)
-    A = farfield_real.assemble_real_space(lay, x, box, params)
-    monkeypatch.setattr(farfield_real, "CHUNK_PAIRS", 7)       # many chunks, some of one row
-    B = farfield_real.assemble_real_space(lay, x, box, params)
+    A = real.assemble_real_space(lay, x, box, params)
+    monkeypatch.setattr(real, "CHUNK_PAIRS", 7)       # many chunks, some of one row
+    B = real.assemble_real_space(lay, x, box, params)
     try:
         v = lay.create_vec()
         v.setArray(np.random.default_rng(0).standard_normal(3 * lay.n_local))

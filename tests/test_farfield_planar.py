@@ -11,10 +11,10 @@ from petsc4py import PETSc
 import fluidbed_mpi as fb
 from fluidbed_mpi.distribution import ParticleLayout
 from fluidbed_mpi.errors import InputError
-from fluidbed_mpi.farfield import FarFieldMobility, reciprocal_operator
-from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
-from fluidbed_mpi.farfield_reciprocal import ReciprocalEwald
-from fluidbed_mpi.farfield_reciprocal_planar import PlanarReciprocalEwald
+from fluidbed_mpi.farfield.mobility import FarFieldMobility, reciprocal_operator
+from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
+from fluidbed_mpi.farfield.reciprocal import ReciprocalEwald
+from fluidbed_mpi.farfield.reciprocal_planar import PlanarReciprocalEwald
 from fluidbed_mpi.geometry import Box
 
 from conftest import rel_err

@@ -10,14 +10,14 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import fluidbed_mpi as fb
-from fluidbed_mpi import ewald_parameters as ep
+from fluidbed_mpi.farfield import parameters as ep
 from fluidbed_mpi.distribution import ParticleLayout
 from fluidbed_mpi.geometry import Box
 
 _FFT_SCRIPT = """
 import hashlib, os, sys
 import numpy as np
-from fluidbed_mpi.slab_fft import SerialFFT
+from fluidbed_mpi.farfield.fft import SerialFFT
 fft = SerialFFT((30, 24, 20), os.environ.get("FB_TEST_DTYPE", "float64"))
 data = np.random.default_rng(0).standard_normal((3, 30, 24, 20))
 for c in range(3):
@@ -71,7 +71,7 @@ def test_single_precision_plans_have_their_own_wisdom(tmp_path):
 
 @pytest.mark.mpi
 def test_spatially_ordered_real_space_matches_plain():
-    from fluidbed_mpi.farfield_real import assemble_real_operator, assemble_real_space
+    from fluidbed_mpi.farfield.real import assemble_real_operator, assemble_real_space
     x = fb.random_hard_spheres(300, (16.0, 12.0, 20.0), seed=3)
     box = Box((16.0, 12.0, 20.0))
     params = fb.choose_parameters(box.L, 300, 1e-6)

@@ -265,6 +265,33 @@ def test_checkpoint_bit_identical(tmp_path):
         assert f["checkpoint"].attrs["state_class"].endswith(":FakeState")
 
 
+def test_checkpoint_of_the_flat_layout_loads(tmp_path):
+    """Checkpoints written before the subpackages name the State class by its old module
+    (``fluidbed_mpi.simulation:State``); they load as fluidbed_mpi.dynamics.simulation.State."""
+    from fluidbed_mpi.dynamics.simulation import State
+    scene = small_scene()
+    path = tmp_path / "run.h5"
+    s = reference_states(scene, 2)[-1]
+    state = State(s.step, s.t, s.positions, s.U, s.V, s.fixed)
+    with TrajectoryWriter(path, scene, None) as w:
+        w.write_checkpoint(state)
+    with h5py.File(checkpoint_path(path), "r") as f:
+        assert f["checkpoint"].attrs["state_class"] == "fluidbed_mpi.dynamics.simulation:State"
+    for old in ("fluidbed_mpi.simulation:State", None):     # the old name; no name (default)
+        with h5py.File(checkpoint_path(path), "r+") as f:
+            if old is None:
+                del f["checkpoint"].attrs["state_class"]
+            else:
+                f["checkpoint"].attrs["state_class"] = old
+        sc, back = read_checkpoint(path)
+        assert sc == scene and type(back) is State
+        assert back.step == s.step and np.array_equal(back.positions, s.positions)
+    with h5py.File(checkpoint_path(path), "r+") as f:
+        f["checkpoint"].attrs["state_class"] = "fluidbed_mpi.no_such_module:State"
+    with pytest.raises(InputError, match="cannot import the State class"):
+        read_checkpoint(path)
+
+
 def test_checkpoint_replaced_atomically(tmp_path):
     """A kill mid-checkpoint leaves only a stray temp file; the old checkpoint stays valid."""
     scene = small_scene()
@@ -612,11 +639,11 @@ def test_cli_bad_input(tmp_path, capsys):
 
 @pytest.fixture
 def fake_simulation_module(monkeypatch):
-    """Install FakeSimulation as fluidbed_mpi.simulation for the CLI."""
+    """Install FakeSimulation as fluidbed_mpi.dynamics.simulation for the CLI."""
     import types
-    mod = types.ModuleType("fluidbed_mpi.simulation")
+    mod = types.ModuleType("fluidbed_mpi.dynamics.simulation")
     mod.Simulation, mod.State, mod.StepStats = FakeSimulation, FakeState, FakeStats
-    monkeypatch.setitem(sys.modules, "fluidbed_mpi.simulation", mod)
+    monkeypatch.setitem(sys.modules, "fluidbed_mpi.dynamics.simulation", mod)
     return mod
 
 

@@ -12,7 +12,7 @@ import pytest
 import fluidbed_mpi as fb
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.geometry import Box, image_pairs, min_separation
-from fluidbed_mpi.packing import (carnahan_starling_contact, henderson_disk_contact,
+from fluidbed_mpi.dynamics.packing import (carnahan_starling_contact, henderson_disk_contact,
                                   percus_yevick_rdf, random_hard_spheres)
 
 
@@ -92,7 +92,7 @@ def test_percus_yevick_far_field_mean_low_density_limit():
     # + 13.2 phi^2 (the integral is 70.4); Richardson from phi = 0.002, 0.004 removes the
     # O(phi^3) term (c3 ~ -22 measured at 0.1: a residual ~1e-3 after extrapolation), the
     # quadrature error (~1e-8 in <U>) is < 0.01 in the coefficient at phi = 0.002
-    from fluidbed_mpi.packing import percus_yevick_far_field_mean as m
+    from fluidbed_mpi.dynamics.packing import percus_yevick_far_field_mean as m
     c = [(m(p) - 1 + 5 * p) / p ** 2 for p in (0.002, 0.004)]
     assert 2 * c[0] - c[1] == pytest.approx(13.2, abs=0.05)     # (3.84) would give 13.0
 
@@ -177,7 +177,7 @@ def test_step_adapts_to_the_target_acceptance():
     for phi in (0.1, 0.3):
         L = (400 * 4 * np.pi / 3 / phi) ** (1 / 3)
         _, info = random_hard_spheres(400, L, seed=1, return_info=True, mc_sweeps=200)
-        assert 0.3 <= info["mc_acceptance"] <= 0.5 or info["mc_step"] == fb.packing.MC_MAX_STEP, info
+        assert 0.3 <= info["mc_acceptance"] <= 0.5 or info["mc_step"] == fb.dynamics.packing.MC_MAX_STEP, info
     _, info = random_hard_spheres(400, 20.0, seed=1, return_info=True, mc_sweeps=200)
     assert 0.3 <= info["mc_acceptance"] <= 0.5, info
 

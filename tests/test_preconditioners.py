@@ -1,5 +1,5 @@
 """Preconditioners of the terminal-velocity solve: the long-wave correction (Fourier-mode coarse
-space, preconditioner_long_wave.py) and the two-level (inner-outer) preconditioner.
+space, solver/long_wave.py) and the two-level (inner-outer) preconditioner.
 
 Neither may change the answer: every solve is compared with the dense direct oracle.  The
 correction's pieces are checked against independent dense formulas."""
@@ -11,9 +11,9 @@ from petsc4py import PETSc
 import fluidbed_mpi as fb
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.preconditioner_long_wave import (apply_to_columns, long_wave_modes,
+from fluidbed_mpi.solver.long_wave import (apply_to_columns, long_wave_modes,
                                                    long_wave_vectors, transposed_product)
-from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
+from fluidbed_mpi.solver.terminal import TerminalVelocitySolver, terminal_velocity
 
 from conftest import rel_err
 
@@ -108,7 +108,7 @@ def test_transposed_product_equals_numpy(n, order):
 def test_mode_products_equal_numpy(m, dtype):
     # the correction's compiled thin products (four modes per pass, blocks of VECTOR_BLOCK
     # entries; here neither m nor n a multiple), summed in float64 whatever the storage
-    from fluidbed_mpi.preconditioner_long_wave import VECTOR_BLOCK, modes_dot, subtract_modes
+    from fluidbed_mpi.solver.long_wave import VECTOR_BLOCK, modes_dot, subtract_modes
     n = 2 * VECTOR_BLOCK + 37
     rng = np.random.default_rng(m)
     WT = rng.normal(size=(m, n)).astype(dtype)
@@ -262,7 +262,7 @@ def test_two_level_same_on_one_and_all_ranks():
 def test_auto_choice_at_large_n():
     # the policy of "auto" at the sizes a test cannot afford to build: the choice method alone,
     # on a solver shell with the attributes it reads (a 1e5-sphere solver takes ~30 s)
-    from fluidbed_mpi.resistance_solve import (LONG_WAVE_MIN_N, LONG_WAVE_MODES, TWO_LEVEL_MIN_N,
+    from fluidbed_mpi.solver.terminal import (LONG_WAVE_MIN_N, LONG_WAVE_MODES, TWO_LEVEL_MIN_N,
                                                derived_tolerances)
     box = Box((100.0,) * 3)
     for n, two_level, lw in [(TWO_LEVEL_MIN_N - 1, False, 0.0), (TWO_LEVEL_MIN_N, True, 0.0),
@@ -358,7 +358,7 @@ def test_simulation_with_the_large_n_preconditioners():
     # follows the default run to the solver tolerance (tol 1e-8), and its one solver keeps the
     # cheap far field's FFT plans from step to step
     from test_dynamics import SMALL_CELL, make_scene
-    from fluidbed_mpi.simulation import Simulation
+    from fluidbed_mpi.dynamics.simulation import Simulation
     scene = make_scene(**SMALL_CELL, accuracy={"tol": 1e-8, "solver_tol": 1e-9})
     ref = Simulation(scene, comm=PETSc.COMM_WORLD).run(4)
     with options(fb_two_level=1, fb_pc_long_wave_modes=4):
@@ -376,13 +376,13 @@ def test_simulation_with_the_large_n_preconditioners():
 @pytest.mark.mpi
 @pytest.mark.parametrize("tol", [0.2, 0.5])
 def test_rough_far_field_of_the_inner_operator_meets_its_tolerance(tol):
-    # the inner operator's far field is chosen for tol up to 0.5 (ewald_parameters.MAX_TOL);
+    # the inner operator's far field is chosen for tol up to 0.5 (farfield.parameters.MAX_TOL);
     # against the dense Ewald sum its relative error must still be below tol (measured at
     # N = 1e4: 1.4e-2 at 0.2, 3.7e-2 at 0.5; here N = 300, phi 0.3, random forces)
     from fluidbed_mpi.distribution import ParticleLayout
-    from fluidbed_mpi.ewald_parameters import choose_parameters
-    from fluidbed_mpi.farfield import FarFieldMobility
-    from fluidbed_mpi.farfield_direct import ewald_mobility_matrix
+    from fluidbed_mpi.farfield.parameters import choose_parameters
+    from fluidbed_mpi.farfield.mobility import FarFieldMobility
+    from fluidbed_mpi.farfield.direct import ewald_mobility_matrix
     n = 300
     x, L = _suspension(n, 0.3, 4)
     box = Box((L,) * 3)

@@ -20,7 +20,7 @@ from fluidbed_mpi import profiling
 from fluidbed_mpi.config import scene_from_dict
 from fluidbed_mpi.io import TrajectoryWriter, open_trajectory
 from fluidbed_mpi.profiling import EVENTS, STAGES, event, event_info, profiled, stage
-from fluidbed_mpi.simulation import Simulation
+from fluidbed_mpi.dynamics.simulation import Simulation
 
 # a small thesis-like cell (as tests/test_dynamics.py SMALL_CELL): quasi-2D, so the planar
 # reciprocal part, a fixed line, lubrication, St = 1 (elastic collisions), a frame every step

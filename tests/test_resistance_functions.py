@@ -1,4 +1,4 @@
-"""Tests of fluidbed_mpi.resistance_functions (two-sphere A functions, lambda = 1).
+"""Tests of fluidbed_mpi.nearfield.two_sphere (two-sphere A functions, lambda = 1).
 
 Independent references used here:
 
@@ -32,7 +32,7 @@ from fluidbed_mpi.errors import InputError
 
 # the package re-exports the function `resistance_functions`, which shadows the
 # submodule attribute: fetch the module itself
-rf = importlib.import_module("fluidbed_mpi.resistance_functions")
+rf = importlib.import_module("fluidbed_mpi.nearfield.two_sphere")
 
 # --------------------------------------------------------------------------
 # references

@@ -6,9 +6,9 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import fluidbed_mpi as fb
-from fluidbed_mpi.resistance_functions import two_sphere_mobility
+from fluidbed_mpi.nearfield.two_sphere import two_sphere_mobility
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, terminal_velocity
+from fluidbed_mpi.solver.terminal import TerminalVelocitySolver, terminal_velocity
 
 from conftest import rel_err
 
@@ -238,7 +238,7 @@ def test_pair_across_boundary_is_symmetric_at_tiny_gap():
     # regression: a near-contact pair across the periodic boundary must give the
     # bit-identical gap from both ends (else R_lub is not symmetric at gap 1e-8
     # and the Cholesky oracle fails); reproducer from the solver benchmark
-    from fluidbed_mpi.lubrication import dense_lubrication
+    from fluidbed_mpi.nearfield.lubrication import dense_lubrication
     L = 16.11991954
     box = fb.Box((L, L, L))
     xi = np.array([13.39180184, 9.5681363, 1.13250207])
@@ -260,7 +260,7 @@ def test_initial_guess_with_huge_residual_near_contact():
     z0 to the target of the full problem) and drops one no better than zero; either way the
     answer equals the unguessed solve to the tolerance, and an exact guess costs 0 iterations."""
     from fluidbed_mpi.geometry import Box
-    from fluidbed_mpi.resistance_solve import TerminalVelocitySolver
+    from fluidbed_mpi.solver.terminal import TerminalVelocitySolver
     x = config_with_close_pair(30, (12.0, 12.0, 12.0), 1, 1e-8)
     box = Box((12.0, 12.0, 12.0))
     F = np.tile([0.0, 0.0, -1.0], (x.shape[0], 1))
@@ -320,7 +320,7 @@ def test_preconditioner_scale_changes_iterations_not_the_answer(with_fixed):
     # fixed forces) agree with the dense solve for every choice, while the iteration counts
     # change (measured, 150 clustered spheres, spatial layout: 34 / 28 / 34 mobile, 38 / 55 / 40
     # with fixed spheres; that the defaults pay off at larger N: the next test)
-    from fluidbed_mpi.resistance_solve import PC_FIXED_SCALE, PC_MOBILITY_SCALE
+    from fluidbed_mpi.solver.terminal import PC_FIXED_SCALE, PC_MOBILITY_SCALE
     x, L = _clustered(150, 0.3, 4)
     fixed = None
     if with_fixed:

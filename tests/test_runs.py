@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 import pytest
 
-from fluidbed_mpi.collisions import min_gap
+from fluidbed_mpi.dynamics.collisions import min_gap
 from fluidbed_mpi.config import list_scenes, load_scene
 from fluidbed_mpi.errors import EXIT_INTERRUPTED, EXIT_SOLVER
 from fluidbed_mpi.geometry import Box

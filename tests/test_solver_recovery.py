@@ -23,7 +23,7 @@ from petsc4py import PETSc
 
 import fluidbed_mpi as fb
 from fluidbed_mpi.geometry import Box
-from fluidbed_mpi.resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
+from fluidbed_mpi.solver.terminal import TerminalVelocitySolver, dense_terminal_velocity
 
 from conftest import rel_err
 
@@ -31,7 +31,7 @@ DATA = os.path.join(os.path.dirname(__file__), "data", "breakdown_thesis_cell.np
 BOX = Box((34.0, 2.0, 100.0))
 TOL = 1e-4          # the thesis scene's accuracy.tol: far field 1e-5, GMRES rtol 1e-5
 #: measured V error / tol of the fast solve against the dense one in the thesis cell is <= 0.67
-#: (resistance_solve.py, "the velocity error is ~ ..."); these two states give 0.19 and 0.32.
+#: (solver/terminal.py, "the velocity error is ~ ..."); these two states give 0.19 and 0.32.
 #: 1.0 tol leaves room for the machine's round-off, and any breakdown or wrong answer (errors
 #: of O(1)) fails it.
 V_TOL = 1.0 * TOL

@@ -13,8 +13,8 @@ from petsc4py import PETSc
 
 import fluidbed_mpi as fb
 from fluidbed_mpi.config import apply_overrides
-from fluidbed_mpi.initial_conditions import initial_positions
-from fluidbed_mpi.resistance_solve import (PC_LUB_CUTOFF, TerminalVelocitySolver,
+from fluidbed_mpi.dynamics.initial_conditions import initial_positions
+from fluidbed_mpi.solver.terminal import (PC_LUB_CUTOFF, TerminalVelocitySolver,
                                            dense_terminal_velocity)
 from fluidbed_mpi.geometry import Box
 
@@ -77,7 +77,7 @@ def test_updated_solver_equals_new_solver_and_dense(kw):
             # (from the same initial guess, zero here)
             assert np.array_equal(V, Vn)
         assert info["updates"] == 3
-        lub = kw.get("lub_cutoff", fb.resistance_solve.DEFAULT_LUB_CUTOFF)
+        lub = kw.get("lub_cutoff", fb.solver.terminal.DEFAULT_LUB_CUTOFF)
         Vd, _ = dense_terminal_velocity(x, box, F, fixed, u, lub_cutoff=lub)
         assert rel_err(V, Vd) <= TOL
     finally:
@@ -199,7 +199,7 @@ def test_solver_settings_are_typed_validated_and_reach_the_solver():
     """SolverSettings names the field and the allowed values of a bad knob; the scene's solver
     section builds the run's settings (validated when the Simulation is made), and what the
     solver set up (`describe`) follows them."""
-    from fluidbed_mpi.solver_settings import PRECONDITIONERS, SolverSettings
+    from fluidbed_mpi.solver.settings import PRECONDITIONERS, SolverSettings
     for kw, field in ((dict(tol=0.0), "tol"), (dict(preconditioner="jacobi"), "preconditioner"),
                       (dict(lub_cutoff=1.5), "lub_cutoff"), (dict(max_iterations=0), "max_iterations"),
                       (dict(long_wave_modes=-1.0), "long_wave_modes"),

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fluidbed_mpi import ewald_parameters as ep
-from fluidbed_mpi import windows
+from fluidbed_mpi.farfield import parameters as ep
+from fluidbed_mpi.farfield import windows
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,7 +98,7 @@ import pkgutil, importlib
 import numpy as np
 from numba.core.registry import CPUDispatcher
 import fluidbed_mpi as fb
-from fluidbed_mpi import windows
+from fluidbed_mpi.farfield import windows
 from fluidbed_mpi.config import apply_overrides
 computed = []
 _orig = windows._alias_table
@@ -108,11 +108,11 @@ sim = fb.Simulation(sc, log_steps=False)      # the first solve
 sim.run(n_steps=1)                            # a step: integrator, collisions
 sim.close()
 kernels = {}
-for m in pkgutil.iter_modules(fb.__path__):
-    mod = importlib.import_module("fluidbed_mpi." + m.name)
+for m in pkgutil.walk_packages(fb.__path__, "fluidbed_mpi."):   # the subpackages too
+    mod = importlib.import_module(m.name)
     for name, f in vars(mod).items():
         if isinstance(f, CPUDispatcher) and f.__module__ == mod.__name__ and f.signatures:
-            kernels[m.name + "." + name] = [sum(f.stats.cache_hits.values()),
+            kernels[m.name.partition(".")[2] + "." + name] = [sum(f.stats.cache_hits.values()),
                                             sum(f.stats.cache_misses.values())]
 print("RESULT " + json.dumps({"kernels": kernels, "computed_tables": len(computed),
                               "file_tables": len(windows._precomputed_tables())}))
@@ -132,9 +132,9 @@ def test_after_warmup_a_fresh_process_loads_everything(tmp_path):
     kernels = res["kernels"]
     # the thesis cell's path reaches at least the pair search, the planar far field, the
     # lubrication kernels, the block assembly and the collision loop
-    for k in ("geometry._pair_search", "farfield_reciprocal_planar._spread_plane",
-              "resistance_functions._resistance_kernel", "block_sparse._block_csr",
-              "collisions._event_loop", "packing._mc_sweeps"):
+    for k in ("geometry._pair_search", "farfield.reciprocal_planar._spread_plane",
+              "nearfield.two_sphere._resistance_kernel", "block_sparse._block_csr",
+              "dynamics.collisions._event_loop", "dynamics.packing._mc_sweeps"):
         assert k in kernels, (k, sorted(kernels))
     compiled = {k: v for k, v in kernels.items() if v[1] > 0 or v[0] == 0}
     assert compiled == {}, f"compiled instead of loaded from the cache: {compiled}"

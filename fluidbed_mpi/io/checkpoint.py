@@ -40,7 +40,7 @@ from .schema import (CHECKPOINT_FORMAT, FORMAT, FORMAT_VERSION, UNITS, _REQUIRED
 __all__ = ["checkpoint_path", "read_checkpoint"]
 
 # The State class a checkpoint without a ``state_class`` attribute is rebuilt as.
-_DEFAULT_STATE_CLASS = "fluidbed_mpi.simulation:State"
+_DEFAULT_STATE_CLASS = "fluidbed_mpi.dynamics.simulation:State"
 
 
 def checkpoint_path(path: str | os.PathLike[str]) -> Path:
@@ -249,8 +249,18 @@ def _check_state_values(v: Mapping[str, Any], scene: Scene, where: str) -> None:
         raise InputError(f"{where}: field 't' = {t!r}: must be a finite float (a/U0)")
 
 
+#: Modules a ``state_class`` spec of an older checkpoint may name, and where they live now
+#: (the flat modules moved into subpackages: ``fluidbed_mpi.simulation`` is
+#: ``fluidbed_mpi.dynamics.simulation``). Checkpoints on disk keep the name they were written
+#: with, so these stay for as long as such files can be read.
+_MOVED_STATE_MODULES = {
+    "fluidbed_mpi.simulation": "fluidbed_mpi.dynamics.simulation",
+}
+
+
 def _import_state_class(spec: str, where: str) -> Callable[..., Any]:
     module, _, qualname = spec.partition(":")
+    module = _MOVED_STATE_MODULES.get(module, module)
     try:
         obj: Any = importlib.import_module(module)
         for part in qualname.split("."):
@@ -267,7 +277,7 @@ def read_checkpoint(path: str | os.PathLike[str],
 
     ``path``: the checkpoint file (``run.ckpt.h5``) or the trajectory beside it (``run.h5``).
     ``state_cls``: the class to rebuild (called with every field as a keyword); default the
-    class recorded in the checkpoint (``fluidbed_mpi.simulation.State``). ``dict`` gives a plain
+    class recorded in the checkpoint (``fluidbed_mpi.dynamics.simulation.State``). ``dict`` gives a plain
     dict. Arrays come back in the dtype they were written in, bit for bit.
 
     Raises :class:`InputError` naming the file and the field for: a missing file, a file that is

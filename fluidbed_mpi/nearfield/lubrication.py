@@ -7,7 +7,7 @@ M_inf (physics.md §3, eq. 3.75):
     R_lub[i, i] += X11 e e + Y11 (I - e e)      (X11 = X11A - X11inf, etc.)
     R_lub[i, j] += X12 e e + Y12 (I - e e)
 
-with the functions of `resistance_functions.lubrication_functions`
+with the functions of `two_sphere.lubrication_functions`
 (translation only, the thesis's "F version").  Units: force per velocity in
 6 pi mu a.
 
@@ -33,12 +33,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .block_sparse import build_block_csr, petsc_block_matrix
-from .geometry import Box, image_pairs, pairs_within
-from .profiling import profiled
-from .resistance_functions import lubrication_functions, lubrication_pair_sum_functions
+from ..block_sparse import build_block_csr, petsc_block_matrix
+from ..geometry import Box, image_pairs, pairs_within
+from ..profiling import profiled
+from .two_sphere import lubrication_functions, lubrication_pair_sum_functions
 # the default cut-off is one of the solver's settings (stated there, with why)
-from .solver_settings import DEFAULT_LUB_CUTOFF  # noqa: F401  (re-exported)
+from ..solver.settings import DEFAULT_LUB_CUTOFF  # noqa: F401  (re-exported)
 
 #: smallest surface gap used in the resistance functions (a)
 GAP_FLOOR = 1e-12

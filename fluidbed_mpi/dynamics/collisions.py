@@ -43,8 +43,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .geometry import Box, image_pairs, wrap
-from .profiling import profiled
+from ..geometry import Box, image_pairs, wrap
+from ..profiling import profiled
 
 __all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "project_overlaps",
            "collision_pairs", "min_gap", "CONTACT", "CONTACT_GAP", "CONTACT_MODES"]

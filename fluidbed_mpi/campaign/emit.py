@@ -1,6 +1,6 @@
 """Cluster job scripts of a campaign: ``fluidbed sweep CAMPAIGN --out DIR --emit slurm|pbs``.
 
-Writes, for the point folders that :func:`fluidbed_mpi.campaign_directory.prepare_directory` made::
+Writes, for the point folders that :func:`fluidbed_mpi.campaign.directory.prepare_directory` made::
 
     DIR/slurm/array.sbatch    one array task per point (index = the point's place in
                               DIR/campaign.toml's [[resolved.points]])
@@ -34,9 +34,9 @@ import stat
 import sys
 from pathlib import Path
 
-from .campaign import (ATTEMPTS_FILE, CHECKPOINT_FILE, LOG_FILE, POINTS_DIR, SCENE_FILE,
+from .spec import (ATTEMPTS_FILE, CHECKPOINT_FILE, LOG_FILE, POINTS_DIR, SCENE_FILE,
                        TRAJECTORY_FILE, Campaign)
-from .errors import EXIT_INTERRUPTED, InputError
+from ..errors import EXIT_INTERRUPTED, InputError
 
 __all__ = ["emit", "check_walltime", "walltime_seconds", "SIGNAL_LEAD_S"]
 

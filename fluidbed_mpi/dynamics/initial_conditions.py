@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import Scene
+from ..config import Scene
 from .placement import LATTICE_SPACING, fixed_layer_positions, placed_mobile_positions, placed_positions
 from .settling import (SETTLE_DT, SETTLE_MAX_DISPLACEMENT, SETTLE_MAX_STEPS, SETTLE_TOL,
                        SettleResult, cached_settled_bed, settle, settle_bed, settle_cache_dir,

@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["SolverSettings", "HYDRODYNAMICS", "FORMULATIONS", "PRECONDITIONERS", "METHODS",
            "DEFAULT_LUB_CUTOFF"]
@@ -78,7 +78,7 @@ class SolverSettings:
     max_iterations : Krylov iteration limit, >= 1
     prefix : PETSc options prefix of the solver's KSP ("fb_"); its inner and recovery solvers
         use ``prefix + "inner_"`` and ``prefix + "recovery_"``
-    ewald_overrides : Ewald parameters set by hand (`ewald_parameters.choose_parameters`
+    ewald_overrides : Ewald parameters set by hand (`farfield.parameters.choose_parameters`
         keywords: xi, real_cutoff, grid, support, window, precision)
     preconditioner : PRECONDITIONERS
     inner_far_tol : far-field tolerance of the two-level inner operator (None: INNER_FAR_TOL),

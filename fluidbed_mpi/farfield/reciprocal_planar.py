@@ -2,12 +2,12 @@
 
 In the thesis's quasi-2D cell every centre stays at y = Ly/2.  Then
 exp(i k.(x_a - x_b)) does not depend on k_y and the 3-D reciprocal sum of
-`farfield_reciprocal` collapses exactly to a 2-D one over q = (k_x, k_z):
+`farfield.reciprocal` collapses exactly to a 2-D one over q = (k_x, k_z):
 
     U_a = (1/V) sum_q exp(i q.(rho_a - rho_b)) G(q) F_b,       rho = (x, z),
     G(q) = sum_{k_y = 2 pi n / Ly} m(k) (I - k k / k^2),        k = (k_x, k_y, k_z) != 0,
 
-with m(k) the RPY reciprocal factor (`ewald_parameters.reciprocal_scalar`).
+with m(k) the RPY reciprocal factor (`farfield.parameters.reciprocal_scalar`).
 The xy and yz entries of G are odd in k_y and cancel between +k_y and -k_y,
 so the y component decouples: U_y = G_yy * F_y.  G is tabulated once per box
 and parameter set; note that q = 0 keeps its k_y != 0 terms (only k = 0 is
@@ -49,16 +49,16 @@ import numpy as np
 from mpi4py import MPI
 from mpi4py_fft import fftw
 
-from .errors import InputError
-from .ewald_parameters import EwaldParameters, reciprocal_scalar
-from .farfield_reciprocal import AxisWindows, _axis_points, _window_1d, window_starts
-from .profiling import profiled
+from ..errors import InputError
+from .parameters import EwaldParameters, reciprocal_scalar
+from .reciprocal import AxisWindows, _axis_points, _window_1d, window_starts
+from ..profiling import profiled
 
 #: centres whose y differ by at most this (a) count as one plane.  Ignoring a
 #: y offset dy changes the result by O(k_max dy) relative, < 1e-12 here.
 PLANE_TOL = 1e-13
 
-_FLAGS = (fftw.FFTW_ESTIMATE,)      # deterministic plans (bit-identical restarts), as slab_fft
+_FLAGS = (fftw.FFTW_ESTIMATE,)      # deterministic plans (bit-identical restarts), as farfield.fft
 
 
 def common_plane(y: np.ndarray, Ly: float) -> float | None:
@@ -192,7 +192,7 @@ def plane_multiplier(box_lengths, params: EwaldParameters):
 class PlanarReciprocalEwald:
     """Reciprocal Ewald operator for spheres whose centres all lie in one plane y = y0.
 
-    Same interface as `farfield_reciprocal.ReciprocalEwald` (``set_positions``,
+    Same interface as `farfield.reciprocal.ReciprocalEwald` (``set_positions``,
     ``apply``, ``destroy``, ``params``), so `FarFieldMobility` and the solvers
     use either.
 

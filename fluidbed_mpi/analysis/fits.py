@@ -1,7 +1,7 @@
 """The thesis's fits over many runs (ch. 4): weighted least squares with parameter errors, figures.
 
-Input: one row per run, the flattened summaries of :func:`fluidbed_mpi.analysis.summarize`
-(:func:`fluidbed_mpi.analysis.flatten_summary`), e.g. a campaign's ``summary.csv`` with the
+Input: one row per run, the flattened summaries of :func:`fluidbed_mpi.analysis.observables.summarize`
+(:func:`fluidbed_mpi.analysis.observables.flatten_summary`), e.g. a campaign's ``summary.csv`` with the
 columns ``physics.stokes``, ``physics.u_inf``, ``seed`` and ``T_bub``, ``T_bub_err``, ...
 
 The fits (equation numbers are the thesis's):
@@ -35,7 +35,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from scipy import optimize
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["FitResult", "weighted_least_squares", "fit_bubble_period", "fit_rise_velocity",
            "fit_energy", "fit_height", "fit_viscosity", "THESIS", "read_summary_table",

@@ -23,16 +23,16 @@ and the explicit points (other cells of the thesis's table). Every point's scene
 key, an empty grid, an out-of-range value is an :class:`~fluidbed_mpi.errors.InputError` naming
 the field.
 
-The campaign modules:
+The campaign modules (the subpackage fluidbed_mpi.campaign):
 
-* ``campaign``           (this one) the campaign file: validation, points and their ids, the
-                         resolved campaign document stored as ``DIR/campaign.toml``, the
-                         file layout of a sweep directory (names below);
-* ``campaign_directory`` the sweep directory: preparing it, its lock, each point's state from
-                         its files (attempts, checkpoint), ``summary.csv``;
-* ``campaign_runner``    ``fluidbed sweep``: the resumable local runner (K runs at a time, R
-                         ranks each, signals, progress) and the command line;
-* ``campaign_emit``      ``--emit slurm|pbs``: job-array scripts for the same layout.
+* ``spec``       (this one) the campaign file: validation, points and their ids, the
+                 resolved campaign document stored as ``DIR/campaign.toml``, the
+                 file layout of a sweep directory (names below);
+* ``directory``  the sweep directory: preparing it, its lock, each point's state from
+                 its files (attempts, checkpoint), ``summary.csv``;
+* ``runner``     ``fluidbed sweep``: the resumable local runner (K runs at a time, R
+                 ranks each, signals, progress) and the command line;
+* ``emit``       ``--emit slurm|pbs``: job-array scripts for the same layout.
 
 Layout of a sweep directory ``DIR``::
 
@@ -61,8 +61,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .config import ConfigError, Scene, apply_overrides, load_scene
-from .errors import InputError
+from ..config import ConfigError, Scene, apply_overrides, load_scene
+from ..errors import InputError
 
 __all__ = ["Campaign", "Point", "load_campaign", "campaign_from_dict", "list_campaigns",
            "load_resolved_campaign", "point_id", "toml_literal", "dump_toml",
@@ -288,7 +288,7 @@ def _check_plain_value(where: str, v: Any) -> None:
 
 
 def _valid_scene_keys() -> list[str]:
-    from .config import _section_classes  # the same table apply_overrides checks against
+    from ..config import _section_classes  # the same table apply_overrides checks against
     return [f"{s}.{f.name}" for s, c in _section_classes().items()
             for f in dataclasses.fields(c)]
 
@@ -602,7 +602,7 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
 
 
 def list_campaigns() -> list[str]:
-    """Names of the shipped campaigns (``fluidbed_mpi/campaigns/*.toml``)."""
+    """Names of the shipped campaigns (``fluidbed_mpi/campaign/campaigns/*.toml``)."""
     from importlib import resources
     folder = resources.files(__package__ + ".campaigns")
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
@@ -615,7 +615,7 @@ def load_resolved_campaign(path: Path) -> Campaign:
     collection works where the campaign's own files are not (e.g. on the cluster).
     """
     doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    from .config import scene_from_dict
+    from ..config import scene_from_dict
     scenes = {ref: scene_from_dict(d) for ref, d in doc["resolved"]["scenes"].items()}
     points = []
     for rec in doc["resolved"]["points"]:

@@ -3,7 +3,7 @@
 Each point is its own ``fluidbed run`` subprocess, or ``fluidbed resume`` when its checkpoint
 exists, K at a time on R ranks each. A point is *done* when its last attempt exited 0 and its
 checkpoint reached ``time.t_end``; done points are never run again. ``--emit slurm|pbs`` writes
-job-array scripts for the same layout instead (:mod:`fluidbed_mpi.campaign_emit`).
+job-array scripts for the same layout instead (:mod:`fluidbed_mpi.campaign.emit`).
 
 Exit statuses of ``fluidbed sweep``: 0 every point done; 1 some point failed (the others ran,
 see summary.csv); 2 bad input; 75 interrupted (SIGTERM/SIGUSR1: forwarded to the runs, which
@@ -27,15 +27,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from .campaign import (ATTEMPTS_FILE, CHECKPOINT_FILE, LOG_FILE, RESOLVED_FILE, SCENE_FILE,
+from .spec import (ATTEMPTS_FILE, CHECKPOINT_FILE, LOG_FILE, RESOLVED_FILE, SCENE_FILE,
                        STATUSES, SUMMARY_FILE, SWEEP_LOG, TRAJECTORY_FILE, Campaign, Point,
                        document_differences, list_campaigns, load_campaign,
                        load_resolved_campaign)
-from .campaign_directory import (DirectoryLock, append_line, check_writable_dir,
+from .directory import (DirectoryLock, append_line, check_writable_dir,
                                  checkpoint_step, last_error_line, point_dir, point_record,
                                  prepare_directory, read_attempts, summary_rows, utc_now,
                                  write_summary)
-from .errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, InputError
+from ..errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, InputError
 
 __all__ = ["Sweep", "add_sweep_parser", "sweep_command", "child_environment",
            "mpi_launcher", "available_cores"]
@@ -454,7 +454,7 @@ def sweep_command(args: argparse.Namespace) -> int:
         raise InputError(f"--jobs {args.jobs}: must be >= 1 (runs at a time)")
     campaign = load_campaign(args.campaign)
     if args.emit:
-        from .campaign_emit import check_walltime, emit
+        from .emit import check_walltime, emit
         check_walltime(args.walltime)
         _prepare_locked(campaign, out, args.force)
         submit = emit(campaign, out, args.emit, ranks=args.ranks, walltime=args.walltime)

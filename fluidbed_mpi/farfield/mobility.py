@@ -18,15 +18,15 @@ import time
 import numpy as np
 from petsc4py import PETSc
 
-from .distribution import ParticleLayout
-from .errors import InputError
-from .ewald_parameters import EwaldParameters, choose_parameters
-from .farfield_direct import ewald_mobility_matrix
-from .farfield_real import assemble_real_operator as assemble_real_space   # spatially ordered SpMV
-from .farfield_reciprocal import ReciprocalEwald
-from .farfield_reciprocal_planar import PlanarReciprocalEwald, common_plane
-from .geometry import Box, as_box, validate_positions, validate_vectors
-from .profiling import event
+from ..distribution import ParticleLayout
+from ..errors import InputError
+from .parameters import EwaldParameters, choose_parameters
+from .direct import ewald_mobility_matrix
+from .real import assemble_real_operator as assemble_real_space   # spatially ordered SpMV
+from .reciprocal import ReciprocalEwald
+from .reciprocal_planar import PlanarReciprocalEwald, common_plane
+from ..geometry import Box, as_box, validate_positions, validate_vectors
+from ..profiling import event
 
 #: up to this many spheres `method="auto"` uses the dense direct Ewald sum.
 #: Measured (1 rank, phi 0.2, tol 1e-6, one apply including the parameter
@@ -108,7 +108,7 @@ class FarFieldMobility:
     Attributes
     ----------
     mat : PETSc Mat (python) of global size 3N x 3N, block size 3
-    m_real : PETSc Mat, real-space part with the self term (`farfield_real.assemble_real_operator`)
+    m_real : PETSc Mat, real-space part with the self term (`farfield.real.assemble_real_operator`)
     recip : ReciprocalEwald
     setup_time : float, seconds spent assembling (real space) and planning FFTs
     """

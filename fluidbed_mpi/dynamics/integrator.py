@@ -62,7 +62,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = [
     "SCHEMES", "SOLVES_PER_STEP", "RK4_MAX_H_OVER_ST", "relaxation_factors", "psi",

@@ -52,7 +52,7 @@ _PLANNERS = {"estimate": fftw.FFTW_ESTIMATE, "measure": fftw.FFTW_MEASURE, "pati
 
 #: the two precisions the transforms come in: real dtype -> (complex dtype, FFTW library
 #: module of mpi4py-fft, MPI datatype of a complex value, wisdom-file suffix); single
-#: precision (fftwf) serves the looser far fields, see ewald_parameters.SINGLE_PRECISION_MIN_TOL
+#: precision (fftwf) serves the looser far fields, see farfield.parameters.SINGLE_PRECISION_MIN_TOL
 PRECISIONS = {
     np.dtype(np.float64): (np.dtype(np.complex128), _fftw_double, MPI.C_DOUBLE_COMPLEX, ""),
     np.dtype(np.float32): (np.dtype(np.complex64), _fftw_single, MPI.C_FLOAT_COMPLEX, ".f32"),

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Scene
-from .errors import InputError
-from .geometry import Box, image_pairs, wrap
+from ..config import Scene
+from ..errors import InputError
+from ..geometry import Box, image_pairs, wrap
 from .packing import random_hard_spheres
 
 __all__ = ["fixed_layer_positions", "placed_mobile_positions", "placed_positions",

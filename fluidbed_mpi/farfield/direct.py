@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import erfc
 
-from .geometry import Box
+from ..geometry import Box
 
 _T = 6.5  # truncation in units of the Gaussian width, both sums
 

@@ -37,7 +37,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from scipy import signal as _signal
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = [
     "Estimate", "time_average", "time_variance", "steady_state_start", "bubble_period",
@@ -799,7 +799,7 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     ``"warnings"``. Raises InputError for a file that cannot be analysed at all: fewer than 5
     frames, no mobile spheres, NaN in E, H, positions or U (naming the frame), or no steady state.
     """
-    from .io import open_trajectory
+    from ..io import open_trajectory
 
     with open_trajectory(path) as tr:
         scene = tr.scene

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Scene
-from .geometry import Box, wrap
-from .profiling import profiled, stage
+from ..config import Scene
+from ..geometry import Box, wrap
+from ..profiling import profiled, stage
 from .simulation import Simulation, State
 
 __all__ = ["settle", "settle_bed", "cached_settled_bed", "SettleResult", "settle_cache_dir", "settle_key",
@@ -43,8 +43,11 @@ SETTLE_MAX_DISPLACEMENT = 0.5
 #: 3 = the criterion is the constrained motion's speed)
 SETTLE_VERSION = 3
 #: modules whose source is part of the cache key
-_SETTLE_CODE = ("settling.py", "placement.py", "packing.py", "collisions.py", "simulation.py", "integrator.py",
-                "lubrication.py", "resistance_functions.py", "resistance_solve.py")
+#: (paths relative to the package folder fluidbed_mpi/)
+_SETTLE_CODE = ("dynamics/settling.py", "dynamics/placement.py", "dynamics/packing.py",
+                "dynamics/collisions.py", "dynamics/simulation.py", "dynamics/integrator.py",
+                "nearfield/lubrication.py", "nearfield/two_sphere.py", "solver/terminal.py")
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
 SETTLE_MIN_TOL = 1e-3
 
@@ -114,7 +117,7 @@ def settle_key(scene: Scene, max_steps: int, tol: float) -> str:
     # and the code that moves the spheres: an edit of these modules settles anew
     h = hashlib.sha256(json.dumps(keyed, sort_keys=True, default=str).encode())
     for mod in _SETTLE_CODE:
-        h.update(Path(__file__).with_name(mod).read_bytes())
+        h.update((_PACKAGE_DIR / mod).read_bytes())
     return h.hexdigest()[:24]
 
 

@@ -2,7 +2,7 @@
 
 The near-field preconditioner K = (I + c R_lub) P_m - c_f P_f of the mobility form
 
-    A = P_m + M_inf B,    B = R_lub P_m - P_f        (resistance_solve.py)
+    A = P_m + M_inf B,    B = R_lub P_m - P_f        (solver/terminal.py)
 
 replaces M_inf by a constant.  That is right for the stiff near-contact modes, wrong for the
 long waves: on a force field of wave vector k, M_inf acts as the Oseen-RPY multiplier
@@ -37,8 +37,8 @@ import time
 import numba
 import numpy as np
 
-from .errors import InputError
-from .profiling import event, profiled
+from ..errors import InputError
+from ..profiling import event, profiled
 
 #: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube).  Measured
 #: (session 6, N = 1e5, phi 0.3, tol 1e-4, 2 ranks, /tmp timeline of one solve, runs

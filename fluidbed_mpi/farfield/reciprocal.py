@@ -11,7 +11,7 @@ evaluated by the spectral Ewald method (Lindbo & Tornberg 2010):
    "exponential of semicircle" (ES) tensor product psi_0(x) psi_1(y) psi_2(z),
    psi_i(s) = exp(beta (sqrt(1 - (s/w_i)^2) - 1)), w_i = P h_i / 2
    (Fourier transform by quadrature, per axis);
-2. FFT (FFTW; real grid distributed in slabs along x, `slab_fft`);
+2. FFT (FFTW; real grid distributed in slabs along x, `farfield.fft`);
 3. multiply by m(k) divided by the two windows' transforms ("deconvolution")
    and project with (I - kk/k^2); drop k = 0.  Gaussian: the factor is
    m(k) exp(+eta k^2 / 4 xi^2) on every grid mode.  ES: the factor is
@@ -25,7 +25,7 @@ Steps 1 and 5 touch grid planes owned by neighbouring ranks; they are done on
 an extended local buffer whose extra planes are summed onto (spreading) or
 copied from (interpolation) their owners with one Alltoallv each, so any slab
 thickness and any number of ranks work.  Parameters (window, grid per axis,
-P, eta or beta, k_max) come from `ewald_parameters.choose_parameters`.
+P, eta or beta, k_max) come from `farfield.parameters.choose_parameters`.
 
 Units: lengths in a, forces in 6 pi mu a U0, velocities in U0.
 """
@@ -35,9 +35,9 @@ import numba
 import numpy as np
 from mpi4py import MPI
 
-from .ewald_parameters import EwaldParameters
-from .profiling import profiled
-from .slab_fft import make_fft
+from .parameters import EwaldParameters
+from ..profiling import profiled
+from .fft import make_fft
 from .windows import es_fourier
 
 #: window kinds as passed to the compiled kernels

@@ -6,7 +6,7 @@
 
 The self term of the Ewald split is included here, so that
 ``M_inf = M_real + M_recip`` with M_recip the k != 0 reciprocal sum
-(`farfield_reciprocal`).  Each rank assembles the rows of the spheres it owns
+(`farfield.reciprocal`).  Each rank assembles the rows of the spheres it owns
 (image-pair cell-list search, compiled assembly, in chunks of rows) into a
 MATMPISBAIJ of block size 3 (upper block triangle: the matrix is symmetric);
 nothing is communicated during assembly.
@@ -22,19 +22,19 @@ import numba
 import numpy as np
 from petsc4py import PETSc
 
-from .block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
+from ..block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
                            preallocated_block_matrix)
-from .distribution import spatial_order
-from .ewald_parameters import EwaldParameters, self_term
-from .geometry import Box, image_pair_counts, image_pairs, pairs_within
-from .profiling import profiled
+from ..distribution import spatial_order
+from .parameters import EwaldParameters, self_term
+from ..geometry import Box, image_pair_counts, image_pairs, pairs_within
+from ..profiling import profiled
 
 
 @numba.njit(cache=True)
 def real_space_FG_pairs(d, xi):
     """Compiled F(r), G(r) of physics.md §3.2 for an array of separations d (P,).
 
-    Same formulas as `ewald_parameters.real_space_FG` (tested equal), in one
+    Same formulas as `farfield.parameters.real_space_FG` (tested equal), in one
     pass without NumPy temporaries: at N = 1e5 there are ~1e7 pairs.
     """
     n = d.shape[0]

@@ -36,14 +36,14 @@ from petsc4py import PETSc
 
 from . import integrator
 from .collisions import min_gap, resolve_collisions
-from .config import Scene
-from .errors import InputError, NonFiniteStateError
-from .geometry import Box, validate_positions, wrap
-from .lubrication import DEFAULT_LUB_CUTOFF
+from ..config import Scene
+from ..errors import InputError, NonFiniteStateError
+from ..geometry import Box, validate_positions, wrap
+from ..nearfield.lubrication import DEFAULT_LUB_CUTOFF
 from .placement import placed_positions
-from .profiling import profiled, stage
-from .resistance_solve import TerminalVelocitySolver, dense_terminal_velocity
-from .solver_settings import SolverSettings
+from ..profiling import profiled, stage
+from ..solver.terminal import TerminalVelocitySolver, dense_terminal_velocity
+from ..solver.settings import SolverSettings
 
 __all__ = ["State", "StepStats", "Simulation"]
 

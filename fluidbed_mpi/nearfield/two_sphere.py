@@ -142,7 +142,7 @@ from typing import Any, Tuple
 import numba
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = [
     "JO_COEFFICIENTS",
@@ -176,7 +176,8 @@ _X_MAX = math.log(S_FAR - 2.0)
 _N_INT = 76
 _DEG = 10
 
-_DATA_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data",
+# the package's data folder: fluidbed_mpi/data/ (one level up from nearfield/)
+_DATA_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data",
                           "jo_coefficients.json")
 
 

@@ -38,7 +38,7 @@ Larger N (``preconditioner="auto"``):
   ``-fb_inner_far_tol``, default 0.5: error ~4e-2), preconditioned by K.  Most Krylov
   iterations then use a far field that costs a fraction of the accurate one; the outer residual
   is that of the accurate A, so the answer's accuracy is unchanged.
-* long-wave correction (`preconditioner_long_wave`, ``-fb_pc_long_wave_modes n2``, 0 = off; by
+* long-wave correction (`solver.long_wave`, ``-fb_pc_long_wave_modes n2``, 0 = off; by
   default on from LONG_WAVE_MIN_N spheres, for K alone and inside the two-level solve): K + Q S
   Q^T B, the longest Fourier modes of M_inf added to K and inverted by Woodbury.  The iterations
   grew with N because K misses M_inf's 1/k^2 growth on long waves (K alone: 51 at N = 1e5
@@ -76,17 +76,17 @@ import numpy as np
 import scipy.linalg as sla
 from petsc4py import PETSc
 
-from .distribution import ParticleLayout
-from .errors import InputError, SolverError
-from .ewald_parameters import MAX_TOL, choose_parameters
-from .farfield import FarFieldMobility, _check_tol, _resolve_comm
-from .farfield_direct import ewald_mobility_matrix
-from .geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
-from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
-from .solver_settings import (FORMULATIONS, HYDRODYNAMICS, METHODS, PRECONDITIONERS,  # noqa: F401
+from ..distribution import ParticleLayout
+from ..errors import InputError, SolverError
+from ..farfield.parameters import MAX_TOL, choose_parameters
+from ..farfield.mobility import FarFieldMobility, _check_tol, _resolve_comm
+from ..farfield.direct import ewald_mobility_matrix
+from ..geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
+from ..nearfield.lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
+from .settings import (FORMULATIONS, HYDRODYNAMICS, METHODS, PRECONDITIONERS,  # noqa: F401
                               SolverSettings)
-from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
-from .profiling import event, profiled
+from .long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
+from ..profiling import event, profiled
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +147,7 @@ INNER_MAX_IT = 100
 #: two-level / K alone, of 10400 spheres 2.18 / 2.62 s (bench_dynamics.py --parts B); cold
 #: solves: N = 1e3 0.21 / 0.28 s, 1e4 1.6 / 3.0 s, 1e5 16.9 / 51 s.
 TWO_LEVEL_MIN_N = 1000
-#: ... and the long-wave correction (preconditioner_long_wave, n2 = LONG_WAVE_MODES) from
+#: ... and the long-wave correction (solver.long_wave, n2 = LONG_WAVE_MODES) from
 #: LONG_WAVE_MIN_N spheres on, with K alone and in the two-level solve.  Measured (2 ranks, phi 0.3,
 #: tol 1e-4, bench/bench_solve.py configuration, session 5 with the correction's apply free of B
 #: products): two-level outer (inner) iterations and first-solve seconds, without / with --
@@ -275,7 +275,7 @@ class TerminalVelocitySolver:
     positions : (N, 3) float64, validated centres (a)
     box : Box
     fixed : (N,) bool mask of fixed spheres (None: none)
-    settings : `solver_settings.SolverSettings`, every knob (tolerance, cut-offs, formulation,
+    settings : `solver.settings.SolverSettings`, every knob (tolerance, cut-offs, formulation,
         preconditioner, long-wave modes, inner tolerance, recovery, PETSc prefix); keyword
         arguments with the names of its fields build one or change the given one.  PETSc
         options under the prefix override at set-up (``-fb_two_level``, ``-fb_inner_far_tol``,
@@ -650,7 +650,7 @@ class TerminalVelocitySolver:
 
     def _attach_near_field_preconditioner(self, ksp, prefix):
         """Give ``ksp`` the near-field preconditioner K^-1 (ASM, options ``prefix``), with the
-        long-wave correction (`preconditioner_long_wave`) when ``long_wave_modes`` > 0.
+        long-wave correction (`solver.long_wave`) when ``long_wave_modes`` > 0.
 
         With the correction the KSP's PC is of type python and K^-1 a separate PC with the same
         prefix, so ``-<prefix>pc_asm_overlap`` and ``-<prefix>sub_pc_factor_levels`` reach it
@@ -714,7 +714,7 @@ class TerminalVelocitySolver:
     def _bt_modes(self, Q):
         """B^T Q = P_m R_lub Q - P_f Q for the long-wave modes Q (3 n_local, n_c), row-major:
         one compiled pass over R_lub's kept block rows for all columns
-        (`preconditioner_long_wave.lubrication_times_modes`), then the rows are dropped.
+        (`solver.long_wave.lubrication_times_modes`), then the rows are dropped.
         Measured at N = 1e5, 64 columns, 2 ranks: 0.5-0.7 s against 1.1-1.7 s for 64 products."""
         W = lubrication_times_modes(self._rlub_rows, self._positions, self.layout.perm,
                                     self.box.L, self.long_wave_modes)
@@ -748,7 +748,7 @@ class TerminalVelocitySolver:
             K = self.rlub.copy()
             K.scale(c_m)
         else:
-            from .block_sparse import assemble_block_matrix
+            from ..block_sparse import assemble_block_matrix
             e = np.zeros(0)
             K = assemble_block_matrix(lay, np.zeros(0, np.int64), np.zeros(0, np.int64),
                                       np.zeros((0, 3)), e, e, e, e)

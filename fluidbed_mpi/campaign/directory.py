@@ -1,12 +1,12 @@
 """The sweep directory of a campaign: preparing it, its lock, each point's state, summary.csv.
 
 A point's state is read from its files only, so that a local sweep, a cluster array task
-(:mod:`fluidbed_mpi.campaign_emit`) and ``fluidbed sweep --collect`` agree: its
+(:mod:`fluidbed_mpi.campaign.emit`) and ``fluidbed sweep --collect`` agree: its
 ``attempts.jsonl`` (one JSON line per attempt start and end, written by whoever ran it), its
 checkpoint (the step reached) and its log (the error of a failed attempt). Files that are
 rewritten (campaign.toml, scene.toml, summary.csv, analysis.json) are written atomically:
 temp file, fsync, ``os.replace``, fsync of the folder, so a kill leaves the old or the new one.
-Layout: :mod:`fluidbed_mpi.campaign`.
+Layout: :mod:`fluidbed_mpi.campaign.spec`.
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ import tomllib
 from pathlib import Path
 from typing import Any, Iterable, Mapping, TextIO
 
-from .campaign import (ANALYSIS_FILE, ATTEMPTS_FILE, CHECKPOINT_FILE, LOCK_FILE, LOG_FILE,
+from .spec import (ANALYSIS_FILE, ATTEMPTS_FILE, CHECKPOINT_FILE, LOCK_FILE, LOG_FILE,
                        POINTS_DIR, RESOLVED_FILE, SCENE_FILE, SUMMARY_FILE, SUPERSEDED_DIR,
                        TRAJECTORY_FILE, Campaign, Point, document_differences, toml_literal)
-from .errors import EXIT_INTERRUPTED, EXIT_OK, InputError
+from ..errors import EXIT_INTERRUPTED, EXIT_OK, InputError
 
 __all__ = ["write_atomic", "append_line", "utc_now", "DirectoryLock", "check_writable_dir",
            "prepare_directory", "point_dir", "read_attempts", "checkpoint_step",
@@ -207,7 +207,7 @@ def prepare_directory(campaign: Campaign, out: Path, *, force: bool = False,
 
 def _stored_scene(d: Path) -> dict[str, Any] | None:
     """The resolved scene a point folder was made for (its scene.toml), or None."""
-    from .config import scene_from_toml_string
+    from ..config import scene_from_toml_string
     try:
         return scene_from_toml_string((d / SCENE_FILE).read_text(encoding="utf-8"),
                                       str(d / SCENE_FILE)).to_dict()
@@ -257,7 +257,7 @@ def checkpoint_step(d: Path) -> int | None:
     cached = _CKPT_CACHE.get(ck)
     if cached is not None and cached[0] == key:
         return cached[1]
-    from .io import read_checkpoint
+    from ..io import read_checkpoint
     try:
         _, values = read_checkpoint(ck, state_cls=dict)
     except (InputError, OSError):
@@ -287,11 +287,11 @@ def last_error_line(d: Path) -> str:
 
 
 def _summarize_function() -> Any:
-    """``fluidbed_mpi.analysis.summarize`` if that module exists, else None."""
+    """``fluidbed_mpi.analysis.observables.summarize`` if that module exists, else None."""
     import importlib
     try:
         # by module name (sys.modules first), so a test can stand in for the analysis
-        analysis = importlib.import_module(__name__.rpartition(".")[0] + ".analysis")
+        analysis = importlib.import_module(__name__.partition(".")[0] + ".analysis.observables")
     except ImportError:
         return None
     return getattr(analysis, "summarize", None)
@@ -300,7 +300,7 @@ def _summarize_function() -> Any:
 def point_analysis(d: Path) -> dict[str, Any]:
     """Scalar analysis numbers of a done point, cached in ``analysis.json`` beside its run.
 
-    Calls ``fluidbed_mpi.analysis.summarize(trajectory_path)`` when it exists and keeps the
+    Calls ``fluidbed_mpi.analysis.observables.summarize(trajectory_path)`` when it exists and keeps the
     items that are numbers (or strings); an analysis failure is recorded as
     ``{"analysis_error": ...}`` and never fails the sweep.
     """

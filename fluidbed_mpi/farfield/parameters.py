@@ -66,7 +66,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from scipy.special import erfc
 
-from .errors import InputError
+from ..errors import InputError
 from .windows import WINDOWS, es_alias_table, es_beta
 
 SHAPE_C = 0.976     # Gaussian shape factor m = SHAPE_C sqrt(pi P)
@@ -253,7 +253,7 @@ class EwaldParameters:
         return d
 
 
-# -- kernels used by the estimates (same formulas as farfield_real) -----------
+# -- kernels used by the estimates (same formulas as farfield.real) -----------
 
 def real_space_FG(r: np.ndarray, xi: float):
     """Scalar functions F(r), G(r) of the real-space Ewald RPY kernel (physics.md §3.2).

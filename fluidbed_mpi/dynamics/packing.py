@@ -32,8 +32,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .errors import InputError
-from .geometry import Box, as_box, image_pairs, wrap
+from ..errors import InputError
+from ..geometry import Box, as_box, image_pairs, wrap
 
 SPHERE_VOLUME = 4.0 * np.pi / 3.0
 

@@ -1,7 +1,7 @@
 """Spreading windows of the spectral Ewald method and their Fourier transforms.
 
 Two windows spread the point forces onto the FFT grid and interpolate the
-velocities back (`farfield_reciprocal`):
+velocities back (`farfield.reciprocal`):
 
 * ``"gaussian"`` (Lindbo & Tornberg 2010): g(r) = (2 xi^2/(pi eta))^{3/2}
   exp(-2 xi^2 r^2 / eta), isotropic, truncated to P points per axis; its
@@ -31,7 +31,7 @@ import numpy as np
 
 WINDOWS = ("es", "gaussian")
 
-#: the ES aliasing tables of the shapes `ewald_parameters` scans, precomputed by the set-up
+#: the ES aliasing tables of the shapes `farfield.parameters` scans, precomputed by the set-up
 #: command (``python -m fluidbed_mpi.warmup``, run by scripts/setup_env.sh) next to the numba
 #: cache; each takes 10-40 ms to compute and one parameter choice needs ~170 of them
 ES_TABLE_FILE = Path(__file__).with_name("__pycache__") / "es_alias_tables.npz"
