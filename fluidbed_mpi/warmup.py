@@ -1,10 +1,12 @@
 """The set-up command's warm-up: build what a fresh process would otherwise compute first.
 
 ``python -m fluidbed_mpi.warmup [--force]`` (run by scripts/setup_env.sh, so by both README
-commands) builds, next to the sources (``fluidbed_mpi/__pycache__``):
+commands) builds, next to the sources (the ``__pycache__`` folders of ``fluidbed_mpi/`` and its
+subpackages):
 
 1. the ES window's aliasing tables of every shape the automatic Ewald choice scans
-   (`windows.write_es_tables` of `farfield.parameters.es_scan_shapes`: 378 shapes, ~15 s);
+   (`farfield.windows.write_es_tables` of `farfield.parameters.es_scan_shapes`: 378 shapes,
+   ~15 s, into ``fluidbed_mpi/farfield/__pycache__/es_alias_tables.npz``);
    without them the first parameter choice of a (box, N, tol) computes ~170 of them (~4 s);
 2. the numba kernels' on-disk caches (every kernel is ``cache=True``): small problems are run
    through the code paths of a run, so each kernel is compiled for the argument types a run
