@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark of the bed dynamics (`fluidbed_mpi.dynamics.simulation`). Prints markdown tables; asserts nothing.
+"""Benchmark of the bed dynamics (`fluidbed_mpi.dynamics.simulation`). Prints markdown tables;
+asserts nothing.
 
 Table A (speed, thesis cell): steps/s, solves/s, s/solve, Krylov iterations per solve,
     sub-steps per step and collisions per step of scene ``thesis_cell`` (256 mobile + 10 fixed,

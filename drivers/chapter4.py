@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The thesis's chapter-4 analysis over a set of runs: summaries, fits, figures (a thin driver).
 
-Input: trajectory files (each summarised by ``fluidbed_mpi.analysis.observables.summarize``) or a summary
+Input: trajectory files (each summarised by ``fluidbed_mpi.analysis.summarize``) or a summary
 table already made (``--table summary.csv``, e.g. a campaign's). Output in ``--out``:
 
 * ``summary.csv``     one row per run (``flatten_summary``: ``physics.stokes``, ``physics.u_inf``,

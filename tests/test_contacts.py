@@ -7,8 +7,8 @@ lattice (the bed3d failure: >201000 elastic events in one sub-step of a settled 
 import numpy as np
 import pytest
 
-from fluidbed_mpi.dynamics.collisions import (CONTACT_GAP, collision_pairs, min_gap, project_overlaps,
-                                     resolve_collisions)
+from fluidbed_mpi.dynamics.collisions import (CONTACT_GAP, collision_pairs, min_gap,
+                                              project_overlaps, resolve_collisions)
 from fluidbed_mpi.geometry import Box, wrap
 from fluidbed_mpi.dynamics.packing import random_hard_spheres
 

@@ -177,7 +177,8 @@ def test_step_adapts_to_the_target_acceptance():
     for phi in (0.1, 0.3):
         L = (400 * 4 * np.pi / 3 / phi) ** (1 / 3)
         _, info = random_hard_spheres(400, L, seed=1, return_info=True, mc_sweeps=200)
-        assert 0.3 <= info["mc_acceptance"] <= 0.5 or info["mc_step"] == fb.dynamics.packing.MC_MAX_STEP, info
+        assert (0.3 <= info["mc_acceptance"] <= 0.5
+                or info["mc_step"] == fb.dynamics.packing.MC_MAX_STEP), info
     _, info = random_hard_spheres(400, 20.0, seed=1, return_info=True, mc_sweeps=200)
     assert 0.3 <= info["mc_acceptance"] <= 0.5, info
 

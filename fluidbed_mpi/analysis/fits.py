@@ -1,8 +1,9 @@
 """The thesis's fits over many runs (ch. 4): weighted least squares with parameter errors, figures.
 
-Input: one row per run, the flattened summaries of :func:`fluidbed_mpi.analysis.observables.summarize`
-(:func:`fluidbed_mpi.analysis.observables.flatten_summary`), e.g. a campaign's ``summary.csv`` with the
-columns ``physics.stokes``, ``physics.u_inf``, ``seed`` and ``T_bub``, ``T_bub_err``, ...
+Input: one row per run, the flattened summaries of
+:func:`fluidbed_mpi.analysis.observables.summarize`
+(:func:`fluidbed_mpi.analysis.observables.flatten_summary`), e.g. a campaign's ``summary.csv``
+with the columns ``physics.stokes``, ``physics.u_inf``, ``seed`` and ``T_bub``, ``T_bub_err``, ...
 
 The fits (equation numbers are the thesis's):
 

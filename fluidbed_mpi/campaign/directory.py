@@ -300,8 +300,8 @@ def _summarize_function() -> Any:
 def point_analysis(d: Path) -> dict[str, Any]:
     """Scalar analysis numbers of a done point, cached in ``analysis.json`` beside its run.
 
-    Calls ``fluidbed_mpi.analysis.observables.summarize(trajectory_path)`` when it exists and keeps the
-    items that are numbers (or strings); an analysis failure is recorded as
+    Calls ``fluidbed_mpi.analysis.observables.summarize(trajectory_path)`` when it exists and
+    keeps the items that are numbers (or strings); an analysis failure is recorded as
     ``{"analysis_error": ...}`` and never fails the sweep.
     """
     fn = _summarize_function()

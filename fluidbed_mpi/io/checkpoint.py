@@ -277,8 +277,8 @@ def read_checkpoint(path: str | os.PathLike[str],
 
     ``path``: the checkpoint file (``run.ckpt.h5``) or the trajectory beside it (``run.h5``).
     ``state_cls``: the class to rebuild (called with every field as a keyword); default the
-    class recorded in the checkpoint (``fluidbed_mpi.dynamics.simulation.State``). ``dict`` gives a plain
-    dict. Arrays come back in the dtype they were written in, bit for bit.
+    class recorded in the checkpoint (``fluidbed_mpi.dynamics.simulation.State``). ``dict``
+    gives a plain dict. Arrays come back in the dtype they were written in, bit for bit.
 
     Raises :class:`InputError` naming the file and the field for: a missing file, a file that is
     not a checkpoint, a missing field (one required by the interface, or one the State class has
