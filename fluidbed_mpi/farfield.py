@@ -100,6 +100,8 @@ class FarFieldMobility:
     params : EwaldParameters
     prefix : PETSc options prefix of the operator
     pairs : optional owned-row `image_pairs` result with cut-off >= params.real_cutoff
+    m_real : optional M_real of these positions and parameters, assembled by the caller
+        (`short_range.assemble_short_range`); this object takes it over (destroys it)
     recip : optional reciprocal operator of an earlier configuration (FFT plans), used if it
         fits (`reciprocal_fits`), else a new one is made (and owned by this object)
     planar : "auto" (a monolayer y = const uses `PlanarReciprocalEwald`) or "off" (always
@@ -115,15 +117,15 @@ class FarFieldMobility:
 
     def __init__(self, layout: ParticleLayout, positions: np.ndarray, box: Box,
                  params: EwaldParameters, prefix: str = "fb_minf_", recip: ReciprocalEwald | None = None,
-                 pairs=None, planar: str = "auto"):
+                 pairs=None, planar: str = "auto", m_real=None):
         t0 = time.perf_counter()
         self.layout = layout
         self.box = box
         self.params = params
         self.comm = layout.comm
         self.x_local = layout.local_from_global(positions)
-        self.m_real = assemble_real_space(layout, positions, box, params, prefix=prefix + "real_",
-                                          pairs=pairs)
+        self.m_real = m_real if m_real is not None else assemble_real_space(
+            layout, positions, box, params, prefix=prefix + "real_", pairs=pairs)
         opt = PETSc.Options(prefix)
         if opt.hasName("planar"):
             planar = "auto" if opt.getBool("planar") else "off"
@@ -144,11 +146,11 @@ class FarFieldMobility:
         self.mat.setUp()
         self.setup_time = time.perf_counter() - t0
 
-    def update_positions(self, positions: np.ndarray, pairs=None):
+    def update_positions(self, positions: np.ndarray, pairs=None, m_real=None):
         """Re-assemble for new positions (N, 3) with the same layout and parameters: the
         real-space matrix anew, the reciprocal operator's spreading moved (its FFT plans and
-        k-space multiplier kept); ``mat`` stays the same object.  ``pairs`` as in the
-        constructor."""
+        k-space multiplier kept); ``mat`` stays the same object.  ``pairs``, ``m_real`` as in
+        the constructor."""
         self.m_real.destroy()
         self.x_local = self.layout.local_from_global(positions)
         if not reciprocal_fits(self.recip, self.params, positions, self.box, self.planar):
@@ -159,9 +161,9 @@ class FarFieldMobility:
                                              self.planar)
             self._own_recip = True
         self.recip.set_positions(self.x_local)
-        self.m_real = assemble_real_space(self.layout, positions, self.box, self.params,
-                                          prefix=(self.mat.getOptionsPrefix() or "") + "real_",
-                                          pairs=pairs)
+        self.m_real = m_real if m_real is not None else assemble_real_space(
+            self.layout, positions, self.box, self.params,
+            prefix=(self.mat.getOptionsPrefix() or "") + "real_", pairs=pairs)
 
     def apply_local(self, f_local: np.ndarray) -> np.ndarray:
         """Velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""

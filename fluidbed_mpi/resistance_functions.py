@@ -944,3 +944,131 @@ def two_sphere_mobility(s: Any) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.
     inv_sy = 1.0 / Ys
     return _shape((0.5 * (inv_sx + inv_dx), 0.5 * (inv_sx - inv_dx),
                    0.5 * (inv_sy + inv_dy), 0.5 * (inv_sy - inv_dy)), shape, scalar)
+
+
+# --------------------------------------------------------------------------
+# the R_lub block coefficients of many pairs in one compiled pass (`short_range`)
+# --------------------------------------------------------------------------
+@numba.njit(cache=True)
+def _lubrication_block_kernel(s, together, cheb, h, lub):
+    """(a_off, b_off, a_diag, b_diag), each (n,), of pairs at separations s (n,).
+
+    The pair's block (i, j) is a_off I + b_off e e and its share of (i, i) is
+    a_diag I + b_diag e e: Y12, X12 - Y12, Y11, X11 - Y11 of the lubrication correction, or for
+    a pair that moves together (``together[p]``: a sphere's own image, two fixed spheres)
+    0, 0 and the pair sums Ys, Xs - Ys.  The same operations in the same order as
+    `_lubrication_kernel` and `_lubrication_pair_sum_kernel` (bit for bit the same values,
+    tests/test_short_range.py), with the four Horner chains of the far series and the
+    Chebyshev rows accumulated side by side in scalars: one chain after the other, through an
+    array, took 3.5x as long for s >= S_FAR (107 against 30 ns a pair, measured).
+    """
+    n = s.shape[0]
+    a_off = np.zeros(n)
+    b_off = np.zeros(n)
+    a_diag = np.empty(n)
+    b_diag = np.empty(n)
+    J = lub.shape[1]
+    D = cheb.shape[2]
+    for p in range(n):
+        sp = s[p]
+        t = 2.0 / sp
+        tog = together[p]
+        if sp < S_FAR:
+            xi = sp - 2.0
+            u = xi * (sp + 2.0) / (sp * sp)
+            if tog:
+                l1t = math.log1p(t)
+                x = math.log(xi) if xi > 0.0 else -math.inf
+                first = 4
+            else:
+                lnu = math.log(u)
+                L = math.log((sp + 2.0) / xi)
+                x = math.log(xi)
+                first = 0
+            # `_cheb_rows`
+            xc = min(max(x, _X_MIN), _X_MAX)
+            v = (xc - _X_MIN) / h
+            i = min(int(v), _N_INT - 1)
+            y = 2.0 * (v - i) - 1.0
+            t0 = 1.0
+            t1 = y
+            R0 = 0.0
+            R1 = 0.0
+            R2 = 0.0
+            R3 = 0.0
+            R0 += cheb[i, first, 0] * t0 + cheb[i, first, 1] * t1
+            R1 += cheb[i, first + 1, 0] * t0 + cheb[i, first + 1, 1] * t1
+            if not tog:
+                R2 += cheb[i, 2, 0] * t0 + cheb[i, 2, 1] * t1
+                R3 += cheb[i, 3, 0] * t0 + cheb[i, 3, 1] * t1
+            for k in range(2, D):
+                t2 = 2.0 * y * t1 - t0
+                R0 += cheb[i, first, k] * t2
+                R1 += cheb[i, first + 1, k] * t2
+                if not tog:
+                    R2 += cheb[i, 2, k] * t2
+                    R3 += cheb[i, 3, k] * t2
+                t0 = t1
+                t1 = t2
+            x_, y_ = _rpy_pair_mobility(sp)
+            if tog:
+                xs = (G1X / (1.0 + t) - 2.0 * G2X * l1t - 2.0 * G3X * u * l1t - 2.0 * G3X * t
+                      + (1.0 - G1X) + R0)
+                ys = -2.0 * G2Y * l1t + 1.0 + R1
+                Xs = xs - 1.0 / (1.0 + x_)
+                Ys = ys - 1.0 / (1.0 + y_)
+                a_diag[p] = Ys
+                b_diag[p] = Xs - Ys
+            else:
+                x11 = G1X / u - G2X * lnu - G3X * u * lnu + (1.0 - G1X) + R0
+                x12 = -(G1X * t / u + G2X * L + G3X * u * L + 2.0 * G3X * t + R1)
+                y11 = -G2Y * lnu + 1.0 + R2
+                y12 = -(G2Y * L + R3)
+                dx = 1.0 / (1.0 - x_ * x_)
+                dy = 1.0 / (1.0 - y_ * y_)
+                X11 = x11 - dx
+                X12 = x12 + x_ * dx
+                Y11 = y11 - dy
+                Y12 = y12 + y_ * dy
+                a_off[p] = Y12
+                b_off[p] = X12 - Y12
+                a_diag[p] = Y11
+                b_diag[p] = X11 - Y11
+        else:
+            # `_far_series`
+            w = t * t
+            F0 = 0.0
+            F1 = 0.0
+            F2 = 0.0
+            F3 = 0.0
+            for j in range(J - 1, -1, -1):
+                F0 = F0 * w + lub[0, j]
+                F1 = F1 * w + lub[1, j]
+                F2 = F2 * w + lub[2, j]
+                F3 = F3 * w + lub[3, j]
+            if tog:
+                Xs = F0 - t * F1
+                Ys = F2 - t * F3
+                a_diag[p] = Ys
+                b_diag[p] = Xs - Ys
+            else:
+                X11 = F0
+                X12 = -t * F1
+                Y11 = F2
+                Y12 = -t * F3
+                a_off[p] = Y12
+                b_off[p] = X12 - Y12
+                a_diag[p] = Y11
+                b_diag[p] = X11 - Y11
+    return a_off, b_off, a_diag, b_diag
+
+
+def lubrication_block_coefficients(s: np.ndarray, together: np.ndarray) -> tuple:
+    """R_lub block coefficients (a_off, b_off, a_diag, b_diag), each (n,) float64, of pairs at
+    separations s (n,) (s > 2, or s >= 2 where ``together``), ``together`` (n,) bool: see
+    `_lubrication_block_kernel`; the values of `lubrication_functions` and
+    `lubrication_pair_sum_functions` bit for bit."""
+    tb = _tables()
+    return _lubrication_block_kernel(np.ascontiguousarray(s, dtype=np.float64),
+                                     np.ascontiguousarray(together, dtype=np.bool_),
+                                     tb.cheb, tb.h, tb.lub)

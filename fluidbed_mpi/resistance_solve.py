@@ -85,6 +85,7 @@ from .geometry import Box, as_box, image_pairs, validate_positions, validate_vec
 from .lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
 from .preconditioner_long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
 from .profiling import event, profiled
+from .short_range import assemble_short_range
 
 log = logging.getLogger(__name__)
 
@@ -478,44 +479,54 @@ class TerminalVelocitySolver:
         lay, box = self.layout, self.box
         N = positions.shape[0]
         self._x_global = positions
-        pairs = far_pairs = None
-        if self.lubrication:
-            # one neighbour search serves all short-ranged operators while the pair list is
-            # small; beyond SHARED_PAIRS_MAX_N spheres R_lub gets its own search to lub_cutoff
-            # and the real-space far fields their chunked, symmetric (SBAIJ) assembly
-            shared = N <= SHARED_PAIRS_MAX_N
-            cut = self.lub_cutoff
-            if shared:
-                cut = max(cut, self.params.real_cutoff,
-                          self.inner_params.real_cutoff if self.two_level else 0.0)
-            pairs = image_pairs(positions, box, cut, rows=lay.owned)
-            far_pairs = pairs if shared else None
-        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
-        if self.far is None:
-            self.far = FarFieldMobility(lay, positions, box, self.params, prefix=self.ksp_prefix + "minf_",
-                                        pairs=far_pairs, recip=recip)
-        else:
-            self.far.update_positions(positions, pairs=far_pairs)
-        self.minf = self.far.mat
-        if self.two_level:
-            if self.far_inner is None:
-                self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
-                                                  prefix=self.ksp_prefix + "inner_minf_",
-                                                  pairs=far_pairs, recip=inner_recip)
-            else:
-                self.far_inner.update_positions(positions, pairs=far_pairs)
+        pairs = None
+        m_real = [None, None]
         for name in ("rlub", "_rlub_pc", "pcmat"):
             old = getattr(self, name, None)
             if old is not None:
                 old.destroy()
             setattr(self, name, None)
-        if self.lubrication:
+        keep_rows = self.long_wave_modes > 0
+        if self.lubrication and N <= SHARED_PAIRS_MAX_N:
+            # one neighbour search serves all short-ranged operators while the pair list is
+            # small, and one compiled pass builds them (`short_range`: each pair from one end,
+            # each distinct distance evaluated once); beyond SHARED_PAIRS_MAX_N spheres R_lub
+            # gets its own search to lub_cutoff and the real-space far fields their chunked,
+            # symmetric (SBAIJ) assembly
+            params = [self.params] + ([self.inner_params] if self.two_level else [])
+            prefixes = [self.ksp_prefix + "minf_real_", self.ksp_prefix + "inner_minf_real_"]
+            ops = assemble_short_range(lay, positions, box, self.lub_cutoff,
+                                       pc_lub_cutoff=self.pc_lub_cutoff, fixed=self.fixed,
+                                       params=params, lub_prefix=self.ksp_prefix + "rlub_",
+                                       real_prefixes=prefixes, return_csr=keep_rows)
+            m_real[:len(ops.m_real)] = ops.m_real
+            self.rlub, self._rlub_pc = ops.rlub, ops.rlub_pc
+            if keep_rows:
+                self._rlub_rows, self._positions = ops.rlub_csr, positions
+            del ops
+        elif self.lubrication:
+            pairs = image_pairs(positions, box, self.lub_cutoff, rows=lay.owned)
+        # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
+        if self.far is None:
+            self.far = FarFieldMobility(lay, positions, box, self.params, prefix=self.ksp_prefix + "minf_",
+                                        recip=recip, m_real=m_real[0])
+        else:
+            self.far.update_positions(positions, m_real=m_real[0])
+        self.minf = self.far.mat
+        if self.two_level:
+            if self.far_inner is None:
+                self.far_inner = FarFieldMobility(lay, positions, box, self.inner_params,
+                                                  prefix=self.ksp_prefix + "inner_minf_",
+                                                  recip=inner_recip, m_real=m_real[1])
+            else:
+                self.far_inner.update_positions(positions, m_real=m_real[1])
+        if pairs is not None:
             # with the long-wave correction R_lub's block rows are kept until its set-up, which
             # multiplies them with all the modes at once (`_bt_modes`)
             out = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
                                        prefix=self.ksp_prefix + "rlub_", pairs=pairs,
-                                       return_csr=self.long_wave_modes > 0)
-            if self.long_wave_modes > 0:
+                                       return_csr=keep_rows)
+            if keep_rows:
                 self.rlub, self._rlub_rows = out
                 self._positions = positions
             else:
@@ -525,7 +536,7 @@ class TerminalVelocitySolver:
                 # that K is there for, at a fraction of the fill
                 self._rlub_pc = assemble_lubrication(lay, positions, box, self.pc_lub_cutoff,
                                                      self.fixed, prefix=None, pairs=pairs)
-        del pairs, far_pairs
+        del pairs
         self.pcmat = self._near_field_preconditioner_matrix()
         if self._rlub_pc is not None:
             self._rlub_pc.destroy()

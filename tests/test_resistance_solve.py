@@ -247,9 +247,13 @@ def test_pair_across_boundary_is_symmetric_at_tiny_gap():
     x = np.array([xi, np.mod(xi + r, L), [5.0, 5.0, 8.0]])
     R = dense_lubrication(x, box, 4.0)
     assert np.array_equal(R, R.T)
-    Vf = terminal_velocity(x, box.lengths, method="fast", tol=1e-8)
+    # tol 1e-7 (residual target 1e-8 ||b||): the true residual of the exact (dense) answer,
+    # evaluated with A, is 1.8e-9 - 5e-9 ||b|| here (R_lub ~ 2e7 at gap 1e-8, eps ||R_lub||; z
+    # perturbed by 1e-16), so tol 1e-8 (target 1.9e-9) passed or failed with the rounding of
+    # the assembly's summation order
+    Vf = terminal_velocity(x, box.lengths, method="fast", tol=1e-7)
     Vd = terminal_velocity(x, box.lengths, method="direct")
-    assert rel_err(Vf, Vd) < 1e-7
+    assert rel_err(Vf, Vd) < 1e-6
 
 
 @pytest.mark.mpi
