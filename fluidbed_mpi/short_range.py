@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from petsc4py import PETSc
 
 from .block_sparse import petsc_block_matrix
 from .ewald_parameters import self_term
@@ -50,13 +51,26 @@ from .profiling import event
 from .resistance_functions import lubrication_block_coefficients
 
 
+@numba.njit(cache=True, inline="always")
+def _slab_gap2(xa, t, h, margin):
+    """Squared distance from coordinate xa to [t h - margin, (t + 1) h + margin] (0 inside)."""
+    lo = t * h - margin - xa
+    if lo > 0.0:
+        return lo * lo
+    hi = xa - (t + 1) * h - margin
+    if hi > 0.0:
+        return hi * hi
+    return 0.0
+
+
 @numba.njit(cache=True)
 def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, cap):
     """The image pairs of every local row within the largest cut-off, from one end, by block.
 
     Row k is sphere rows[k] of PETSc index start + k; partners j owned here with a lower
     PETSc index are skipped (their row holds the pair).  Same visiting order as
-    `geometry._pair_search`.  Returns
+    `geometry._pair_search`, less the cells wholly out of reach (in the thesis cell most of the
+    y-images: a cell list has one cell across Ly = 2, visited at 11 image shifts).  Returns
 
     * per row k: its blocks row_bptr[k]..row_bptr[k+1]-1, sorted by column;
     * per block: the partner's PETSc column bcol, its first pair bfirst, the OR of its pairs'
@@ -95,6 +109,15 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
     blk_mask = np.empty(N, np.int64)
     row_js = np.empty(N, np.int64)          # the partners of this row, in order of appearance
     row_cols = np.empty(N, np.int64)
+    h = np.empty(3)
+    margin = np.empty(3)
+    for a in range(3):
+        h[a] = L[a] / nc[a]
+        margin[a] = 1e-9 * L[a]
+    Dm = max(D[0], max(D[1], D[2]))
+    tc = np.empty((3, 2 * Dm + 1), np.int64)
+    ts = np.empty((3, 2 * Dm + 1), np.int64)
+    tg = np.empty((3, 2 * Dm + 1))
     npair = 0
     nu = 0
     nb = 0
@@ -105,18 +128,30 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
         xi1 = x[i, 1]
         xi2 = x[i, 2]
         nj = 0
-        for d0 in range(-D[0], D[0] + 1):
-            t0 = cell_of[i, 0] + d0
-            c0 = t0 % nc[0]
-            s0 = (t0 - c0) // nc[0]
-            for d1 in range(-D[1], D[1] + 1):
-                t1 = cell_of[i, 1] + d1
-                c1 = t1 % nc[1]
-                s1 = (t1 - c1) // nc[1]
-                for d2 in range(-D[2], D[2] + 1):
-                    t2 = cell_of[i, 2] + d2
-                    c2 = t2 % nc[2]
-                    s2 = (t2 - c2) // nc[2]
+        # per axis and cell offset d: the target cell, its image shift, and the squared
+        # distance from x_i to the slab the image covers ([(c + d) h, (c + d + 1) h), less a
+        # margin for the rounding of the cell assignment): cells out of reach are skipped
+        for a in range(3):
+            for d in range(-D[a], D[a] + 1):
+                t = cell_of[i, a] + d
+                c = t % nc[a]
+                tc[a, d + D[a]] = c
+                ts[a, d + D[a]] = (t - c) // nc[a]
+                tg[a, d + D[a]] = _slab_gap2(x[i, a], t, h[a], margin[a])
+        for a0 in range(2 * D[0] + 1):
+            c0 = tc[0, a0]
+            s0 = ts[0, a0]
+            for a1 in range(2 * D[1] + 1):
+                g01 = tg[0, a0] + tg[1, a1]
+                if g01 >= cmax2:
+                    continue
+                c1 = tc[1, a1]
+                s1 = ts[1, a1]
+                for a2 in range(2 * D[2] + 1):
+                    if g01 + tg[2, a2] >= cmax2:
+                        continue
+                    c2 = tc[2, a2]
+                    s2 = ts[2, a2]
                     j = head[(c0 * nc[1] + c1) * nc[2] + c2]
                     while j >= 0:
                         cj = col_of[j]
@@ -331,6 +366,32 @@ def _add_sym(values, s, v00, v11, v22, v01, v02, v12):
     values[s, 2, 1] += v12
 
 
+def _block_matrix(layout, csr, prefix: str | None):
+    """`block_sparse.petsc_block_matrix` of block CSR rows whose blocks are exactly symmetric
+    (all of `_assemble_rows`'s), the same matrix.
+
+    On one process the blocks are handed to PETSc column-oriented (its own storage order; the
+    transposed block is the block): half the time of the row-oriented insertion (measured
+    0.18 against 0.39 ms for the thesis cell's 9.9k blocks).  In parallel the option cannot be
+    set before MATMPIBAIJ's preallocation (PETSc 3.18 crashes), so there the plain path.
+    """
+    if layout.comm.getSize() > 1:
+        return petsc_block_matrix(layout, csr, prefix)
+    indptr, indices, values = csr
+    n = 3 * layout.n_global
+    A = PETSc.Mat().create(comm=layout.comm)
+    A.setSizes(((n, n), (n, n)), bsize=3)
+    A.setType(PETSc.Mat.Type.BAIJ)
+    A.setOption(PETSc.Mat.Option.ROW_ORIENTED, False)
+    A.setPreallocationCSR((indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType),
+                           values.reshape(-1)))
+    A.setOption(PETSc.Mat.Option.ROW_ORIENTED, True)
+    if prefix:
+        A.setOptionsPrefix(prefix)
+    A.assemble()
+    return A
+
+
 @dataclass
 class ShortRangeOperators:
     """What `assemble_short_range` gives: PETSc MATMPIBAIJ (bs 3, full rows, assembled) the
@@ -404,11 +465,11 @@ def assemble_short_range(layout, positions: np.ndarray, box: Box, lub_cutoff: fl
         for c, v in zip(coef, vals):
             c[lub] = v
         csr = _assemble_rows(*blocks, 1, *coef, True, 0.0)
-        rlub = petsc_block_matrix(layout, csr, lub_prefix)
+        rlub = _block_matrix(layout, csr, lub_prefix)
         rlub_csr = csr if return_csr else None
         rlub_pc = None
         if with_pc:
-            rlub_pc = petsc_block_matrix(layout, _assemble_rows(*blocks, 2, *coef, True, 0.0),
+            rlub_pc = _block_matrix(layout, _assemble_rows(*blocks, 2, *coef, True, 0.0),
                                          None)
         del csr, coef
     m_real = []
@@ -421,7 +482,7 @@ def assemble_short_range(layout, positions: np.ndarray, box: Box, lub_cutoff: fl
             G = np.zeros(ud.size)
             F[need], G[need] = real_space_FG_pairs(ud[need], float(p.xi))
             csr = _assemble_rows(*blocks, bit, F, G, zero, zero, False, self_term(p.xi))
-            m_real.append(petsc_block_matrix(layout, csr,
+            m_real.append(_block_matrix(layout, csr,
                                              real_prefixes[q] if q < len(real_prefixes) else None))
             del csr
     return ShortRangeOperators(rlub, rlub_pc, m_real, rlub_csr, int(n_pairs), int(ud.size))
