@@ -26,11 +26,12 @@ FBNearPCSetUp       the near-field preconditioner K: its matrix
                     subdomain factorisation (``_set_up``: ``MatLUFactorNum``, or ILU above
                     1000 spheres), also K's set-up inside the long-wave correction
 FBPairSearch        ``geometry.image_pairs`` and ``image_pair_counts``: the compiled cell-list
-                    searches (operators' neighbour lists, and inside FBCollide / FBOverlapProj)
+                    searches (operators' neighbour lists, and inside FBCollide / FBOverlapProj);
+                    the search of ``short_range.assemble_short_range`` (up to 2000 spheres)
 FBLubAsm            ``lubrication.assemble_lubrication``: the Jeffrey-Onishi pair sums and the
-                    MATMPIBAIJ R_lub
+                    MATMPIBAIJ R_lub; in ``assemble_short_range`` R_lub and K's R_lub
 FBFarRealAsm        ``farfield_real.assemble_real_space``: the real-space Ewald blocks and
-                    their MATMPI(S)BAIJ
+                    their MATMPI(S)BAIJ; in ``assemble_short_range`` each M_real
 FBFarRealMult       the real-space SpMV ``M_real x`` inside one M_inf apply
                     (``farfield._MobilityShell.mult``)
 FBFarRecipSetUp     the reciprocal operator's construction (FFT plans, k-space multiplier) and
