@@ -29,8 +29,10 @@ functions build from a shared `geometry.image_pairs` list, with the same blocks 
 Same formulas: the distance fed to the functions is ``sqrt((r_x^2 + r_z^2) + r_y^2)`` (the
 order NumPy's einsum uses in the per-operator path), the cut-off tests ``(r_x^2 + r_y^2) +
 r_z^2 < c^2`` (that of the search and of `geometry.pairs_within`), e = r / |r| as in
-`block_sparse.build_block_csr`; a block (i, j) with j of higher index is the per-operator one
-bit for bit; the lower blocks and the diagonal blocks differ in the summation order only.
+`block_sparse.build_block_csr`; a block that its row computes (partner of higher index, or on
+another rank) is the per-operator one bit for bit; the copied blocks and the diagonal blocks
+differ in the summation order only.  The search has room for twice the one-ended pairs of a
+uniform suspension; a denser arrangement is searched again with the exact count.
 
 Units: lengths in a; R_lub in 6 pi mu a, M_real in 1/(6 pi mu a).
 """
