@@ -5,6 +5,8 @@
                dense oracle the tests compare with)
 ``settings``   SolverSettings: every knob of the solve typed and validated in one object
 ``long_wave``  the long-wave (coarse-space) correction of the preconditioner
+``short_range`` up to SHARED_PAIRS_MAX_N spheres: R_lub, K's R_lub and M_real from one compiled
+               neighbour search (the solver's short-ranged operators of one configuration)
 
 The names below are imported on first use (PEP 562), so importing one module of this
 subpackage does not import the others (and no import cycle runs through here).
@@ -17,6 +19,7 @@ _EXPORTS = {
     "dense_terminal_velocity": "terminal",
     "SolverSettings": "settings",
     "LongWaveCorrection": "long_wave",
+    "assemble_short_range": "short_range",
 }
 __all__ = sorted(_EXPORTS)
 
