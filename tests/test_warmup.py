@@ -131,10 +131,12 @@ def test_after_warmup_a_fresh_process_loads_everything(tmp_path):
     res = json.loads(out.split("RESULT ", 1)[1])
     kernels = res["kernels"]
     # the thesis cell's path reaches at least the pair search, the planar far field, the
-    # lubrication kernels, the block assembly and the collision loop
+    # lubrication kernels, the block assembly (up to 2000 spheres: the short-range pass) and the
+    # collision loop
     for k in ("geometry._pair_search", "farfield.reciprocal_planar._spread_plane",
-              "nearfield.two_sphere._resistance_kernel", "block_sparse._block_csr",
-              "dynamics.collisions._event_loop", "dynamics.packing._mc_sweeps"):
+              "nearfield.two_sphere._lubrication_block_kernel", "solver.short_range._search",
+              "solver.short_range._assemble_rows", "dynamics.collisions._event_loop",
+              "dynamics.packing._mc_sweeps"):
         assert k in kernels, (k, sorted(kernels))
     compiled = {k: v for k, v in kernels.items() if v[1] > 0 or v[0] == 0}
     assert compiled == {}, f"compiled instead of loaded from the cache: {compiled}"
