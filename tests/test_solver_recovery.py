@@ -82,10 +82,13 @@ def test_breakdown_states_solve_without_recovery(name):
 
 @pytest.mark.mpi
 def test_ilu0_breakdown_is_recovered():
-    # the old default (ILU(0) subdomains) still breaks down on st03; the ladder retries from
-    # zero (breaks down again) and then solves with exact subdomain factors from the best
-    # iterate; the answer meets the true-residual target and matches the dense solve
-    V, info, Vd = _solve("st03", [("fb_sub_pc_type", "ilu")])
+    # the old default (ASM with ILU(0) subdomains) still breaks down on st03; the ladder
+    # retries from zero (breaks down again) and then solves with exact factors from the best
+    # iterate; the answer meets the true-residual target and matches the dense solve.  (ASM
+    # named: on several ranks the default for this size is PCREDUNDANT, see
+    # `_attach_near_field_preconditioner`)
+    V, info, Vd = _solve("st03", [("fb_pc_type", "asm"), ("fb_pc_asm_overlap", "2"),
+                                  ("fb_sub_pc_type", "ilu")])
     assert info["attempts"][0]["reason"] == "DIVERGED_BREAKDOWN"
     assert info["recoveries"] == {"zero_guess": 1, "exact_pc": 1}
     assert info["attempts"][-1]["rung"] == "exact_pc" and info["attempts"][-1]["accepted"]

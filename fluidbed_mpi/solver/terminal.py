@@ -22,7 +22,8 @@ lubrication term,
 (c is about the relative mobility M_inf gives near-contact pairs in a crowd;
 c = c_f = 1 needed up to 2x the iterations and let them grow with N, see PC_MOBILITY_SCALE)
 
-factored per subdomain (additive Schwarz, overlap 2: exactly (LU) below EXACT_PC_MAX_N spheres,
+factored per subdomain (additive Schwarz, overlap 2: exactly (LU) below EXACT_PC_MAX_N spheres, where
+on several ranks K is instead factored whole on every rank (PCREDUNDANT),
 ILU(0) above; `-fb_pc_type`, `-fb_pc_asm_overlap`, `-fb_sub_pc_type`, `-fb_sub_pc_factor_levels`
 change it; see EXACT_PC_MAX_N for why ILU(0) is not enough at gaps of 1e-10).  Lubrication makes R ~ 1/gap; K carries exactly those stiff
 terms, so iteration counts stay flat as gaps close.  The alternative nested
@@ -678,6 +679,18 @@ class TerminalVelocitySolver:
         # (set through the API before setFromOptions, so -<prefix>pc_asm_overlap still wins and
         # nothing is left in the global options database for later solvers)
         if self.long_wave_modes <= 0:
+            if (not self.two_level and self.layout.n_global < EXACT_PC_MAX_N
+                    and self.comm.getSize() > 1):
+                # small systems on several ranks: K factored whole and exactly on every rank
+                # (PCREDUNDANT, LU; -<prefix>redundant_pc_type changes it), the preconditioner
+                # of one rank.  ASM's subdomains (overlap 2 in K's graph) cut the stiff
+                # near-contact clusters at the slab boundary once K holds R_lub only to
+                # PC_LUB_CUTOFF: the stored breakdown states (tests/test_solver_recovery.py)
+                # then broke down on 2 ranks (400 iterations; 57-60 with the whole K).  With
+                # all of R_lub in K (10 a) overlap 2 had reached every sphere of the thesis
+                # cell, i.e. the same whole factorisation, by accident
+                ksp.getPC().setType(PETSc.PC.Type.REDUNDANT)
+                return
             ksp.getPC().setType(PETSc.PC.Type.ASM)
             ksp.getPC().setASMOverlap(2)
             if not self.two_level and self.layout.n_global < EXACT_PC_MAX_N:
@@ -924,14 +937,19 @@ class TerminalVelocitySolver:
             ksp.setGMRESRestart(min(RECOVERY_RESTART, self.max_iterations))
             ksp.setPCSide(PETSc.PC.Side.RIGHT)
             ksp.setOperators(self.op, self.pcmat)
-            ksp.getPC().setType(PETSc.PC.Type.ASM)
             ksp.setTolerances(rtol=self.ksp_rtol, atol=1e-50, max_it=self.max_iterations)
-            defaults = {pre + "pc_asm_overlap": 2,
-                        pre + "ksp_gmres_cgs_refinement_type": "refine_ifneeded"}
-            if self.layout.n_global <= EXACT_RECOVERY_MAX_N:
-                defaults[pre + "sub_pc_type"] = "lu"
+            defaults = {pre + "ksp_gmres_cgs_refinement_type": "refine_ifneeded"}
+            if self.layout.n_global < EXACT_PC_MAX_N and self.comm.getSize() > 1:
+                # K whole on every rank (as the default solve there: see
+                # `_attach_near_field_preconditioner`)
+                ksp.getPC().setType(PETSc.PC.Type.REDUNDANT)
             else:
-                defaults[pre + "sub_pc_factor_levels"] = 2
+                ksp.getPC().setType(PETSc.PC.Type.ASM)
+                defaults[pre + "pc_asm_overlap"] = 2
+                if self.layout.n_global <= EXACT_RECOVERY_MAX_N:
+                    defaults[pre + "sub_pc_type"] = "lu"
+                else:
+                    defaults[pre + "sub_pc_factor_levels"] = 2
             opts = PETSc.Options()
             added = [k for k in defaults if not opts.hasName(k)]
             for k in added:
