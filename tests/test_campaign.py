@@ -231,7 +231,8 @@ def test_sweep_killed_then_rerun_completes_bit_identically(tmp_path):
             assert actions == ["run", "run"] and resumes == []
     for i, d in enumerate(interrupted):
         ref = refs[d.name]
-        assert ref.wait(timeout=120) == 0, ref.stderr.read()
+        err = ref.communicate(timeout=120)[1]     # (reads stderr as it comes: no full pipe)
+        assert ref.returncode == 0, err
         assert_same_run(d / "run.h5", tmp_path / f"ref_{i}" / "run.h5")
     # A third run has nothing to do and touches nothing.
     hashes = {d.name: file_hashes(d) for d in points.glob("*")}
@@ -287,10 +288,13 @@ def test_two_ranks_per_run_through_mpirun(tmp_path):
         assert tr.solver_info["mpi_size"] == 2 and tr.scene.particles.seed == 3
 
 
+# long enough (2000 steps, seconds) that both runs are still stepping when the signal comes;
+# with 200 steps a run could finish between its first checkpoint and the signal (seen in CI
+# once the runs' start-up got faster)
 SIGTERM_CAMPAIGN = """
 [campaign]
 scene = "tiny.toml"
-duration = 20.0
+duration = 200.0
 [campaign.grid]
 "physics.u_inf" = [0.1, 0.2]
 """
@@ -332,7 +336,8 @@ def test_sigterm_is_forwarded_and_the_sweep_exits_75(tmp_path):
                            capture_output=True, text=True, timeout=120)
     assert again.returncode == 0, again.stdout + again.stderr
     ref = run_reference(dirs[0], tmp_path / "ref")
-    assert ref.wait(timeout=120) == 0, ref.stderr.read()
+    err = ref.communicate(timeout=120)[1]         # (reads stderr as it comes: no full pipe)
+    assert ref.returncode == 0, err
     assert_same_run(dirs[0] / "run.h5", tmp_path / "ref" / "run.h5")
 
 
