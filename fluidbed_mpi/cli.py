@@ -374,7 +374,6 @@ class StopRequest:
         return bool(self.comm.allreduce(local, op=MPI.MAX))
 
     def name(self) -> str:
-        from mpi4py import MPI
         names = self.comm.allgather(self.signal_name)
         return next((n for n in names if n), "a signal")
 
@@ -659,15 +658,15 @@ def _cmd_info(args: argparse.Namespace) -> int:
         if n:
             it = series["iterations"]
             out.append(f"statistics over the {n} written frames (one step each):")
-            out.append(f"  Krylov iterations/step:  "
+            out.append("  Krylov iterations/step:  "
                        + _fmt_range(np.where(it >= 0, it, np.nan), "{:.1f}"))
             out.append(f"  final residual:          {_fmt_range(series['residual'], '{:.3g}')}")
             sv = series["solves"]
-            out.append(f"  solves/step:             "
+            out.append("  solves/step:             "
                        + _fmt_range(np.where(sv >= 0, sv, np.nan), "{:.2f}"))
             out.append(f"  wall time/step (s):      {_fmt_range(series['wall_time'], '{:.3g}')}")
             co = series["collisions"]
-            out.append(f"  collisions/step:         "
+            out.append("  collisions/step:         "
                        + _fmt_range(np.where(co >= 0, co, np.nan), "{:.2f}"))
             out.append(f"  min gap (a):             {_fmt_range(series['min_gap'], '{:.3g}')}")
             out.append(f"  E (U0^2):                {_fmt_range(series['E'], '{:.4g}')}")

@@ -84,8 +84,7 @@ from ..farfield.mobility import FarFieldMobility, _check_tol, _resolve_comm
 from ..farfield.direct import ewald_mobility_matrix
 from ..geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
 from ..nearfield.lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication, dense_lubrication
-from .settings import (FORMULATIONS, HYDRODYNAMICS, METHODS, PRECONDITIONERS,  # noqa: F401
-                              SolverSettings)
+from .settings import METHODS, PRECONDITIONERS, SolverSettings
 from .long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
 from ..profiling import event, profiled
 from .short_range import assemble_short_range
