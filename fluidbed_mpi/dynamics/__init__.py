@@ -8,10 +8,11 @@
 ``settling``            the settling stage before a run (and its on-disk cache)
 ``initial_conditions``  initial_positions / initial_state: a scene's starting State
 
-The names below are imported on first use (PEP 562), so importing one module of this
-subpackage does not import the others (and no import cycle runs through here).
+The names below are imported on first use (PEP 562, `fluidbed_mpi.lazy_exports`), so
+importing one module of this subpackage does not import the others (and no import cycle runs
+through here).
 """
-from importlib import import_module
+from ..lazy_exports import lazy_exports
 
 _EXPORTS = {
     "Simulation": "simulation",
@@ -28,18 +29,4 @@ _EXPORTS = {
     "initial_positions": "initial_conditions",
     "initial_state": "initial_conditions",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    try:
-        module = _EXPORTS[name]
-    except KeyError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    value = getattr(import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

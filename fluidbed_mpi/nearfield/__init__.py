@@ -6,10 +6,11 @@
 ``lubrication``  the pairwise lubrication resistance R_lub of a configuration, assembled as a
                  block-sparse PETSc matrix (and a dense version for tests)
 
-The names below are imported on first use (PEP 562), so importing one module of this
-subpackage does not import the others (and no import cycle runs through here).
+The names below are imported on first use (PEP 562, `fluidbed_mpi.lazy_exports`), so
+importing one module of this subpackage does not import the others (and no import cycle runs
+through here).
 """
-from importlib import import_module
+from ..lazy_exports import lazy_exports
 
 _EXPORTS = {
     "resistance_functions": "two_sphere",
@@ -19,18 +20,4 @@ _EXPORTS = {
     "assemble_lubrication": "lubrication",
     "dense_lubrication": "lubrication",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    try:
-        module = _EXPORTS[name]
-    except KeyError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    value = getattr(import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -8,10 +8,11 @@
 ``short_range`` up to SHARED_PAIRS_MAX_N spheres: R_lub, K's R_lub and M_real from one compiled
                neighbour search (the solver's short-ranged operators of one configuration)
 
-The names below are imported on first use (PEP 562), so importing one module of this
-subpackage does not import the others (and no import cycle runs through here).
+The names below are imported on first use (PEP 562, `fluidbed_mpi.lazy_exports`), so
+importing one module of this subpackage does not import the others (and no import cycle runs
+through here).
 """
-from importlib import import_module
+from ..lazy_exports import lazy_exports
 
 _EXPORTS = {
     "TerminalVelocitySolver": "terminal",
@@ -21,18 +22,4 @@ _EXPORTS = {
     "LongWaveCorrection": "long_wave",
     "assemble_short_range": "short_range",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    try:
-        module = _EXPORTS[name]
-    except KeyError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    value = getattr(import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
