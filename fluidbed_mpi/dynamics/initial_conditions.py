@@ -33,12 +33,9 @@ def mobile_positions(scene: Scene, comm=None, *, progress=None, settle_record=No
     if given, receives `SettleResult.record`.
     """
     if scene.particles.init == "settled" and scene.particles.n_mobile:
-        # the cache first: on a hit the random placement the settling starts from is not needed
-        # (it costs ~0.4 s of hard-sphere Monte Carlo in the thesis cell)
-        res = cached_settled_bed(scene, comm, max_steps=scene.particles.settle_steps)
-        if res is None:
-            res = settle_bed(scene, placed_mobile_positions(scene), fixed_layer_positions(scene),
-                             comm, max_steps=scene.particles.settle_steps, progress=progress)
+        # (the random placement the settling starts from is made only on a cache miss)
+        res = settle_bed(scene, None, fixed_layer_positions(scene), comm,
+                         max_steps=scene.particles.settle_steps, progress=progress)
         if settle_record is not None:
             settle_record.update(res.record())
         return res.positions

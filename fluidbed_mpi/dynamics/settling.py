@@ -23,6 +23,7 @@ import numpy as np
 from ..config import Scene
 from ..geometry import Box, wrap
 from ..profiling import profiled, stage
+from .placement import placed_mobile_positions
 from .simulation import Simulation, State
 
 __all__ = ["settle", "settle_bed", "cached_settled_bed", "SettleResult", "settle_cache_dir", "settle_key",
@@ -179,7 +180,7 @@ def cached_settled_bed(scene: Scene, comm=None, max_steps: int = SETTLE_MAX_STEP
 
 @stage("FB Settle")
 @profiled("FBSettle")
-def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=None,
+def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, comm=None,
                max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
                progress=None, cache: bool = True) -> SettleResult:
     """Let the mobile spheres settle under gravity with the model itself (u_inf = 0, St = 0).
@@ -196,15 +197,20 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray, x_fixed: np.ndarray, comm=Non
     ``max_steps``, ``t``, ``mean_speed``, ``tol``, ``height``.  With ``cache`` the settled bed
     is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
     gets rank 0's bytes), so the next run of the same scene does not settle again.
+    ``x_mobile = None``: the scene's placement (`placement.placed_mobile_positions`), made only
+    when the bed is not read from the cache (~0.4 s of hard-sphere Monte Carlo in the thesis
+    cell).
     """
     comm, mcomm = _comms(comm)
     rank0 = mcomm.Get_rank() == 0
     s = scene
-    nm = x_mobile.shape[0]
     if cache:
         res = cached_settled_bed(s, comm, max_steps, tol)
         if res is not None:
             return res
+    if x_mobile is None:
+        x_mobile = placed_mobile_positions(s)
+    nm = x_mobile.shape[0]
     folder = settle_cache_dir() if cache else None
     path = None if folder is None else folder / f"{settle_key(s, max_steps, tol)}.npz"
     t_start = time.perf_counter()
