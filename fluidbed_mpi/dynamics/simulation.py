@@ -39,7 +39,6 @@ from .collisions import min_gap, resolve_collisions
 from ..config import Scene
 from ..errors import InputError, NonFiniteStateError
 from ..geometry import Box, validate_positions, wrap
-from ..nearfield.lubrication import DEFAULT_LUB_CUTOFF
 from .placement import placed_positions
 from ..profiling import profiled, stage
 from ..solver.terminal import TerminalVelocitySolver, dense_terminal_velocity
@@ -251,7 +250,6 @@ class Simulation:
         # the field) rather than at the first solve
         self.solver_settings = SolverSettings.from_scene(scene)
         self.reuse_solver = PETSc.Options("fb_").getBool("solver_reuse", True)
-        self.solver_info: dict = {}           # the last solve's record (what the solver used)
         g = self.state.solver_guess
         self._guess = None if g is None else np.array(g, np.float64)
         g = self.state.solver_guess_prev
@@ -330,12 +328,12 @@ class Simulation:
         if self.n_mobile == 0:                    # a fixed layer alone: nothing moves
             return np.zeros((0, 3))
         x = self._full(xm)
-        ph, acc = sc.physics, sc.accuracy
-        lub_cutoff = acc.lub_cutoff or DEFAULT_LUB_CUTOFF
         if sc.solver.method == "direct":
+            st = self.solver_settings
             V, _ = dense_terminal_velocity(x, self.box, self.forces, self.fixed, self.u_inf,
-                                           lubrication=ph.lubrication,
-                                           hydrodynamics=ph.hydrodynamics, lub_cutoff=lub_cutoff)
+                                           lubrication=st.lubrication,
+                                           hydrodynamics=st.hydrodynamics,
+                                           lub_cutoff=st.lub_cutoff)
             its, res = 0, 0.0
         else:
             s = self._solver
@@ -354,17 +352,10 @@ class Simulation:
                 s = TerminalVelocitySolver(self.comm, x, self.box, self.fixed,
                                            self.solver_settings, recip=recip,
                                            inner_recip=inner_recip)
-                for r, far in ((recip, s.far), (inner_recip, s.far_inner)):
-                    if r is not None:
-                        if far is not None and far.recip is r:
-                            far._own_recip = True     # the new solver owns the plans now
-                        else:
-                            r.destroy()
+                s.adopt_reciprocals(recip, inner_recip)
                 self._solver = s
             # the previous solution is a good initial guess: positions move little per step
             V, info = s.solve(self.forces, self.u_inf, guess=self._guess)
-            self.solver_info = {k: v for k, v in info.items()
-                                if k not in ("solution", "fixed_forces", "attempts")}
             self._guess = info.get("solution")
             its, res = int(info["iterations"]), float(info["residual"])
             for rung, n in info.get("recoveries", {}).items():

@@ -390,12 +390,10 @@ class TerminalVelocitySolver:
         self._ewald_overrides = dict(ewald_overrides or {})
         self.params = choose_parameters(box.L, N, self.far_tol, **self._ewald_overrides)
         self._choose_preconditioner(preconditioner, inner_far_tol, long_wave_modes, N, box)
-        # masks and work vectors (fixed by the layout and the fixed set; kept by `update`)
-        fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
+        # masks and work vectors (sized by the layout; kept by `update`)
         self.mask_f = lay.create_vec()
-        self.mask_f.getArray()[:] = fm
         self.mask_m = lay.create_vec()
-        self.mask_m.getArray()[:] = 1.0 - fm
+        self._fill_masks()
         self.w, self.g, self.t = lay.create_vec(), lay.create_vec(), lay.create_vec()
         self.vecs = [self.mask_f, self.mask_m, self.w, self.g, self.t]
         self._assemble(positions, recip=recip, inner_recip=inner_recip)
@@ -578,7 +576,12 @@ class TerminalVelocitySolver:
         for far in (self.far, self.far_inner):
             if far is not None:
                 far.layout = lay
-        fm = np.repeat(self.fixed[lay.owned], 3).astype(float)
+        self._fill_masks()
+
+    def _fill_masks(self) -> None:
+        """P_f and P_m as vectors (1 in the rows of fixed / mobile spheres) in the layout's
+        order."""
+        fm = np.repeat(self.fixed[self.layout.owned], 3).astype(float)
         self.mask_f.getArray()[:] = fm
         self.mask_m.getArray()[:] = 1.0 - fm
 
@@ -607,16 +610,22 @@ class TerminalVelocitySolver:
         updates, rebuilds = self.updates, self.rebuilds
         self.destroy()
         self.__init__(args[0], positions, *args[2:], **dict(kwargs, recip=recip, inner_recip=inner_recip))
-        # the new far fields own the reused plans only if they fit; the others are freed here
-        for r in (recip, inner_recip):
-            if r is not None and r is not (self.far.recip if self.far else None) and \
-                    r is not (self.far_inner.recip if self.far_inner else None):
-                r.destroy()
-        if self.far is not None and recip is self.far.recip:
-            self.far._own_recip = True
-        if self.far_inner is not None and inner_recip is self.far_inner.recip:
-            self.far_inner._own_recip = True
+        self.adopt_reciprocals(recip, inner_recip)
         self.updates, self.rebuilds = updates, rebuilds + 1
+
+    def adopt_reciprocals(self, *handed) -> None:
+        """Take over reciprocal operators handed to this solver (``recip=``, ``inner_recip=``,
+        from an earlier solver's `take_reciprocal`): the ones its far fields use are theirs to
+        destroy from now on, the others (they did not fit) are destroyed here."""
+        users = {id(f.recip): f for f in (self.far, self.far_inner) if f is not None}
+        for r in handed:
+            if r is None:
+                continue
+            far = users.get(id(r))
+            if far is not None:
+                far._own_recip = True
+            else:
+                r.destroy()
 
     def _choose_preconditioner(self, preconditioner, inner_far_tol, long_wave_modes, N, box):
         """Near-field K alone, or the two-level preconditioner (sets ``two_level``,
@@ -659,6 +668,11 @@ class TerminalVelocitySolver:
                                                precision=self._ewald_overrides.get("precision"))
                              if on else None)
 
+    def _k_whole_on_every_rank(self) -> bool:
+        """Whether K is factored whole on every rank (PCREDUNDANT) instead of by ASM subdomains:
+        below EXACT_PC_MAX_N spheres on several ranks (why: `_attach_near_field_preconditioner`)."""
+        return self.layout.n_global < EXACT_PC_MAX_N and self.comm.getSize() > 1
+
     def _attach_near_field_preconditioner(self, ksp, prefix):
         """Give ``ksp`` the near-field preconditioner K^-1 (ASM, options ``prefix``), with the
         long-wave correction (`solver.long_wave`) when ``long_wave_modes`` > 0.
@@ -678,8 +692,7 @@ class TerminalVelocitySolver:
         # (set through the API before setFromOptions, so -<prefix>pc_asm_overlap still wins and
         # nothing is left in the global options database for later solvers)
         if self.long_wave_modes <= 0:
-            if (not self.two_level and self.layout.n_global < EXACT_PC_MAX_N
-                    and self.comm.getSize() > 1):
+            if not self.two_level and self._k_whole_on_every_rank():
                 # small systems on several ranks: K factored whole and exactly on every rank
                 # (PCREDUNDANT, LU; -<prefix>redundant_pc_type changes it), the preconditioner
                 # of one rank.  ASM's subdomains (overlap 2 in K's graph) cut the stiff
@@ -938,9 +951,8 @@ class TerminalVelocitySolver:
             ksp.setOperators(self.op, self.pcmat)
             ksp.setTolerances(rtol=self.ksp_rtol, atol=1e-50, max_it=self.max_iterations)
             defaults = {pre + "ksp_gmres_cgs_refinement_type": "refine_ifneeded"}
-            if self.layout.n_global < EXACT_PC_MAX_N and self.comm.getSize() > 1:
-                # K whole on every rank (as the default solve there: see
-                # `_attach_near_field_preconditioner`)
+            if self._k_whole_on_every_rank():
+                # K whole on every rank (as the default solve there)
                 ksp.getPC().setType(PETSc.PC.Type.REDUNDANT)
             else:
                 ksp.getPC().setType(PETSc.PC.Type.ASM)
