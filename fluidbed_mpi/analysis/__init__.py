@@ -1,5 +1,7 @@
 """Analysis of trajectories: the chapter-4 observables and the fits to them.
 
+``voids``        bubbles as voids of the coarse-grained volume fraction (3D and quasi-2D),
+                 followed in time (the thesis's 3D question, sec. 5.2)
 ``observables``  the estimators (time averages with errors, bubbles, velocity fluctuations,
                  self-diffusion, effective viscosity, flow state) and summarize(trajectory)
 ``fits``         the fits across runs (bubble period, energy, rise velocity, viscosity) and

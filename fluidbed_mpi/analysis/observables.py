@@ -63,6 +63,10 @@ DEAD_E = 1e-3
 #: the issue's part 3 (Fig 4.10's jump at St_c) is to calibrate it.
 BUBBLING_VAR_H = 0.25
 
+#: summarize: the voids (bubbles in 3D, `analysis.voids`) are sought in the last this many
+#: steady-state frames (~5 ms a frame in the thesis cell, ~10 ms in bed3d)
+VOID_FRAMES = 1000
+
 
 # ---------------------------------------------------------------------------------------------
 # The result type and input checks
@@ -814,7 +818,8 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
             raise InputError(f"cannot analyse {str(path)!r}: no mobile spheres")
         # heights above the fixed layer, wrapped into [0, Lz) as the simulation measures H
         z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
-        z = np.mod(tr.read("positions", frames)[:, mobile, 2] - z_ref, scene.box.size[2])
+        P = tr.read("positions", frames)
+        z = np.mod(P[:, mobile, 2] - z_ref, scene.box.size[2])
         U = tr.read("U", frames)
     for name, arr in (("E", E), ("H", H), ("positions", z), ("U", U)):
         _finite(arr, "", name, t, lead=f"cannot analyse {str(path)!r}")
@@ -945,6 +950,16 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
             out[key] = None
             skipped[key] = "dead bed: the velocities are creep and solver noise"
 
+    # voids (analysis.voids): every sphere, the fixed layer one radius above the grid's floor;
+    # the last VOID_FRAMES contiguous steady frames (bubbles are followed frame to frame)
+    from .voids import bubble_statistics
+    sel = np.flatnonzero(steady)[-VOID_FRAMES:]
+    Pv = P[sel].copy()
+    Pv[..., 2] = np.mod(Pv[..., 2] - z_ref + 1.0, scene.box.size[2])
+    vs = attempt("voids", lambda: bubble_statistics(t[sel], Pv, scene.box.size))
+    if vs is not None:
+        out["voids"] = vs
+
     if E_bar is not None and var_H is not None:
         out["flow_state"] = flow_state(E_bar.value, var_H.value, dead_E=dead_E,
                                        bubbling_var_H=bubbling_var_H)
@@ -963,6 +978,15 @@ def flatten_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {}
     for key, v in summary.items():
         if key in ("velocity_histogram", "not_estimated", "warnings", "units", "box"):
+            continue
+        if key == "voids" and isinstance(v, Mapping):
+            # the bubbles as voids (analysis.voids): how often, how many, how big, how fast
+            row["void_fraction_of_frames"] = v["fraction_with_bubbles"]
+            row["void_mean_count"] = v["mean_count"]
+            row["void_radius"] = v["radius_mean"]
+            rv = v.get("rise_velocity")
+            row["void_rise_velocity"], row["void_rise_velocity_err"], row["void_rise_velocity_n"] = (
+                (rv["value"], rv["stderr"], rv["n"]) if rv else (None, None, None))
             continue
         if isinstance(v, Mapping) and "value" in v:
             row[key], row[key + "_err"], row[key + "_n"] = v["value"], v["stderr"], v["n"]
@@ -1012,6 +1036,14 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                          f"{units:<6} {ref}")
         else:
             lines.append(f"{label:<33}{'-':>12}{'':>11}{'':>5}  {units:<6} {ref}")
+    v = s.get("voids")
+    if v:
+        rv = v.get("rise_velocity")
+        lines.append(f"voids:       bubbles in {100 * v['fraction_with_bubbles']:.3g} % of "
+                     f"{v['frames']} frames, {v['mean_count']:.3g} per frame"
+                     + (f", mean radius {v['radius_mean']:.3g} a" if v["radius_mean"] else "")
+                     + f"; {v['tracks']} tracks, rise velocity "
+                     + (f"{rv['value']:.4g} +- {rv['stderr']:.2g} U0" if rv else "-"))
     h = s.get("velocity_histogram")
     if h:
         lines.append(f"P(U_x/sigma): sigma = {h['sigma']:.4g} U0, {len(h['density'])} bins over "
