@@ -101,6 +101,7 @@ def _mat_memory(*mats) -> float:
     """Bytes of these matrices on this rank from PETSc's own count of allocated nonzeros
     (MatGetInfo ``nz_allocated``: 8 bytes a value plus a 4-byte column index per 3x3 block;
     MatGetInfo's ``memory`` field is not filled in by the (S)BAIJ types of PETSc 3.18)."""
+    from petsc4py import PETSc
     tot = 0.0
     for m in mats:
         if m is None:
@@ -110,7 +111,7 @@ def _mat_memory(*mats) -> float:
             if inner is None:
                 continue
             m = inner
-        tot += float(m.getInfo()["nz_allocated"]) * (8.0 + 4.0 / 9.0)
+        tot += float(m.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_allocated"]) * (8.0 + 4.0 / 9.0)
     return tot
 
 
@@ -269,17 +270,30 @@ def predict(rec1: dict, P: int, alpha: float, beta: float, counts: dict) -> dict
     return dict(apply_s=t_apply, solve_s=t_solve, setup_s=rec1["setup_s"] / P)
 
 
+def _ghost_thickness(rho: float, rc: float) -> float:
+    """Effective thickness (a) of the ghost layer on one side of a slab face: a sphere at distance
+    d < rc beyond the face is a ghost if an owned sphere lies within rc of it, i.e. in the ball
+    cap of volume pi (rc - d)^2 (2 rc + d) / 3 (Poisson placement at density rho, excluded volume
+    ignored): integral over d of 1 - exp(-rho V_cap(d))."""
+    import numpy as np
+    d = np.linspace(0.0, rc, 401)
+    cap = np.pi * (rc - d) ** 2 * (2 * rc + d) / 3.0
+    f = 1.0 - np.exp(-rho * cap)
+    return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(d)))
+
+
 def analytic_counts(N: int, L, rc_lub: float, rc_real: float, grid, support: int, P: int,
-                    fixed_layer: int = 0) -> dict:
+                    itemsize: int = 8) -> dict:
     """Per-apply counts of A on P ranks for a homogeneous 3-D system (no positions needed):
     the slab rules of `comm_volume` in closed form (max over ranks ~ the mean for a uniform bed).
 
-    Pair operators (R_lub to rc_lub, full storage; M_real to rc_real, upper triangle): a slab of
-    width w = Lx / P needs the spheres within rc of it, rho Ly Lz min(2 rc, Lx - w), from
-    min(P - 1, 2 ceil(rc / w)) ranks, and sends as many.  Slab FFT: 2 x 3 components x 16 B x Mh
-    x 2 (M0 M1 / P)(1 - 1/P) per rank (sent + received; needs P <= min(M0, M1)).  Ghost planes:
-    (P0 + 1) planes per side beyond the rank's own, M1 M2 x 3 values each, in fold and unfold,
-    sent and received.
+    Pair operators (R_lub to rc_lub, M_real to rc_real): a slab of width w = Lx / P needs the
+    spheres in a layer of effective thickness t(rc) (`_ghost_thickness`) on each side, rho Ly Lz
+    min(2 t, Lx - w), from min(P - 1, 2 ceil(rc / w)) ranks, and sends as many (24 B a block).
+    Slab FFT: 2 x 3 components x 2 itemsize x Mh x 2 (M0 M1 / P)(1 - 1/P) per rank (sent +
+    received; needs P <= min(M0, M1)).  Ghost planes: P0 + 1 planes of the window range beyond
+    the rank's own, M1 M2 x 3 values each, out in the fold and back in the unfold, for its own
+    range and its neighbours': 4 (P0 + 1) planes sent + received.
     """
     Lx, Ly, Lz = (float(v) for v in L)
     rho = N / (Lx * Ly * Lz)
@@ -288,23 +302,37 @@ def analytic_counts(N: int, L, rc_lub: float, rc_real: float, grid, support: int
     m = 0.0
     if P > 1:
         for rc in (rc_lub, rc_real):
-            blocks = rho * Ly * Lz * min(2 * rc, Lx - w)
+            blocks = rho * Ly * Lz * min(2 * _ghost_thickness(rho, rc), Lx - w)
             B += 2 * 24 * blocks
             m += 2 * min(P - 1, 2 * math.ceil(rc / w))
         M0, M1, M2 = (int(v) for v in grid)
         Mh = M2 // 2 + 1
-        B += 2 * 3 * 16 * Mh * 2 * (M0 * M1 / P) * (1 - 1 / P)
+        B += 2 * 3 * 2 * itemsize * Mh * 2 * (M0 * M1 / P) * (1 - 1 / P)
         m += 2 * 6 * min(P - 1, M1)
-        planes = min(2 * (support + 1), M0 * (1 - 1 / P))
-        B += 4 * planes * M1 * M2 * 3 * 8
-        m += 4 * min(P - 1, 2 * math.ceil((support + 1) / max(M0 / P, 1e-9)))
+        planes = min(support + 1, M0 * (1 - 1 / P))
+        B += 4 * planes * M1 * M2 * 3 * itemsize
+        m += 4 * min(P - 1, 2 * math.ceil((support + 1) / 2 / max(M0 / P, 1e-9)))
     return dict(struct_bytes=B, struct_messages=m, fft_slab=bool(P <= min(grid[0], grid[1])))
+
+
+def _params_3d(N: int):
+    """Box (3,) and the far-field parameters the solver takes for the phi = 0.3 suspension."""
+    from fluidbed_mpi.farfield.parameters import choose_parameters
+    from fluidbed_mpi.solver.terminal import derived_tolerances
+    L = (N * 4 * math.pi / 3 / 0.3) ** (1 / 3)
+    p = choose_parameters((L, L, L), N, derived_tolerances(1e-4)[0])
+    return (L, L, L), p
+
+
+def _counts_3d(N: int, P: int) -> dict:
+    from fluidbed_mpi.solver.settings import DEFAULT_LUB_CUTOFF
+    L, p = _params_3d(N)
+    return analytic_counts(N, L, DEFAULT_LUB_CUTOFF, p.real_cutoff, p.grid, int(max(p.support_axes)), P,
+                           4 if p.precision == "single" else 8)
 
 
 def print_predictions(recs, args):
     """Model predictions for 64-1024 ranks from the largest measured 3-D case's 1-rank record."""
-    from fluidbed_mpi.farfield.parameters import choose_parameters
-    from fluidbed_mpi.solver.settings import DEFAULT_LUB_CUTOFF
     base = [r for r in recs if r["case"].startswith("3d") and r["ranks"] == 1]
     if not base:
         return
@@ -316,14 +344,11 @@ def print_predictions(recs, args):
           "solve s | set-up s | parallel eff. (solve) | slab FFT possible? |")
     print("|---|---|---|---|---|---|---|---|---|")
     for N in (100000, 1000000):
-        L = (N * 4 * math.pi / 3 / 0.3) ** (1 / 3)
-        p = choose_parameters((L, L, L), N, 1e-4 * 0.1)
         scale = N / b["N"]
         r1 = dict(b, apply_s=b["apply_s"] * scale, solve_s=b["solve_s"] * scale,
                   setup_s=b["setup_s"] * scale)
         for P in args.predict_ranks:
-            c = analytic_counts(N, (L, L, L), DEFAULT_LUB_CUTOFF, p.real_cutoff, p.grid,
-                                int(max(p.support_axes)), P)
+            c = _counts_3d(N, P)
             m = predict(r1, P, args.alpha, args.beta, c)
             ideal = r1["solve_s"] / P
             comm_ms = 1e3 * (c["struct_messages"] * args.alpha + c["struct_bytes"] / args.beta)
@@ -338,17 +363,11 @@ def print_count_check(recs):
     rows = [r for r in recs if r["ranks"] > 1 and r["case"].startswith("3d")]
     if not rows:
         return
-    from fluidbed_mpi.farfield.parameters import choose_parameters
-    from fluidbed_mpi.solver.settings import DEFAULT_LUB_CUTOFF
     print("\n### Closed-form counts (used for the predictions) against the structural counts\n")
     print("| case | ranks | structural bytes | closed form bytes | ratio |")
     print("|---|---|---|---|---|")
     for r in rows:
-        N = int(r["case"][2:])
-        L = (N * 4 * math.pi / 3 / 0.3) ** (1 / 3)
-        p = choose_parameters((L, L, L), N, 1e-4 * 0.1)
-        c = analytic_counts(N, (L, L, L), DEFAULT_LUB_CUTOFF, p.real_cutoff, p.grid,
-                            int(max(p.support_axes)), r["ranks"])
+        c = _counts_3d(int(r["case"][2:]), r["ranks"])
         print(f"| {r['case']} | {r['ranks']} | {r['struct_bytes']} | {c['struct_bytes']:.0f} | "
               f"{c['struct_bytes'] / max(r['struct_bytes'], 1):.2f} |")
 
@@ -414,7 +433,7 @@ def print_tables(recs, args):
     steps = [r for r in recs if "step_s" in r]
     if steps:
         print("\n### Dynamics step (scene with random placement; exp2ab)\n")
-        print("| case | N | ranks | s/step | solves/step | its/solve | eff. | peak RSS MB/rank |")
+        print("| case | N | ranks | s/step | solves/step | its/solve (outer) | eff. | peak RSS MB/rank |")
         print("|---|---|---|---|---|---|---|---|")
         for r in steps:
             base = by.get((r["case"], 1))
