@@ -2,7 +2,7 @@
 
 The near-field preconditioner K = (I + c R_lub) P_m - c_f P_f of the mobility form
 
-    A = P_m + M_inf B,    B = R_lub P_m - P_f        (solver/terminal.py)
+    A = P_m + M_inf B,    B = R_lub P_m - P_f        (solver/operators.py)
 
 replaces M_inf by a constant.  That is right for the stiff near-contact modes, wrong for the
 long waves: on a force field of wave vector k, M_inf acts as the Oseen-RPY multiplier
@@ -39,6 +39,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..profiling import event, profiled
+from .preconditioners.near_field import pc_text
 
 #: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube).  Measured
 #: (session 6, N = 1e5, phi 0.3, tol 1e-4, 2 ranks, /tmp timeline of one solve, runs
@@ -400,6 +401,16 @@ class LongWaveCorrection:
         t = self.mpi.allreduce(modes_dot(self.WT, y.getArray(readonly=True)))
         with y as ya:                            # the context restores y (its state changes)
             subtract_modes(self.ZT, self.Einv @ t, ya)
+
+    def view(self, pc, viewer):
+        viewer.printfASCII(f"long-wave correction K_2^-1 = K^-1 - Z E^-1 W^T K^-1 (Woodbury): "
+                           f"n2 = {self.n2:g}, {self.n_modes} modes, Z and W in "
+                           f"{self.storage.name}; K^-1:\n")
+        self.near_pc.view(viewer)
+
+    def describe(self) -> str:
+        """For the solver's describe(): "long-wave correction of <K^-1's PC>"."""
+        return "long-wave correction of " + pc_text(self.near_pc)
 
     def destroy(self, pc=None):
         self.ZT = self.Q = self.WT = self.Einv = None
