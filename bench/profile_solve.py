@@ -27,6 +27,7 @@ from petsc4py import PETSc      # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_solve import cubic_box, near_contact_configuration   # noqa: E402
+from fluidbed_mpi.solver.preconditioners.near_field import describe_pc  # noqa: E402
 from fluidbed_mpi.solver.terminal import TerminalVelocitySolver  # noqa: E402
 
 
@@ -90,9 +91,9 @@ def main():
         rows.append((f"M_inf {name}: total apply (x{n} in the solve)", best(lambda: far.mat.mult(x1, y1))))
     if s.rlub is not None:
         rows.append(("R_lub mult", best(lambda: s.rlub.mult(x1, y1))))
-    ksp = s.inner if s.two_level else s.ksp
+    ksp = s.two_level_pc.ksp if s.two_level else s.ksp
     pc = ksp.getPC()
-    rows.append((f"near-field PC apply ({pc.getType()})", best(lambda: pc.apply(x1, y1))))
+    rows.append((f"near-field PC apply ({describe_pc(pc)})", best(lambda: pc.apply(x1, y1))))
     if s.long_wave is not None:
         lw = s.long_wave
         rows.append(("  of which K^-1 alone", best(lambda: lw.near_pc.apply(x1, y1))))

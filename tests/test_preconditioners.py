@@ -137,7 +137,7 @@ def test_long_wave_correction_is_the_woodbury_inverse():
         lw = s.long_wave
         assert lw is not None and lw.n_modes == 64
         K = _dense(s.pcmat.mult, 3 * n)
-        B = _dense(s._b_mult, 3 * n)
+        B = _dense(s.mobility.b_mult, 3 * n)
         K2 = K + lw.Q @ np.diag(lw.s) @ lw.Q.T @ B
         r = np.random.default_rng(1).normal(size=3 * n)
         rv = PETSc.Vec().createSeq(3 * n)
@@ -177,7 +177,7 @@ def test_modes_times_lubrication_rows_equals_the_column_products():
         lw = s.long_wave
         assert lw is not None and s._rlub_rows is not None
         u, v = s.layout.create_vec(), s.layout.create_vec()
-        ref = apply_to_columns(s._bt_mult, lw.Q, u, v)
+        ref = apply_to_columns(s.mobility.bt_mult, lw.Q, u, v)
         got = s._bt_modes(lw.Q)
         assert s._rlub_rows is None                      # the rows are dropped once used
         assert got.shape == ref.shape == lw.Q.shape
@@ -260,28 +260,30 @@ def test_two_level_same_on_one_and_all_ranks():
 
 
 def test_auto_choice_at_large_n():
-    # the policy of "auto" at the sizes a test cannot afford to build: the choice method alone,
-    # on a solver shell with the attributes it reads (a 1e5-sphere solver takes ~30 s)
+    # the policy of "auto" at the sizes a test cannot afford to build: the choice function
+    # alone (a 1e5-sphere solver takes ~30 s)
+    from fluidbed_mpi.solver import SolverSettings
     from fluidbed_mpi.solver.terminal import (LONG_WAVE_MIN_N, LONG_WAVE_MODES, TWO_LEVEL_MIN_N,
-                                               derived_tolerances)
+                                               choose_preconditioner, derived_tolerances)
     box = Box((100.0,) * 3)
+    far_tol, _ = derived_tolerances(1e-4)
+
+    def choose(n, **kw):
+        return choose_preconditioner(SolverSettings(tol=1e-4, **kw), n, box, far_tol=far_tol,
+                                     lubrication=True)
+
     for n, two_level, lw in [(TWO_LEVEL_MIN_N - 1, False, 0.0), (TWO_LEVEL_MIN_N, True, 0.0),
                              (LONG_WAVE_MIN_N - 1, True, 0.0),
                              (LONG_WAVE_MIN_N, True, float(LONG_WAVE_MODES))]:
-        shell = TerminalVelocitySolver.__new__(TerminalVelocitySolver)
-        shell.formulation, shell.lubrication, shell.ksp_prefix = "mobility", True, "fb_"
-        shell.far_tol, _ = derived_tolerances(1e-4)
-        shell._ewald_overrides = {}
-        shell._choose_preconditioner("auto", None, None, n, box)
-        assert (shell.two_level, shell.long_wave_modes) == (two_level, lw), n
+        on, _, n2, inner_params = choose(n)
+        assert (on, n2) == (two_level, lw), n
         if two_level:                    # the rough inner far field runs in single precision
-            assert shell.inner_params.precision == "single"
+            assert inner_params.precision == "single"
     with options(fb_two_level=0):      # K alone keeps the correction at large N
-        shell._choose_preconditioner("auto", None, None, LONG_WAVE_MIN_N, box)
-        assert (shell.two_level, shell.long_wave_modes) == (False, float(LONG_WAVE_MODES))
-    shell._ewald_overrides = {"precision": "double"}     # a precision set by hand reaches it too
-    shell._choose_preconditioner("auto", None, None, LONG_WAVE_MIN_N, box)
-    assert shell.inner_params.precision == "double"
+        on, _, n2, _ = choose(LONG_WAVE_MIN_N)
+        assert (on, n2) == (False, float(LONG_WAVE_MODES))
+    # a precision set by hand reaches the inner far field too
+    assert choose(LONG_WAVE_MIN_N, ewald_overrides={"precision": "double"})[3].precision == "double"
 
 
 def test_auto_choice_and_bad_values():

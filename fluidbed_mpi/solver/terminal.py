@@ -64,7 +64,7 @@ from .settings import METHODS, SolverSettings
 from .short_range import assemble_short_range
 
 __all__ = ["TerminalVelocitySolver", "terminal_velocity", "dense_terminal_velocity",
-           "derived_tolerances"]
+           "derived_tolerances", "choose_preconditioner"]
 # re-exported (their home modules above), so `from fluidbed_mpi.solver.terminal import X` works
 _REEXPORTED = (DEFAULT_LUB_CUTOFF, LONG_WAVE_MODES, EXACT_PC_MAX_N, PC_FIXED_SCALE, PC_LUB_CUTOFF,
                PC_MOBILITY_SCALE, INNER_FAR_TOL, INNER_MAX_IT, INNER_RTOL, TWO_LEVEL_MIN_N,
@@ -96,6 +96,48 @@ def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[flo
     ``solver_tol`` (if > 0) replaces the derived Krylov tolerance."""
     far = max(1e-12, FAR_TOL_FACTOR * float(tol))
     return far, (float(solver_tol) if solver_tol else SOLVER_TOL_FACTOR * float(tol))
+
+
+def choose_preconditioner(settings: SolverSettings, n_global: int, box: Box, *, far_tol: float,
+                          lubrication: bool):
+    """The preconditioner a solve of ``n_global`` spheres uses: (two_level, inner_far_tol,
+    long_wave_modes, inner_params) -- the two-level solve or K alone, the inner far field's
+    tolerance (None without two-level) and Ewald parameters, and n2 of the long-wave correction
+    (0.0: off).  From the settings ("auto": two-level from TWO_LEVEL_MIN_N spheres, where the
+    inner far field is cheaper than the accurate one at ``far_tol``; the correction from
+    LONG_WAVE_MIN_N); ``-<prefix>two_level 0|1``, ``-<prefix>inner_far_tol`` and
+    ``-<prefix>pc_long_wave_modes`` override them.  ``lubrication``: R_lub is in the solve."""
+    st = settings
+    mobility = st.formulation == "mobility"
+    opts = PETSc.Options(st.prefix)
+    t = INNER_FAR_TOL if st.inner_far_tol is None else float(st.inner_far_tol)
+    t = opts.getReal("inner_far_tol", t)
+    if not (np.isfinite(t) and 1e-12 <= t <= MAX_TOL):
+        raise InputError(f"inner_far_tol = {t}: must be in [1e-12, {MAX_TOL}]")
+    if st.preconditioner == "auto":
+        # the cheap operator must be cheaper: looser than the accurate one
+        on = mobility and lubrication and t > far_tol and n_global >= TWO_LEVEL_MIN_N
+    else:
+        on = st.preconditioner == "two_level"
+    if opts.hasName("two_level"):
+        on = opts.getBool("two_level")
+    if on and not (mobility and lubrication):
+        raise InputError("preconditioner = 'two_level' needs formulation = 'mobility' and "
+                         "lubrication (hydrodynamics 'full')")
+    n2 = st.long_wave_modes
+    if n2 is None:
+        n2 = LONG_WAVE_MODES if (n_global >= LONG_WAVE_MIN_N and mobility) else 0
+    n2 = opts.getReal("pc_long_wave_modes", n2)
+    if not (np.isfinite(n2) and n2 >= 0):
+        raise InputError(f"long_wave_modes = {n2}: must be >= 0 (0: off)")
+    if n2 > 0 and not mobility:
+        raise InputError("long_wave_modes > 0 needs formulation = 'mobility'")
+    # the inner far field is derived from its own tolerance; a precision set by hand applies
+    # to it too
+    inner_params = (choose_parameters(box.L, n_global, max(t, far_tol),
+                                      precision=st.ewald_overrides.get("precision"))
+                    if on else None)
+    return bool(on), (t if on else None), float(n2), inner_params
 
 
 class TerminalVelocitySolver:
@@ -183,7 +225,9 @@ class TerminalVelocitySolver:
             self._info = self._static_info()
             return
         self.params = choose_parameters(box.L, N, self.far_tol, **st.ewald_overrides)
-        self._choose_preconditioner(N, box)
+        (self.two_level, self.inner_far_tol, self.long_wave_modes,
+         self.inner_params) = choose_preconditioner(st, N, box, far_tol=self.far_tol,
+                                                    lubrication=self.lubrication)
         self.pc_scales = near_field_scales(self.prefix, st.formulation)
         # P_m, P_f as vectors (kept by `update`, refilled in place when the order changes)
         self.mask_f, self.mask_m = lay.create_vec(), lay.create_vec()
@@ -460,49 +504,6 @@ class TerminalVelocitySolver:
                 far._own_recip = True
             else:
                 r.destroy()
-
-    def _choose_preconditioner(self, N, box):
-        """Near-field K alone, or the two-level preconditioner, and the long-wave modes (sets
-        ``two_level``, ``inner_far_tol``, ``inner_params``, ``long_wave_modes``) from the
-        settings; ``-fb_two_level 0|1``, ``-fb_inner_far_tol`` and ``-fb_pc_long_wave_modes``
-        override them."""
-        st = self.settings
-        preconditioner, inner_far_tol, long_wave_modes = (st.preconditioner, st.inner_far_tol,
-                                                          st.long_wave_modes)
-        opts = PETSc.Options(self.prefix)
-        t = INNER_FAR_TOL if inner_far_tol is None else float(inner_far_tol)
-        t = opts.getReal("inner_far_tol", t)
-        if not (np.isfinite(t) and 1e-12 <= t <= MAX_TOL):
-            raise InputError(f"inner_far_tol = {t}: must be in [1e-12, {MAX_TOL}]")
-        # the cheap operator must be cheaper: looser than the accurate one
-        useful = (st.formulation == "mobility" and self.lubrication and t > self.far_tol)
-        if preconditioner == "auto":
-            on = useful and N >= TWO_LEVEL_MIN_N
-        else:
-            on = preconditioner == "two_level"
-        if opts.hasName("two_level"):
-            on = opts.getBool("two_level")
-        if on and not (st.formulation == "mobility" and self.lubrication):
-            raise InputError("preconditioner = 'two_level' needs formulation = 'mobility' and "
-                             "lubrication (hydrodynamics 'full')")
-        self.two_level = bool(on)
-        self.inner_far_tol = t if on else None
-        n2 = long_wave_modes
-        if n2 is None:
-            # on by default from LONG_WAVE_MIN_N spheres, with K alone and in the two-level
-            # solve (measured there: see LONG_WAVE_MIN_N)
-            n2 = LONG_WAVE_MODES if (N >= LONG_WAVE_MIN_N and st.formulation == "mobility") else 0
-        n2 = opts.getReal("pc_long_wave_modes", n2)
-        if not (np.isfinite(n2) and n2 >= 0):
-            raise InputError(f"long_wave_modes = {n2}: must be >= 0 (0: off)")
-        if n2 > 0 and st.formulation != "mobility":
-            raise InputError("long_wave_modes > 0 needs formulation = 'mobility'")
-        self.long_wave_modes = float(n2)
-        # the inner far field is derived from its own tolerance; a precision set by hand
-        # applies to it too
-        self.inner_params = (choose_parameters(box.L, N, max(t, self.far_tol),
-                                               precision=st.ewald_overrides.get("precision"))
-                             if on else None)
 
     def _bt_modes(self, Q):
         """B^T Q = P_m R_lub Q - P_f Q for the long-wave modes Q (3 n_local, n_c), row-major:
