@@ -47,7 +47,9 @@ SETTLE_VERSION = 3
 #: (paths relative to the package folder fluidbed_mpi/)
 _SETTLE_CODE = ("dynamics/settling.py", "dynamics/placement.py", "dynamics/packing.py",
                 "dynamics/collisions.py", "dynamics/simulation.py", "dynamics/integrator.py",
-                "nearfield/lubrication.py", "nearfield/two_sphere.py", "solver/terminal.py")
+                "nearfield/lubrication.py", "nearfield/two_sphere.py", "solver/terminal.py",
+                "solver/operators.py", "solver/recovery.py", "solver/dense.py",
+                "solver/preconditioners/near_field.py", "solver/preconditioners/two_level.py")
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)
 SETTLE_MIN_TOL = 1e-3
