@@ -19,12 +19,14 @@ FBSolverSetUp       ``TerminalVelocitySolver.__init__`` and ``.update``: one con
                     positions, R_lub, K, the KSPs (one per solve, every sub-step)
 FBSolve             ``TerminalVelocitySolver.solve``: right-hand side, the Krylov solve(s)
                     (``KSPSolve``), the recovery ladder, the answer's true residual
-FBRecovery          the recovery ladder of one solve (``_solve_mobility``: refine, zero guess,
-                    exact_pc, dense rungs), counted only when a solve missed its target
+FBRecovery          the recovery ladder of one solve (``solver.recovery.RecoveryLadder.solve``:
+                    refine, zero guess, exact_pc, dense rungs), counted only when a solve
+                    missed its target
 FBNearPCSetUp       the near-field preconditioner K: its matrix
-                    (``_near_field_preconditioner_matrix``) and the KSP set-up with the ASM
-                    subdomain factorisation (``_set_up``: ``MatLUFactorNum``, or ILU above
-                    1000 spheres), also K's set-up inside the long-wave correction
+                    (``solver.preconditioners.near_field.assemble_near_field_matrix``) and the
+                    KSP set-up with the ASM subdomain factorisation (``RecoveryLadder._set_up``:
+                    ``MatLUFactorNum``, or ILU above 1000 spheres), also K's set-up inside the
+                    long-wave correction
 FBPairSearch        ``geometry.image_pairs`` and ``image_pair_counts``: the compiled cell-list
                     searches (operators' neighbour lists, and inside FBCollide / FBOverlapProj);
                     the search of ``short_range.assemble_short_range`` (up to 2000 spheres)

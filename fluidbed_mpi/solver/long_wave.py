@@ -41,11 +41,8 @@ from ..errors import InputError
 from ..profiling import event, profiled
 from .preconditioners.near_field import pc_text
 
-#: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube).  Measured
-#: (session 6, N = 1e5, phi 0.3, tol 1e-4, 2 ranks, /tmp timeline of one solve, runs
-#: interleaved): two-level 5 (36) iterations, 8.8-9.2 s over 5 runs at n2 = 3, 5 (35) 9.2-10.9 s
-#: at n2 = 4 (64 columns), 5 (41) 8.9-10.1 s at n2 = 2; K alone 31 / 30 iterations, 18.1 / 19.4 s
-#: at n2 = 3 / 4
+#: default n2: the modes of wave length >= L_max / sqrt(3) (52 columns in a cube): the fastest
+#: N = 1e5 solve of n2 = 2, 3, 4 (docs/solver_benchmarks.md §9a)
 LONG_WAVE_MODES = 3
 
 
