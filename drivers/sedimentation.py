@@ -76,8 +76,8 @@ HASIMOTO = 2.837297
 #: large-r limit of r^4 (X + 2Y)_lub (pair sum of R_lub, 15/4 + 2 * 3/4) and of -r^4 f4
 #: (the (3.79) fourth-term integrand of the model); used for the tails of the pair integrals
 TAIL_R4 = 21.0 / 4.0
-#: cut-off used by the packed-bed mode by default (the thesis scenes' value)
-PACKED_LUB_CUTOFFS = (6.0, 10.0, 14.0)
+#: cut-offs of the packed-bed mode by default (10: the thesis scenes'; 6, 12: the table's pair)
+PACKED_LUB_CUTOFFS = (6.0, 10.0, 12.0)
 
 
 def theory(phi: float) -> dict:
@@ -320,8 +320,9 @@ def packed_bed(x, box, fixed, *, lub_cutoffs=PACKED_LUB_CUTOFFS, tol: float = 1e
                say=lambda *a, **k: None) -> list:
     """Full-SD estimates for one settled configuration, per lubrication cut-off (list of dicts):
 
-    free:   <U>/U0 with every sphere mobile (the fixed layer too) and F = -e_z, no inflow: the
-            hindered settling velocity of the packed configuration (zero-volume-flux frame)
+    free:   <U>/U0 of the mobile spheres alone (the fixed layer removed; bed3d's touching
+            sheet would put pairs at contact) with F = -e_z, no inflow: the hindered settling
+            velocity of the packed configuration (zero-volume-flux frame)
     v0, w:  with the fixed layer held at rest, -<V_z> of the mobile spheres under gravity
             (u_inf = 0), and <V_z> under a unit inflow u_inf = e_z without gravity (F = 0);
     u_star: v0 / w, the inflow at which the mean velocity of the mobile spheres vanishes
@@ -332,8 +333,8 @@ def packed_bed(x, box, fixed, *, lub_cutoffs=PACKED_LUB_CUTOFFS, tol: float = 1e
     for rc in lub_cutoffs:
         t0 = time.perf_counter()
         row = dict(lub_cutoff=float(rc), tol=tol)
-        row["free"] = mean_settling_velocity(x, box, hydrodynamics="full", tol=tol, lub_cutoff=rc,
-                                             comm=comm)
+        row["free"] = mean_settling_velocity(x[~fixed], box, hydrodynamics="full", tol=tol,
+                                             lub_cutoff=rc, comm=comm)
         if fixed.any():
             nm = int((~fixed).sum())
             row["v0"] = mean_settling_velocity(x, box, hydrodynamics="full", tol=tol,
@@ -348,6 +349,19 @@ def packed_bed(x, box, fixed, *, lub_cutoffs=PACKED_LUB_CUTOFFS, tol: float = 1e
             "   held layer: v0 = %.5f, w = %.4f, u* = %.4f" % (row["v0"], row["w"], row["u_star"]),
             row["wall_s"]), flush=True)
         out.append(row)
+    if len(out) >= 2:
+        # the 1/r_c extrapolation from the last two cut-offs, as in the table
+        a, b = out[-2], out[-1]
+        row = dict(lub_cutoff="inf", tol=tol)
+        for k in ("free", "v0", "w"):
+            if k in b:
+                row[k] = float(extrapolate_cutoff(a[k], b[k], a["lub_cutoff"], b["lub_cutoff"]))
+        if "v0" in row:
+            row["u_star"] = row["v0"] / row["w"]
+        say("   r_c -> inf (from %g, %g): free %.5f%s" % (
+            a["lub_cutoff"], b["lub_cutoff"], row["free"],
+            "" if "v0" not in row else ", u* = %.4f" % row["u_star"]), flush=True)
+        out.append(row)
     return out
 
 
@@ -355,44 +369,66 @@ def _packed_bed_main(args, comm, say) -> dict:
     from fluidbed_mpi.dynamics.placement import placed_positions
     here = os.path.dirname(os.path.abspath(__file__))
     root = os.path.dirname(here)
-    cuts = args.lub_cutoff or list(PACKED_LUB_CUTOFFS)
+    cuts = sorted(args.lub_cutoff) if args.lub_cutoff else list(PACKED_LUB_CUTOFFS)
     res = dict(tol=args.tol, ranks=comm.getSize(), lub_cutoffs=cuts, beds=[])
     # 1. the settled thesis cell (quasi-2D monolayer, Ly = 2: each sphere touches its y-image)
-    d = np.load(os.path.join(root, "tests", "data", "settled_thesis_cell.npz"))
-    box = tuple(fb.load_scene("thesis_cell").box.size)
-    beds = [("thesis_cell", d["x"], box, d["fixed"], "tests/data/settled_thesis_cell.npz")]
+    beds = []
+    if "thesis_cell" in args.packed_beds:
+        d = np.load(os.path.join(root, "tests", "data", "settled_thesis_cell.npz"))
+        box = tuple(fb.load_scene("thesis_cell").box.size)
+        beds.append(("thesis_cell", d["x"], box, d["fixed"], "tests/data/settled_thesis_cell.npz"))
+    # 1b. the thesis cell as the current code settles it (scene thesis_cell, 500 settling steps:
+    #     the start of the u_inf-line runs of docs/results/README.md; mobile centres only)
+    if "thesis_cell_settled" in args.packed_beds:
+        sc = fb.load_scene("thesis_cell")
+        xm = np.load(os.path.join(root, "docs", "results", "sedimentation_thesis_cell_settled.npz"))["positions"]
+        xt, ft = placed_positions(sc, xm)
+        beds.append(("thesis_cell_settled", xt, tuple(sc.box.size), ft,
+                     "docs/results/sedimentation_thesis_cell_settled.npz"))
     # 2. the settled 3D bed (scene bed3d: 1000 mobile above a touching 10 x 10 fixed sheet)
-    sc = fb.load_scene("bed3d")
-    xm = np.load(os.path.join(root, "docs", "results", "sedimentation_bed3d_settled.npz"))["positions"]
-    x3, f3 = placed_positions(sc, xm)
-    beds.append(("bed3d", x3, tuple(sc.box.size), f3, "docs/results/sedimentation_bed3d_settled.npz"))
+    if "bed3d" in args.packed_beds:
+        sc = fb.load_scene("bed3d")
+        xm = np.load(os.path.join(root, "docs", "results", "sedimentation_bed3d_settled.npz"))["positions"]
+        x3, f3 = placed_positions(sc, xm)
+        beds.append(("bed3d", x3, tuple(sc.box.size), f3, "docs/results/sedimentation_bed3d_settled.npz"))
     for name, x, b, fixed, src in beds:
         vf = bed_volume_fraction(x, b, fixed)
         say(f"# {name}: {x.shape[0]} spheres ({int(fixed.sum())} fixed), box {b}, from {src}; "
-            f"interior phi = {vf['phi']:.3f} (area fraction {vf['area_fraction']:.3f}), "
-            f"(3.101) there {theory(vf['phi'])['hayakawa_ichiki_3.101']:.4f}", flush=True)
+            f"interior phi = {vf['phi']:.3f}"
+            + (f" (area fraction {vf['area_fraction']:.3f})" if b[1] <= 2.0 else "")
+            + f", (3.101) there {theory(vf['phi'])['hayakawa_ichiki_3.101']:.4f}", flush=True)
         rows = packed_bed(x, b, fixed, lub_cutoffs=cuts, tol=args.tol, comm=comm, say=say)
         res["beds"].append(dict(name=name, source=src, n=int(x.shape[0]), n_fixed=int(fixed.sum()),
                                 box=list(b), volume_fraction=vf,
                                 theory=theory(vf["phi"]), rows=rows))
-    # 3. dense periodic random hard-sphere packings (the generator's densest working phi)
-    for phi in args.packed_phi:
-        n = args.n[0]
-        L = box_side(n, phi)
-        say(f"# periodic random hard spheres, phi = {phi}, N = {n}, {args.samples[0]} configurations",
-            flush=True)
+    # 3. dense periodic packings, no fixed spheres: 3D random hard spheres at the generator's
+    #    densest working phi (N = --n[0]), and quasi-2D hard disks in the thesis cell's
+    #    cross-section (34 x 2, 256 spheres, Lz from the area fraction eta; phi = 2 eta / 3)
+    dense = []
+    if "random" in args.packed_beds:
+        dense += [(f"random_phi{phi:g}", phi, args.n[0], (box_side(args.n[0], phi),) * 3, False)
+                  for phi in args.packed_phi]
+    if "q2d" in args.packed_beds:
+        dense += [(f"quasi2d_eta{eta:g}", 2.0 * eta / 3.0, 256, (34.0, 2.0, 256 * np.pi / (34.0 * eta)),
+                   True) for eta in args.packed_eta]
+    for name, phi, n, b, q2d in dense:
+        say(f"# {name}: periodic, phi = {phi:.4f}, N = {n}, box {tuple(round(v, 3) for v in b)}, "
+            f"{args.samples[0]} configurations", flush=True)
         vals = {rc: [] for rc in cuts}
         t0 = time.perf_counter()
         for s in range(args.samples[0]):
-            x = fb.random_hard_spheres(n, L, seed=args.seed + 1000 * s + int(phi * 1e4))
+            x = fb.random_hard_spheres(n, b, seed=args.seed + 1000 * s + int(phi * 1e4), quasi2d=q2d)
             for rc in cuts:
-                vals[rc].append(mean_settling_velocity(x, L, hydrodynamics="full", tol=args.tol,
+                vals[rc].append(mean_settling_velocity(x, b, hydrodynamics="full", tol=args.tol,
                                                        lub_cutoff=rc, comm=comm))
         rows = [dict(lub_cutoff=float(rc), **_stats(vals[rc])) for rc in cuts]
+        if len(cuts) >= 2:
+            rows.append(dict(lub_cutoff="inf", **_stats(extrapolate_cutoff(
+                vals[cuts[-2]], vals[cuts[-1]], cuts[-2], cuts[-1]))))
         for r in rows:
-            say(f"   r_c = {r['lub_cutoff']:5.1f}  <U>/U0 = {r['mean']:.5f} +- {r['stderr']:.5f}")
-        res["beds"].append(dict(name=f"random_phi{phi:g}", n=n, box=[L, L, L], volume_fraction=
-                                dict(phi=phi), theory=theory(phi), rows=rows,
+            say(f"   r_c = {r['lub_cutoff']!s:>5}  <U>/U0 = {r['mean']:.5f} +- {r['stderr']:.5f}")
+        res["beds"].append(dict(name=name, n=n, box=list(b), quasi2d=q2d,
+                                volume_fraction=dict(phi=phi), theory=theory(phi), rows=rows,
                                 wall_s=time.perf_counter() - t0))
     return res
 
@@ -424,9 +460,15 @@ def main(argv=None) -> int:
                     help="random_hard_spheres start (random + --mc-sweeps 0: the old clustered placement)")
     ap.add_argument("--packed-bed", action="store_true",
                     help="the packed-bed estimates (thesis sec. 5.2) instead of the table; uses "
-                         "--lub-cutoff (default 6 10 14), --tol, --packed-phi with --n[0], --samples[0]")
+                         "--lub-cutoff (default 6 10 12; the last two extrapolated), --tol, --packed-phi with --n[0], --samples[0]")
     ap.add_argument("--packed-phi", type=float, nargs="*", default=[0.55, 0.575],
                     help="--packed-bed: volume fractions of the dense periodic random packings")
+    ap.add_argument("--packed-eta", type=float, nargs="*", default=[0.80, 0.85],
+                    help="--packed-bed: area fractions of the dense quasi-2D disk packings")
+    ap.add_argument("--packed-beds", nargs="+",
+                    default=["thesis_cell", "thesis_cell_settled", "bed3d", "random", "q2d"],
+                    choices=["thesis_cell", "thesis_cell_settled", "bed3d", "random", "q2d"],
+                    help="--packed-bed: which configurations")
     ap.add_argument("--out", default="out/sedimentation.json")
     ap.add_argument("--csv", default=None, help="also write the table as CSV (rank 0)")
     ap.add_argument("--fit-csv", default=None,
