@@ -146,3 +146,27 @@ def test_bad_input_names_the_field():
         sed.mean_settling_velocity(x, 10.0, fixed=np.array([True, False]))
     with pytest.raises(InputError, match="lub_cutoff"):
         sed.pair_integrals(0.1, 1.5)
+
+
+@pytest.mark.mpi
+def test_packed_bed_onset_stops_the_mean_motion():
+    """`packed_bed`'s u* = v0 / w from two solves (V is linear in F and u_inf): a third solve
+    with gravity and u_inf = u* must give a zero mean velocity of the mobile spheres.  Small
+    bed: 8 mobile spheres above 2 fixed ones, the pair at gap 0.05 and the fixed ones close."""
+    L = 9.0
+    x = np.array([[1.0, 1.0, 1.0], [5.0, 1.0, 1.0],                  # fixed
+                  [1.0, 1.0, 3.05], [3.1, 1.2, 3.0], [5.2, 1.0, 3.1], [7.3, 1.1, 2.9],
+                  [2.0, 5.0, 5.0], [4.05, 5.0, 5.0], [6.5, 6.0, 6.5], [2.5, 7.0, 7.5]])
+    fixed = np.zeros(len(x), bool)
+    fixed[:2] = True
+    assert _min_image_distances(x, L).min() >= 2.04
+    tol = 1e-6
+    row = sed.packed_bed(x, L, fixed, lub_cutoffs=(6.0,), tol=tol)[0]
+    assert row["w"] > 0 and row["v0"] > 0
+    u = sed.mean_settling_velocity(x, L, hydrodynamics="full", tol=tol, lub_cutoff=6.0, fixed=fixed,
+                                   u_inf=(0.0, 0.0, row["u_star"]))
+    # each solve accurate to ~tol relative (|V| ~ 1): the mean of the third is 0 to a few tol
+    # (measured 1.5e-9)
+    assert abs(u) <= 10 * tol
+    vf = sed.bed_volume_fraction(x, L, fixed, margin=0.0)
+    assert vf["n_counted"] == 9          # centres in [1, 7.5): the 2 fixed (z = 1) and 7 mobile
