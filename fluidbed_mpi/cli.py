@@ -636,9 +636,17 @@ def _cmd_info(args: argparse.Namespace) -> int:
                                                    else f", {st['wall_time']:.1f} s"))
         resumes = json.loads(a.get("resumes_json", "[]"))
         if resumes:
+            def how(r: dict) -> str:
+                # files written before the record said how the previous writer ended
+                if "after_kill" not in r:
+                    return ""
+                if r["after_kill"]:
+                    return (f"after a kill (its writer never closed the file; frames were "
+                            f"complete up to step {r['last_frame_step']}), ")
+                return f"after '{r['previous_status']}', "
             out.append("resumed:     " + "; ".join(
-                f"at step {r['checkpoint_step']} ({r['at']}, {r['frames_dropped']} frames "
-                "dropped)" for r in resumes))
+                f"at step {r['checkpoint_step']} {how(r)}({r['at']}, {r['frames_dropped']} "
+                "frames dropped)" for r in resumes))
         rec = dict(tr.solver_info)
         used = rec.pop("solver", None)
         if isinstance(used, dict) and "ksp_type" in used:

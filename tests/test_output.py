@@ -501,6 +501,14 @@ def test_sigkill_leaves_readable_file_and_resume_continues(tmp_path, capsys):
         resumes = json.loads(tr.attrs["resumes_json"])
         assert resumes[0]["checkpoint_step"] == state.step
         assert resumes[0]["frames_dropped"] == n - state.step - 1
+        # the resume recorded that it followed a kill, and where the killed run's frames ended
+        assert resumes[0]["after_kill"] is True
+        assert resumes[0]["last_frame_step"] == n - 1
+    capsys.readouterr()
+    assert cli.main(["info", str(path)]) == 0
+    resumed = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("resumed:")]
+    assert resumed and (f"at step {state.step} after a kill (its writer never closed the file; "
+                        f"frames were complete up to step {n - 1})") in resumed[0], resumed
 
 
 def test_resume_truncates_and_checks_scene(tmp_path):
@@ -522,6 +530,10 @@ def test_resume_truncates_and_checks_scene(tmp_path):
         assert tr.scene.time.t_end == 200.0
         for i, k in enumerate(range(0, 21, 2)):
             assert tr.read("V", i).tobytes() == ref[k].V.tobytes()
+        # the first writer closed its file: the resume says so, not "after a kill"
+        r = json.loads(tr.attrs["resumes_json"])[0]
+        assert r["after_kill"] is False and not r["previous_status"].startswith("running")
+        assert r["last_frame_step"] == 16
     # A checkpoint from another run is refused.
     other = tmp_path / "other.h5"
     write_run(other, scene, 6)

@@ -335,9 +335,17 @@ class TrajectoryWriter:
                              "'fixed'")
         f["fixed"][...] = ck["fixed"]
         self._fixed = np.asarray(ck["fixed"], dtype=bool)
+        # how the previous writer ended, before its status is overwritten: a status still
+        # "running" means it never closed the file (killed: SIGKILL, a crash, a node lost);
+        # anything else is the end it recorded (e.g. stopped by SIGTERM, checkpointed)
+        prev = f["run_status"][()] if "run_status" in f else b""
+        prev = prev.decode("utf-8", "replace") if isinstance(prev, bytes) else str(prev)
         resumes = json.loads(f.attrs.get("resumes_json", "[]"))
         resumes.append({"at": _now(), "checkpoint_step": ck_step, "t": float(ck["t"]),
                         "frames_kept": keep, "frames_dropped": n - keep,
+                        "after_kill": prev.startswith(STATUS_RUNNING),
+                        "previous_status": prev,
+                        "last_frame_step": int(steps[n - 1]) if n else None,
                         "code_version": _code_version()})
         self._header(f)
         f.attrs["resumes_json"] = _dumps(resumes)
