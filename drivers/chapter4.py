@@ -12,6 +12,8 @@ table already made (``--table summary.csv``, e.g. a campaign's). Output in ``--o
                       the thesis's values
 * ``*.png``           the figures in the thesis's layout (``plot_thesis_figures``; from
                       trajectory files also the velocity histograms, Figs 4.28-4.29)
+* ``comparison.md``   the tables of docs/results/thesis_chapter4.md: every run's numbers beside
+                      the thesis's laws where it gives one, and the fits beside the thesis's
 
 Run:  .venv/bin/python drivers/chapter4.py runs/*.h5 --out out/chapter4
       .venv/bin/python drivers/chapter4.py --table campaign/summary.csv --out out/chapter4
@@ -28,6 +30,67 @@ from fluidbed_mpi.analysis.observables import flatten_summary, summarize
 from fluidbed_mpi.analysis.fits import (THESIS, plot_thesis_figures, plot_velocity_histograms,
                                         read_summary_table)
 from fluidbed_mpi.errors import InputError
+
+
+def _pm(row: dict, key: str, fmt: str = ".4g") -> str:
+    v, e = row.get(key), row.get(key + "_err")
+    if v is None:
+        return "-"
+    return f"{v:{fmt}}" + ("" if e is None else f" +- {e:.2g}")
+
+
+def comparison_markdown(rows: list[dict], fits: dict, St_line_u: float, u_line_St: float) -> str:
+    """The runs and the fits as Markdown, ours beside the thesis's laws (4.3), (4.8), (4.14).
+
+    The thesis's law at a run's parameters, with the error propagated from its fit parameters
+    (independent errors assumed: the thesis gives no covariance)."""
+    import math
+    A_T, eA = THESIS["4.3"]["A_T"]
+    B_T, eB = THESIS["4.3"]["B_T"]
+    C_H, eC = THESIS["4.8"]["C_H"]
+    D_H, eD = THESIS["4.8"]["D_H"]
+    F, eF = THESIS["4.14"]["F"]
+    E_f, eE = THESIS["4.14"]["E_f"]
+    out = ["| St | u_inf | state | E_bar (U0^2) | H_bar (a) | thesis H_bar (4.8) | var(H) (a^2) | "
+           "T_bub (a/U0) | thesis T_bub (4.3) | U_bub (U0) | D_p (a U0) | mu_e (1/a) | "
+           "thesis mu_e (4.14) | C4/C2^2 | bubbles (frames, voids) |",
+           "|" + "---|" * 15]
+    for r in sorted(rows, key=lambda r: (r["physics.stokes"], r["physics.u_inf"])):
+        St, u = float(r["physics.stokes"]), float(r["physics.u_inf"])
+        on_st = abs(u - St_line_u) < 1e-9
+        on_u = abs(St - u_line_St) < 1e-9
+        th_T = (f"{A_T * St + B_T:.4g} +- {math.hypot(eA * St, eB):.2g}" if on_st else "")
+        th_H = (f"{C_H * math.log(St) + D_H:.4g} +- {math.hypot(eC * math.log(St), eD):.2g}"
+                if on_st and St > 0 else "")
+        mu = F * math.exp(E_f / u)
+        th_mu = (f"{mu:.4g} +- {mu * math.hypot(eF / F, eE / u):.2g}" if on_u else "")
+        vf = r.get("void_fraction_of_frames")
+        out.append(f"| {St:g} | {u:g} | {r.get('flow_state') or '-'} | {_pm(r, 'E_bar')} | "
+                   f"{_pm(r, 'H_bar')} | {th_H} | {_pm(r, 'var_H')} | {_pm(r, 'T_bub')} | "
+                   f"{th_T} | {_pm(r, 'U_bub')} | {_pm(r, 'D_p')} | {_pm(r, 'mu_e')} | {th_mu} | "
+                   f"{_pm(r, 'C4_C2sq', '.3g')} | "
+                   + ("-" if vf is None else f"{100 * vf:.0f} %") + " |")
+    out += ["", "| fit | parameter | ours | thesis | difference / combined error |",
+            "|---|---|---|---|---|"]
+    for eq, fit in fits.items():
+        if "not_fitted" in fit:
+            out.append(f"| ({eq}) | - | not fitted: {fit['not_fitted']} | | |")
+            continue
+        for name, (tv, te) in THESIS[eq].items():
+            p = fit.get(name)
+            if p is None:
+                continue
+            comb = math.hypot(p["stderr"], te or 0.0)
+            d = (p["value"] - tv) / comb if comb > 0 else float("nan")
+            out.append(f"| ({eq}), {fit['n_points']} runs, chi2/dof {fit['chi2']:.3g}/"
+                       f"{fit['dof']} | {name} | {p['value']:.4g} +- {p['stderr']:.2g} | {tv:g}"
+                       + ("" if te is None else f" +- {te:g}") + f" | {d:+.1f} |")
+        extra = [n for n in fit if isinstance(fit[n], dict) and n not in THESIS[eq]]
+        for name in extra:
+            p = fit[name]
+            out.append(f"| ({eq}) | {name} | {p['value']:.4g} +- {p['stderr']:.2g} | "
+                       "(not given) | |")
+    return "\n".join(out) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,7 +132,9 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(v, dict))) + "   thesis: " + ", ".join(
             f"{k} = {v[0]:g}" + ("" if v[1] is None else f" +- {v[1]:g}")
             for k, v in THESIS[eq].items()))
-    print(f"{len(table)} runs; {len(res['files'])} figures in {out}")
+    (out / "comparison.md").write_text(comparison_markdown(table, res["fits"], args.St_line_u,
+                                                          args.u_line_St))
+    print(f"{len(table)} runs; {len(res['files'])} figures and comparison.md in {out}")
     return 0
 
 
