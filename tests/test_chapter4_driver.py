@@ -1,0 +1,47 @@
+"""drivers/chapter4.py on a synthetic summary table with a known answer: runs on the St line whose
+T_bub follow the thesis's (4.3) exactly give back A_T, B_T, and the comparison table prints the
+thesis's law at each run's St with its propagated error."""
+import csv
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _driver():
+    spec = importlib.util.spec_from_file_location("chapter4", ROOT / "drivers" / "chapter4.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_synthetic_st_line_gives_back_the_thesis_fit(tmp_path):
+    ch4 = _driver()
+    rows = []
+    for St in (1.0, 3.0, 10.0, 30.0, 100.0):
+        T = 5.33 * St + 30.9                       # exactly (4.3)
+        H = 3.087 * math.log(St) + 16.51           # exactly (4.8), natural log
+        rows.append({"physics.stokes": St, "physics.u_inf": 0.3, "flow_state": "bubbling",
+                     "T_bub": T, "T_bub_err": 0.02 * T, "T_bub_n": 5,
+                     "H_bar": H, "H_bar_err": 0.1, "H_bar_n": 5,
+                     "E_bar": 0.1, "E_bar_err": 0.01, "E_bar_n": 5})
+    path = tmp_path / "summary.csv"
+    keys = list(rows[0])
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, keys)
+        w.writeheader()
+        w.writerows(rows)
+    out = tmp_path / "out"
+    assert ch4.main(["--table", str(path), "--out", str(out)]) == 0
+    text = (out / "comparison.md").read_text()
+    # the thesis's law at St = 10: 5.33 * 10 + 30.9 = 84.2, error hypot(0.15 * 10, 4.4) = 4.6
+    assert "| 84.2 +- 4.6 |" in text
+    # the fits of exact data recover the thesis's parameters (difference 0.0 combined errors)
+    for name, value in (("A_T", 5.33), ("B_T", 30.9), ("C_H", 3.087), ("D_H", 16.51)):
+        line = next(ln for ln in text.splitlines() if f"| {name} |" in ln)
+        ours = float(line.split("|")[3].split("+-")[0])
+        assert ours == pytest.approx(value, rel=1e-6), line
+        assert line.rstrip().endswith("+0.0 |") or line.rstrip().endswith("-0.0 |"), line
