@@ -410,7 +410,9 @@ def _initial_state(scene: Any, comm: Any, rank: int) -> tuple[Any, dict]:
     from .dynamics.simulation import State
     record: dict = {}
     if scene.particles.init == "settled":
-        _say(rank, "settling the bed first (u_inf = 0, St = 0; cached per scene)")
+        how = ("free draining, V = F" if scene.particles.settle_hydrodynamics == "stokes_drag"
+               else "the model's hydrodynamics")
+        _say(rank, f"settling the bed first (u_inf = 0, St = 0, {how}; cached per scene)")
     x, fixed = initial_positions(scene, comm, progress=_settle_progress(rank),
                                  settle_record=record)
     if record and rank == 0:
@@ -631,7 +633,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         run_info = json.loads(a.get("run_info_json", "{}") or "{}")
         if run_info.get("settle"):
             st = run_info["settle"]
-            out.append(f"settling:    {st['status']} after {st['steps']} steps, mean height "
+            out.append(f"settling:    {st['status']} after {st['steps']} steps "
+                       f"({st.get('hydrodynamics', 'model')} hydrodynamics), mean height "
                        f"{st['height']:.3f} a" + (" (read from the cache)" if st.get("from_cache")
                                                    else f", {st['wall_time']:.1f} s"))
         resumes = json.loads(a.get("resumes_json", "[]"))

@@ -59,6 +59,7 @@ __all__ = [
     "Scene",
     "DEFAULT_SCENE",
     "MAX_RANDOM_VOLUME_FRACTION",
+    "SETTLE_HYDRODYNAMICS",
     "load_scene",
     "scene_from_dict",
     "scene_from_toml_string",
@@ -73,6 +74,9 @@ DEFAULT_SCENE: str = "thesis_cell"
 #: ("random" and "settled" init). Random non-overlapping insertion becomes impractically slow, and
 #: then impossible, well below random close packing (~0.64); above this the request is a mistake.
 MAX_RANDOM_VOLUME_FRACTION: float = 0.6
+
+#: ``particles.settle_hydrodynamics``: how a settled bed is prepared (`ParticlesConfig`)
+SETTLE_HYDRODYNAMICS: tuple[str, ...] = ("model", "stokes_drag")
 
 # Volume of one sphere of radius a = 1.
 _SPHERE_VOLUME = 4.0 / 3.0 * math.pi
@@ -331,6 +335,14 @@ class ParticlesConfig(_Section):
         settle_steps: with ``init = "settled"``: the settling stage's budget, steps of 1 a/U0
             (int >= 1; default 500); it stops earlier when the bed is at rest
             (`initial_conditions.settle_bed`).
+        settle_hydrodynamics: with ``init = "settled"``: how the settling stage moves the
+            spheres (how the bed is *prepared*; the run afterwards always uses ``physics``).
+            ``"model"`` (default): the scene's own hydrodynamics (``physics.hydrodynamics``,
+            lubrication), as the thesis prepared its beds; ``"stokes_drag"``: free draining,
+            ``V = F`` for every sphere (no hydrodynamic solve, no interactions), with the same
+            non-overlap constraint and stop criterion: the end state is also a packed bed at
+            rest on the fixed layer, at the cost of the collision pass alone (what makes
+            settling 1e4-1e5 spheres affordable; `settling.settle_bed`).
 
     With ``physics.motion = "quasi2d"`` the generator places every initial position (mobile and,
     for the line layer, fixed) at ``y = Ly/2``; this is a generator concern, not checked here.
@@ -349,6 +361,10 @@ class ParticlesConfig(_Section):
     settle_steps: int = _spec(500, "with init = \"settled\": at most this many settling steps "
                                    "of 1 a/U0 (the stage stops earlier when the bed is at rest)",
                               rule=_Range(lo=1))
+    settle_hydrodynamics: str = _spec(
+        "model", "with init = \"settled\": hydrodynamics of the settling stage (\"model\": the "
+                 "scene's physics; \"stokes_drag\": free draining, V = F, no solve)",
+        choices=SETTLE_HYDRODYNAMICS)
 
     def _cross_check(self) -> None:
         if self.init == "file" and not self.file:

@@ -1,11 +1,15 @@
 """The settling stage: a scene's mobile spheres settled onto the fixed layer by the model itself
-(u_inf = 0, St = 0, pure Stokesian dynamics), as the thesis prepared its beds; its outcome
-(`SettleResult`) and the settled-bed cache.
+(u_inf = 0, St = 0, pure Stokesian dynamics), as the thesis prepared its beds, or free draining
+(``particles.settle_hydrodynamics = "stokes_drag"``); its outcome (`SettleResult`) and the
+settled-bed cache.
 
 ``particles.init = "settled"``: the random placement (`placement`) is settled until the mean
 speed of the constrained motion is below ``SETTLE_TOL`` or ``particles.settle_steps`` steps are
 done (a bounded cost; how it ended is logged and recorded); cached per scene
-(`settle_cache_dir`).  A `Simulation` drives it, so this module sits above `simulation` (and
+(`settle_cache_dir`).  ``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
+``"model"`` (default) the scene's own hydrodynamics, ``"stokes_drag"`` free draining (``V = F``
+for each sphere, no solve: the collision pass is the whole cost, what makes 1e4-1e5 spheres
+affordable; the end state is again a frictionless packed bed at rest on the fixed layer).  A `Simulation` drives it, so this module sits above `simulation` (and
 `simulation` never imports it).
 """
 from __future__ import annotations
@@ -66,6 +70,8 @@ class SettleResult:
     t : float -- settling time (a/U0)
     mean_speed : float -- final mean speed (1/N) sum |dx_a| / dt of the constrained motion over
         the last step (U0; before the first step: (1/N) sum |V_a|)
+    hydrodynamics : str -- ``particles.settle_hydrodynamics`` of the settling run ("model":
+        the scene's physics.hydrodynamics; "stokes_drag": free draining)
     tol : float -- its target (U0)
     height : float -- final mean height of the mobile spheres above the fixed layer (a)
     solves : int -- resistance solves
@@ -86,6 +92,7 @@ class SettleResult:
     wall_time: float
     cache_file: str = ""
     from_cache: bool = False
+    hydrodynamics: str = "model"
 
     def record(self) -> dict:
         """The JSON-serialisable outcome (everything but the positions)."""
@@ -108,6 +115,7 @@ def settle_key(scene: Scene, max_steps: int, tol: float) -> str:
     """Hash of everything the settled bed depends on (and nothing it does not: u_inf, St, the
     time section and the output are not used by the settling run)."""
     d = scene.to_dict()
+    # (particles.settle_hydrodynamics is in the particles section, so in the key)
     keyed = {"version": SETTLE_VERSION, "box": d["box"], "fixed_layer": d["fixed_layer"],
              "particles": {k: v for k, v in d["particles"].items() if k not in ("init", "file")},
              "physics": {k: d["physics"][k] for k in ("hydrodynamics", "lubrication", "motion",
@@ -185,7 +193,10 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
                progress=None, cache: bool = True) -> SettleResult:
     """Let the mobile spheres settle under gravity with the model itself (u_inf = 0, St = 0).
 
-    Pure Stokesian dynamics (exp1, U = V) with the scene's hydrodynamics; the hard core is the
+    Pure Stokesian dynamics (exp1, U = V) with the scene's hydrodynamics, or with
+    ``particles.settle_hydrodynamics = "stokes_drag"`` free draining (``V = F``: every sphere
+    falls at U0 until it rests on others; no hydrodynamic solve, the collision pass is the
+    whole cost; the same constraint, steps and criterion); the hard core is the
     non-overlap constraint of overdamped motion (`collisions.project_overlaps`: spheres come
     to rest on each other, no bounces); steps of ``SETTLE_DT`` split so that no sphere moves
     more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: the mean terminal speed
@@ -214,9 +225,14 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
     folder = settle_cache_dir() if cache else None
     path = None if folder is None else folder / f"{settle_key(s, max_steps, tol)}.npz"
     t_start = time.perf_counter()
+    settle_phys = dataclasses.replace(s.physics, u_inf=0.0, stokes=0.0, collisions=True)
+    if s.particles.settle_hydrodynamics == "stokes_drag":
+        # free draining: the solver's own R = I path (V = F + u_inf, u_inf = 0 here)
+        settle_phys = dataclasses.replace(settle_phys, hydrodynamics="stokes_drag",
+                                          lubrication=False)
     settle_scene = dataclasses.replace(
         s,
-        physics=dataclasses.replace(s.physics, u_inf=0.0, stokes=0.0, collisions=True),
+        physics=settle_phys,
         accuracy=dataclasses.replace(s.accuracy, tol=max(s.accuracy.tol, SETTLE_MIN_TOL)),
         time=dataclasses.replace(s.time, scheme="exp1", dt=SETTLE_DT,
                                  t_end=max(SETTLE_DT, max_steps * SETTLE_DT),
@@ -255,12 +271,13 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
                        mean_speed=mean_v, tol=float(tol), height=float(sim.height()),
                        solves=int(sim.total_solves),
                        wall_time=float(mcomm.bcast(time.perf_counter() - t_start, root=0)),
-                       cache_file="" if path is None else str(path))
+                       cache_file="" if path is None else str(path),
+                       hydrodynamics=s.particles.settle_hydrodynamics)
     if rank0:
         (log.info if converged else log.warning)(
-            "settled initial bed: %s after %d steps of %g a/U0 (t = %g), %d solves, mean height "
-            "%.3f a, %.1f s", status, steps, SETTLE_DT, res.t, res.solves, res.height,
-            res.wall_time)
+            "settled initial bed (%s): %s after %d steps of %g a/U0 (t = %g), %d solves, mean "
+            "height %.3f a, %.1f s", res.hydrodynamics, status, steps, SETTLE_DT, res.t,
+            res.solves, res.height, res.wall_time)
         if path is not None:
             _write_cache(path, res)
     return res
