@@ -301,6 +301,10 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
     npair = pi.shape[0]
     for sweep in range(max_sweeps):
         worst = 0.0
+        # converged means a sweep that corrects nothing: a correction of a pair in the band
+        # (2, d_ok) leaves worst at 0 but can push a pair visited earlier in this sweep into
+        # overlap (measured: 1e-3 a overlaps left in a free-draining settle)
+        fixes = 0
         for q in range(npair):
             k = order[q]
             i = pi[k]
@@ -316,6 +320,7 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
             if 2.0 - d > worst:
                 worst = 2.0 - d
             out[1] += 1
+            fixes += 1
             push = omega * (target - d) / d
             if j < n_mobile:
                 hp = 0.5 * push
@@ -336,7 +341,7 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
                 out[2] = worst
                 return 1
         out[2] = worst
-        if worst == 0.0:
+        if fixes == 0:
             out[0] += sweep + 1
             return 0
     out[0] += max_sweeps
