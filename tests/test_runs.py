@@ -69,6 +69,14 @@ def test_every_shipped_scene_runs_on_two_ranks(tmp_path):
             info = json.loads(tr.attrs.get("run_info_json", "{}"))
             if tr.scene.particles.init == "settled":
                 assert info["settle"]["steps"] <= 2 and "status" in info["settle"]
+                # the preparation the scene asks for (bed3d: the model; bed3d_1e4/1e5: free
+                # draining), recorded
+                assert (info["settle"]["hydrodynamics"]
+                        == tr.scene.particles.settle_hydrodynamics), name
+    # the shrunk scenes ran shrunk, with their own settling path (tests/scene_smoke.py)
+    with open_trajectory(tmp_path / "bed3d_1e5.h5") as tr:
+        assert tr.scene.particles.n_mobile == 2500 and tr.scene.box.size == (40.0, 40.0, 60.0)
+        assert tr.scene.particles.settle_hydrodynamics == "stokes_drag"
 
 
 def _small_scene_args(steps):
