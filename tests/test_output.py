@@ -749,3 +749,21 @@ def test_parallel_writer_gathers_rows(tmp_path):
     ok = ok and back.positions.tobytes() == states[2].positions.tobytes() and back.substeps == 4
     assert comm.allreduce(ok, op=MPI.LAND)
     comm.Barrier()
+
+
+def test_cli_plot_of_a_3d_run_adds_the_volume_fraction_slices(tmp_path, capsys):
+    scene = scene_from_dict({
+        "box": {"size": [12.0, 12.0, 24.0]},
+        "particles": {"n_mobile": 40, "init": "random", "region_z": [2.0, 20.0]},
+        "fixed_layer": {"arrangement": "lattice", "count": [4, 4]},
+        "physics": {"motion": "3d"},
+        "time": {"dt": 0.1, "t_end": 100.0},
+        "output": {"file": "fake.h5", "every": 2, "checkpoint_every": 5},
+    })
+    path = tmp_path / "run3d.h5"
+    write_run(path, scene, 6)
+    assert cli.main(["plot", str(path), "--out", str(tmp_path / "png"), "--snapshots", "3"]) == 0
+    printed = capsys.readouterr().out.split()
+    assert [Path(p).name for p in printed] == ["run3d_snapshots.png", "run3d_series.png",
+                                               "run3d_slices.png"]
+    assert all(_is_png(Path(p)) for p in printed)

@@ -4,7 +4,10 @@
   Fig. 4.3 (mobile spheres in blue, fixed spheres in red, drawn to scale with radius a = 1 and
   their periodic images across the box edges).
 * :func:`plot_series`: E(t) = (1/N) sum |U|^2 (thesis 4.1) and H(t) = (1/N) sum z (4.2).
-* :func:`plot_all`: both, named after the trajectory, into a folder.
+* :func:`plot_slices` (3D beds): maps of the coarse-grained volume fraction in a vertical slab
+  through the middle of the box at evenly spaced times, with the bubbles found there
+  (`analysis.voids`) circled, so a reader can see whether a 3D bed bubbles.
+* :func:`plot_all`: all of them that apply, named after the trajectory, into a folder.
 
 These read the file through :func:`fluidbed_mpi.io.open_trajectory` only, so they work on any
 trajectory (finished, running, or killed) without the simulation module. Figures are built with
@@ -25,7 +28,7 @@ from matplotlib.figure import Figure
 from ..errors import InputError
 from .trajectory import open_trajectory
 
-__all__ = ["plot_snapshots", "plot_series", "plot_all"]
+__all__ = ["plot_snapshots", "plot_series", "plot_slices", "plot_all"]
 
 MOBILE_COLOUR = "#1f77b4"
 FIXED_COLOUR = "#d62728"
@@ -132,14 +135,82 @@ def plot_series(h5path: str | os.PathLike[str], out_png: str | os.PathLike[str])
     return _save(fig, out_png)
 
 
+def plot_slices(h5path: str | os.PathLike[str], out_png: str | os.PathLike[str], n: int = 6,
+                half_width: float = 3.0) -> Path:
+    """3D beds: x-z maps of the volume fraction phi in the slab |y - Ly/2| < ``half_width`` a at
+    ``n`` evenly spaced frames, the bubbles whose centroid lies in the slab circled (equivalent
+    radius); returns the PNG path.
+
+    phi is `analysis.voids.local_volume_fraction` (Gaussian of 1.5 a over 1 a cells, every
+    sphere), averaged over the slab's cells; the bubbles are `analysis.voids.find_bubbles` of
+    the whole 3D configuration (the same definitions as `fluidbed analyze`).  Heights are
+    measured from one radius below the fixed layer, as there.
+    """
+    from ..analysis.voids import find_bubbles, local_volume_fraction
+
+    if int(n) < 1:
+        raise InputError(f"n = {n}: must be >= 1 (number of slices)")
+    with open_trajectory(h5path) as tr:
+        total = tr.n_frames
+        if total == 0:
+            raise InputError(f"trajectory {str(h5path)!r} has no frames to plot")
+        idx = np.unique(np.linspace(0, total - 1, min(int(n), total)).round().astype(int))
+        positions = tr.read("positions", idx)
+        times = tr.read("time", idx)
+        scene = tr.scene
+    L = np.asarray(scene.box.size, dtype=float)
+    z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
+    aspect = L[2] / L[0]
+    panel_h = float(np.clip(1.9 * aspect, 1.6, 7.0))
+    panel_w = float(np.clip(panel_h / aspect, 0.8, 4.0))
+    fig = Figure(figsize=(panel_w * len(idx) + 1.6, panel_h + 1.1))
+    axes = np.atleast_1d(fig.subplots(1, len(idx), sharey=True, squeeze=False)[0])
+    im = None
+    for ax, pos, t in zip(axes, positions, times):
+        x = pos.copy()
+        x[:, 2] = np.mod(x[:, 2] - z_ref + 1.0, L[2])
+        phi = local_volume_fraction(x, L)
+        ny = phi.shape[1]
+        yc = (np.arange(ny) + 0.5) * L[1] / ny
+        slab = np.abs(yc - 0.5 * L[1]) < half_width
+        im = ax.imshow(phi[:, slab, :].mean(axis=1).T, origin="lower", cmap="viridis",
+                       vmin=0.0, vmax=0.65, extent=(0, L[0], 0, L[2]), aspect="equal",
+                       interpolation="nearest")
+        b = find_bubbles(x, L)
+        inside = np.abs(b["centroid"][:, 1] - 0.5 * L[1]) < half_width if b["volume"].size \
+            else np.zeros(0, bool)
+        for c, r in zip(b["centroid"][inside], b["radius"][inside]):
+            ax.add_patch(_circle((c[0], c[2]), r))
+        ax.set_title(f"t = {t:.4g}\n{b['volume'].size} bubble(s)", fontsize=8)
+        ax.set_xlabel("x / a", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].set_ylabel("z / a (from 1 a below the fixed layer)", fontsize=8)
+    if im is not None:
+        fig.colorbar(im, ax=list(axes), fraction=0.02, pad=0.01, label="volume fraction")
+    fig.suptitle(_scene_title(scene) + f"\nslab |y - Ly/2| < {half_width:g} a; bubbles "
+                 "(voids, fluidbed_mpi.analysis.voids) circled; time in a/U0", fontsize=8)
+    return _save(fig, out_png)
+
+
+def _circle(centre, radius):
+    from matplotlib.patches import Circle
+    return Circle(centre, radius, fill=False, edgecolor="white", lw=1.2)
+
+
 def plot_all(h5path: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None,
              n: int = 8) -> list[Path]:
-    """Both plots as ``<stem>_snapshots.png`` and ``<stem>_series.png`` in ``out_dir``.
+    """The plots as ``<stem>_snapshots.png``, ``<stem>_series.png`` and, for 3D scenes,
+    ``<stem>_slices.png`` in ``out_dir``.
 
     ``out_dir`` defaults to the trajectory's folder; it is created if missing.
     """
     h5path = Path(h5path)
     out = Path(out_dir) if out_dir is not None else h5path.parent
     stem = h5path.stem
-    return [plot_snapshots(h5path, out / f"{stem}_snapshots.png", n=n),
-            plot_series(h5path, out / f"{stem}_series.png")]
+    files = [plot_snapshots(h5path, out / f"{stem}_snapshots.png", n=n),
+             plot_series(h5path, out / f"{stem}_series.png")]
+    with open_trajectory(h5path) as tr:
+        three_d = tr.scene.physics.motion == "3d"
+    if three_d:
+        files.append(plot_slices(h5path, out / f"{stem}_slices.png", n=min(int(n), 6)))
+    return files
