@@ -24,6 +24,10 @@ def test_synthetic_st_line_gives_back_the_thesis_fit(tmp_path):
     for St in (1.0, 3.0, 10.0, 30.0, 100.0):
         T = 5.33 * St + 30.9                       # exactly (4.3)
         H = 3.087 * math.log(St) + 16.51           # exactly (4.8), natural log
+        if St < 5.0:
+            # below St_c the thesis does not fit (4.8): a drifting H there (bubbling by var(H))
+            # must not enter the fit (fits.H_FIT_MIN_ST)
+            H += 5.0
         rows.append({"physics.stokes": St, "physics.u_inf": 0.3, "flow_state": "bubbling",
                      "T_bub": T, "T_bub_err": 0.02 * T, "T_bub_n": 5,
                      "H_bar": H, "H_bar_err": 0.1, "H_bar_n": 5,

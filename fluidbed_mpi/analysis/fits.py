@@ -10,7 +10,8 @@ The fits (equation numbers are the thesis's):
     (4.3)  T_bub = A_T St + B_T                      at fixed u_inf (thesis: u_inf = 0.3)
     (4.4)  U_bub = A_U (u_inf - u_c)^alpha           at fixed St (thesis: St = 10)
     (4.6)  E_bar = A_E (u_inf - u_c)                  fluidized runs at fixed St
-    (4.8)  H_bar = C_H ln St + D_H                    bubbling runs (St > St_c) at fixed u_inf
+    (4.8)  H_bar = C_H ln St + D_H                    bubbling runs with St >= H_FIT_MIN_ST (5,
+                                                     the thesis's St_c = 5-10) at fixed u_inf
     (4.14) mu_e  = F exp(E_f / u_inf)                 at fixed St
 
 The logarithm of (4.8) is the natural one: the thesis inverts (4.8) as St = exp((H_bar - D_H)/C_H)
@@ -44,6 +45,11 @@ __all__ = ["FitResult", "weighted_least_squares", "fit_bubble_period", "fit_rise
 
 #: The thesis's fitted values (value, stderr; None where it gives none), ch. 4 (N = 266, box
 #: 34 x 2 x 100).
+#: (4.8) is fitted to the bubbling runs with St >= this: the thesis's St_c = 5-10 (its Fig 4.22
+#: fits above St_c); our St line has channelling at St = 3 and bubbling from St = 10 (docs/results/
+#: thesis_chapter4.md)
+H_FIT_MIN_ST = 5.0
+
 THESIS: dict[str, dict[str, tuple[float, float | None]]] = {
     "4.3": {"A_T": (5.33, 0.15), "B_T": (30.9, 4.4)},              # u_inf = 0.3, Fig 4.13
     "4.4": {"alpha": (0.441, 0.040)},                               # St = 10, Fig 4.14
@@ -329,7 +335,11 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
           thesis=(lambda u: f44.params[0] * np.clip(u - uc_thesis, 0, None) ** alpha_t)
           if f44 else None, thesis_label=f"thesis alpha = {alpha_t} (u_c = 0.1, our A_U)")
     # (4.8) H_bar(St), Fig 4.22: bubbling runs
-    bub = [r for r in St_rows if r.get("flow_state") == "bubbling"]
+    # the thesis fits (4.8) above St_c only (its Fig 4.22); "bubbling" by var(H) alone also
+    # takes low-St runs whose H drifts slowly while the bed compacts (measured: St = 1 at
+    # u_inf = 0.3, var(H) = 5 a^2 from a drift), so St >= H_FIT_MIN_ST as well
+    bub = [r for r in St_rows if r.get("flow_state") == "bubbling"
+           and float(r["physics.stokes"]) >= H_FIT_MIN_ST]
     f48 = attempt("4.8", lambda: fit_height(*xy(bub, "physics.stokes", "H_bar")))
     C_H, D_H = THESIS["4.8"]["C_H"][0], THESIS["4.8"]["D_H"][0]
     panel("H_bar_vs_St.png", "physics.stokes", "H_bar", St_rows, logx=True, xlabel="St",
