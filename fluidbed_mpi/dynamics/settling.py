@@ -53,6 +53,7 @@ _SETTLE_CODE = ("dynamics/settling.py", "dynamics/placement.py", "dynamics/packi
                 "dynamics/collisions.py", "dynamics/simulation.py", "dynamics/integrator.py",
                 "nearfield/lubrication.py", "nearfield/two_sphere.py", "solver/terminal.py",
                 "solver/operators.py", "solver/recovery.py", "solver/dense.py",
+                "solver/options.py",
                 "solver/preconditioners/near_field.py", "solver/preconditioners/two_level.py")
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 #: "settled": the far-field tolerance of the settling run is at least this (cheaper solves)

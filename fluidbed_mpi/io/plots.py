@@ -65,6 +65,19 @@ def _draw_spheres(ax, xz: np.ndarray, colour: str) -> None:
         offset_transform=ax.transData, facecolors=colour, edgecolors="none"))
 
 
+def _evenly_spaced_frames(h5path, n: int, what: str):
+    """``n`` evenly spaced frames of a trajectory: (frame indices, positions (k, N, 3) a,
+    times (k,) a/U0, fixed mask (N,), scene)."""
+    if int(n) < 1:
+        raise InputError(f"n = {n}: must be >= 1 (number of {what})")
+    with open_trajectory(h5path) as tr:
+        total = tr.n_frames
+        if total == 0:
+            raise InputError(f"trajectory {str(h5path)!r} has no frames to plot")
+        idx = np.unique(np.linspace(0, total - 1, min(int(n), total)).round().astype(int))
+        return idx, tr.read("positions", idx), tr.read("time", idx), tr.fixed, tr.scene
+
+
 def _save(fig: Figure, out_png: str | os.PathLike[str]) -> Path:
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -80,17 +93,7 @@ def plot_snapshots(h5path: str | os.PathLike[str], out_png: str | os.PathLike[st
     x and z are wrapped into the periodic box; y is projected out (for quasi-2D scenes it is
     constant). Fixed spheres are drawn in red, mobile ones in blue.
     """
-    if int(n) < 1:
-        raise InputError(f"n = {n}: must be >= 1 (number of snapshots)")
-    with open_trajectory(h5path) as tr:
-        total = tr.n_frames
-        if total == 0:
-            raise InputError(f"trajectory {str(h5path)!r} has no frames to plot")
-        idx = np.unique(np.linspace(0, total - 1, min(int(n), total)).round().astype(int))
-        positions = tr.read("positions", idx)
-        times = tr.read("time", idx)
-        fixed = tr.fixed
-        scene = tr.scene
+    idx, positions, times, fixed, scene = _evenly_spaced_frames(h5path, n, "snapshots")
     lx, _, lz = scene.box.size
     aspect = lz / lx
     panel_h = float(np.clip(1.9 * aspect, 1.6, 7.0))
@@ -148,16 +151,7 @@ def plot_slices(h5path: str | os.PathLike[str], out_png: str | os.PathLike[str],
     """
     from ..analysis.voids import find_bubbles, local_volume_fraction
 
-    if int(n) < 1:
-        raise InputError(f"n = {n}: must be >= 1 (number of slices)")
-    with open_trajectory(h5path) as tr:
-        total = tr.n_frames
-        if total == 0:
-            raise InputError(f"trajectory {str(h5path)!r} has no frames to plot")
-        idx = np.unique(np.linspace(0, total - 1, min(int(n), total)).round().astype(int))
-        positions = tr.read("positions", idx)
-        times = tr.read("time", idx)
-        scene = tr.scene
+    idx, positions, times, _, scene = _evenly_spaced_frames(h5path, n, "slices")
     L = np.asarray(scene.box.size, dtype=float)
     z_ref = scene.fixed_layer.z if scene.n_fixed else 0.0
     aspect = L[2] / L[0]

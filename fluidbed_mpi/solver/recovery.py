@@ -29,6 +29,7 @@ from petsc4py import PETSc
 
 from ..errors import SolverError
 from ..profiling import event, profiled
+from .options import option_defaults
 from .preconditioners.near_field import ASM_OVERLAP, k_whole_on_every_rank
 from .preconditioners.two_level import reason_name
 
@@ -97,20 +98,9 @@ class RecoveryLadder:
         both count in FBNearPCSetUp, with ``setup_defaults`` for the set-up only (they depend
         on N, so they must not stay in the database for later solvers); an explicit
         ``-<prefix>sub_pc_factor_levels`` also keeps ILU."""
-        opts = PETSc.Options()
-        added = []
-        for k, v in self.setup_defaults.items():
-            if opts.hasName(k) or (k.endswith("sub_pc_type") and
-                                   opts.hasName(k[:-len("type")] + "factor_levels")):
-                continue
-            opts.setValue(k, v)
-            added.append(k)
-        try:
+        with option_defaults(self.setup_defaults, factor_levels_keeps_ilu=True):
             ksp.setUp()
             ksp.setUpOnBlocks()
-        finally:
-            for k in added:
-                opts.delValue(k)
 
     def true_residual(self, b, z, r) -> float:
         """r = b - A z (work vector r); returns ||r|| (collective, the same on every rank)."""
@@ -172,16 +162,9 @@ class RecoveryLadder:
                     defaults[pre + "sub_pc_type"] = "lu"
                 else:
                     defaults[pre + "sub_pc_factor_levels"] = 2
-            opts = PETSc.Options()
-            added = [k for k in defaults if not opts.hasName(k)]
-            for k in added:
-                opts.setValue(k, defaults[k])
-            try:
+            with option_defaults(defaults):
                 ksp.setFromOptions()
                 ksp.setUp()
-            finally:
-                for k in added:
-                    opts.delValue(k)
             self._rksp = ksp
         return self._rksp
 

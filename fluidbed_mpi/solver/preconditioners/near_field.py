@@ -26,6 +26,7 @@ from petsc4py import PETSc
 
 from ...errors import InputError
 from ...profiling import profiled
+from ..options import option_defaults
 
 #: c of K: M_inf's relative mobility of a near-contact pair in a crowd, less than the self
 #: mobility 1 (c = 1 needed up to 2.8x the iterations, growing with N; docs/solver_benchmarks.md
@@ -193,20 +194,9 @@ class NearFieldPreconditioner:
 
     def setUp(self, pc=None) -> None:
         """Set up (factor) the wrapped PC, with the N-dependent defaults for the set-up only."""
-        opts = PETSc.Options()
-        added = []
-        for k, v in self.setup_defaults.items():
-            if opts.hasName(k) or (k.endswith("sub_pc_type") and
-                                   opts.hasName(k[:-len("type")] + "factor_levels")):
-                continue
-            opts.setValue(k, v)
-            added.append(k)
-        try:
+        with option_defaults(self.setup_defaults, factor_levels_keeps_ilu=True):
             self.pc.setUp()
             self.pc.setUpOnBlocks()     # the subdomain factorisation now, not in the first apply
-        finally:
-            for k in added:
-                opts.delValue(k)
 
     def apply(self, pc, x, y) -> None:
         self.pc.apply(x, y)
