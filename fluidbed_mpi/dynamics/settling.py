@@ -9,8 +9,9 @@ done (a bounded cost; how it ended is logged and recorded); cached per scene
 (`settle_cache_dir`).  ``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
 ``"model"`` (default) the scene's own hydrodynamics, ``"stokes_drag"`` free draining (``V = F``
 for each sphere, no solve: the collision pass is the whole cost, what makes 1e4-1e5 spheres
-affordable; the end state is again a frictionless packed bed at rest on the fixed layer).  A `Simulation` drives it, so this module sits above `simulation` (and
-`simulation` never imports it).
+affordable; the end state is again a frictionless packed bed at rest on the fixed layer).
+A `Simulation` drives it, so this module sits above `simulation` (and `simulation` never
+imports it).
 """
 from __future__ import annotations
 
