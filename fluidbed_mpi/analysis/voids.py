@@ -36,7 +36,7 @@ from scipy.sparse.csgraph import connected_components as _connected_components
 from ..errors import InputError
 from .observables import Estimate
 
-__all__ = ["local_volume_fraction", "find_bubbles", "track_bubbles", "bubble_statistics",
+__all__ = ["local_volume_fraction", "find_bubbles", "bubbles_in_field", "track_bubbles", "bubble_statistics",
            "VOID_FRACTION", "SMOOTH", "SPACING", "MIN_VOLUME"]
 
 #: grid spacing (a): half a diameter resolves a void of a few diameters
@@ -132,11 +132,20 @@ def find_bubbles(x: Any, box: Sequence[float], *, spacing: float = SPACING,
     ``volume`` (B,) a^3, ``centroid`` (B, 3) a (periodic mean in x and y, in [0, L)),
     ``radius`` (B,) equivalent-sphere radius (3 V / 4 pi)^(1/3) a, largest bubble first.
     """
+    return bubbles_in_field(local_volume_fraction(x, box, spacing=spacing, smooth=smooth), box,
+                            void_fraction=void_fraction, min_volume=min_volume)
+
+
+def bubbles_in_field(phi: np.ndarray, box: Sequence[float], *,
+                     void_fraction: float = VOID_FRACTION,
+                     min_volume: float = MIN_VOLUME) -> dict[str, Any]:
+    """The bubbles of a volume-fraction field phi (nx, ny, nz) of `local_volume_fraction` on the
+    box (a); the result of :func:`find_bubbles` (which is this on the field of its positions:
+    a caller that already has the field, e.g. a plot of it, does not compute it twice)."""
     if not (0 < void_fraction < 1):
         raise InputError(f"find_bubbles: void_fraction = {void_fraction}: must be in (0, 1)")
     if not min_volume >= 0:
         raise InputError(f"find_bubbles: min_volume = {min_volume}: must be >= 0 (a^3)")
-    phi = local_volume_fraction(x, box, spacing=spacing, smooth=smooth)
     L = np.asarray(box, dtype=float)
     h = L / np.asarray(phi.shape)
     dense = phi >= 0.5 * phi.max()
@@ -159,12 +168,10 @@ def find_bubbles(x: Any, box: Sequence[float], *, spacing: float = SPACING,
     if ids.size == 0:
         return empty
     # centroids: periodic (circular) means in x and y, plain mean in z
-    ii, jj, kk = np.unravel_index(np.arange(flat.size), lab.shape)
-    sel = np.isin(flat, ids)
-    lab_s = flat[sel]
+    cells = np.flatnonzero(np.isin(flat, ids))        # the bubbles' cells only
+    pos = [(i + 0.5) * h[ax] for ax, i in enumerate(np.unravel_index(cells, lab.shape))]
     cent = np.zeros((ids.size, 3))
-    pos = {0: (ii[sel] + 0.5) * h[0], 1: (jj[sel] + 0.5) * h[1], 2: (kk[sel] + 0.5) * h[2]}
-    order = np.searchsorted(ids, lab_s)
+    order = np.searchsorted(ids, flat[cells])
     cnt = np.bincount(order, minlength=ids.size).astype(float)
     for ax in (0, 1):
         ang = 2.0 * math.pi * pos[ax] / L[ax]

@@ -145,11 +145,11 @@ def plot_slices(h5path: str | os.PathLike[str], out_png: str | os.PathLike[str],
     radius); returns the PNG path.
 
     phi is `analysis.voids.local_volume_fraction` (Gaussian of 1.5 a over 1 a cells, every
-    sphere), averaged over the slab's cells; the bubbles are `analysis.voids.find_bubbles` of
-    the whole 3D configuration (the same definitions as `fluidbed analyze`).  Heights are
+    sphere), averaged over the slab's cells; the bubbles are `analysis.voids.bubbles_in_field` of
+    the whole 3D field (the same definitions as `fluidbed analyze`).  Heights are
     measured from one radius below the fixed layer, as there.
     """
-    from ..analysis.voids import find_bubbles, local_volume_fraction
+    from ..analysis.voids import bubbles_in_field, local_volume_fraction
 
     idx, positions, times, _, scene = _evenly_spaced_frames(h5path, n, "slices")
     L = np.asarray(scene.box.size, dtype=float)
@@ -170,7 +170,7 @@ def plot_slices(h5path: str | os.PathLike[str], out_png: str | os.PathLike[str],
         im = ax.imshow(phi[:, slab, :].mean(axis=1).T, origin="lower", cmap="viridis",
                        vmin=0.0, vmax=0.65, extent=(0, L[0], 0, L[2]), aspect="equal",
                        interpolation="nearest")
-        b = find_bubbles(x, L)
+        b = bubbles_in_field(phi, L)                  # the same field as the picture
         inside = np.abs(b["centroid"][:, 1] - 0.5 * L[1]) < half_width if b["volume"].size \
             else np.zeros(0, bool)
         for c, r in zip(b["centroid"][inside], b["radius"][inside]):
