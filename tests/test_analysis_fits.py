@@ -150,6 +150,11 @@ def test_figures_from_a_summary_table(tmp_path):
                      "mu_e": 13.7 * math.exp(0.113 / u) if live else None,
                      "mu_e_err": 0.5 if live else None, "H_bar": 20.0, "H_bar_err": 0.1,
                      "flow_state": "bubbling" if live else "dead"})
+    # a channelling run whose "band" is a slow channel drift, far off the law: (4.4) leaves it out
+    rows.append({"physics.stokes": 10.0, "physics.u_inf": 0.12, "seed": 1, "T_bub": None,
+                 "E_bar": 0.8 * 0.02 + rng.normal(0, 0.005), "E_bar_err": 0.005,
+                 "U_bub": 1.5, "U_bub_err": 0.02, "mu_e": 13.7 * math.exp(0.113 / 0.12),
+                 "mu_e_err": 0.5, "H_bar": 20.0, "H_bar_err": 0.1, "flow_state": "channelling"})
     path = tmp_path / "summary.csv"
     keys = sorted({k for r in rows for k in r})
     with open(path, "w", newline="") as fh:
@@ -168,6 +173,7 @@ def test_figures_from_a_summary_table(tmp_path):
     assert fits["4.8"]["n_points"] == 5             # bubbling runs only (St >= 5)
     assert abs(fits["4.6"]["u_c"]["value"] - 0.1) < 4 * fits["4.6"]["u_c"]["stderr"]
     assert abs(fits["4.4"]["alpha"]["value"] - 0.441) < 0.05
+    assert fits["4.4"]["n_points"] == 8             # bubbling runs only, not the channelling one
     assert abs(fits["4.14"]["E_f"]["value"] - 0.113) < 4 * fits["4.14"]["E_f"]["stderr"]
 
 

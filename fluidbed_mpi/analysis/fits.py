@@ -8,7 +8,7 @@ with the columns ``physics.stokes``, ``physics.u_inf``, ``seed`` and ``T_bub``, 
 The fits (equation numbers are the thesis's):
 
     (4.3)  T_bub = A_T St + B_T                      at fixed u_inf (thesis: u_inf = 0.3)
-    (4.4)  U_bub = A_U (u_inf - u_c)^alpha           at fixed St (thesis: St = 10)
+    (4.4)  U_bub = A_U (u_inf - u_c)^alpha           bubbling runs at fixed St (thesis: St = 10)
     (4.6)  E_bar = A_E (u_inf - u_c)                  fluidized runs at fixed St
     (4.8)  H_bar = C_H ln St + D_H                    bubbling runs with St >= H_FIT_MIN_ST (5,
                                                      the thesis's St_c = 5-10) at fixed u_inf
@@ -324,7 +324,12 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
           thesis_label="thesis: u_c ~ 0.1 (A_E not given)")
     # (4.4) U_bub(u), Fig 4.14, with our u_c
     uc = f46.params[1] if f46 else uc_thesis
-    f44 = attempt("4.4", lambda: fit_rise_velocity(*xy(u_rows, "physics.u_inf", "U_bub"),
+    # bubbling runs only: U_bub is a bubble's rise speed, and in a channelling run the slow band
+    # of the concentration map is the channel's drift, not a bubble (measured on the St = 10
+    # line: with the channelling runs u_inf = 0.1, 0.15 alpha = 0.30 +- 0.02, without them
+    # 0.36 +- 0.05; docs/results/thesis_chapter4.md)
+    bub_u = [r for r in u_rows if r.get("flow_state") == "bubbling"]
+    f44 = attempt("4.4", lambda: fit_rise_velocity(*xy(bub_u, "physics.u_inf", "U_bub"),
                                                    u_c=float(uc)))
     alpha_t = THESIS["4.4"]["alpha"][0]
     panel("U_bub_vs_u.png", "physics.u_inf", "U_bub", u_rows, xlabel="u_inf (U0)",
