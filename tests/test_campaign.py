@@ -716,3 +716,28 @@ def test_eta_from_the_runs_progress_lines(tmp_path):
     sweep.running.clear()
     sweep.durations = []
     assert sweep.eta(4) == float("inf")          # nothing to estimate from yet
+
+
+def test_points_sharing_a_settled_bed_settle_it_once(tmp_path, monkeypatch):
+    """Two points of one settled scene, 2 jobs: the second waits while the first settles the
+    bed, then reads it from the cache (one settling, not two side by side)."""
+    from fluidbed_mpi.campaign.runner import settle_cache_file
+    scene = TINY_SCENE.replace('init = "random"', 'init = "settled"\nsettle_steps = 20')
+    camp = make_campaign(tmp_path, '[campaign]\nscene = "tiny.toml"\n'
+                         '[campaign.grid]\n"physics.u_inf" = [0.1, 0.2]\n')
+    (tmp_path / "tiny.toml").write_text(scene)
+    out = tmp_path / "out"
+    e = env()
+    e["FLUIDBED_CACHE_DIR"] = str(tmp_path / "cache")
+    r = subprocess.run(fluidbed("sweep", str(camp), "--out", str(out), "--jobs", "2"),
+                       env=e, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    first, second = load_campaign(camp).points
+    assert f"hold {second.id}: {first.id} is settling the same bed" in r.stdout
+    logs = [(out / "points" / p.id / "log.txt").read_text() for p in (first, second)]
+    assert "read from the cache" not in logs[0] and "read from the cache" in logs[1]
+    cached = list((tmp_path / "cache" / "settled").glob("*.npz"))
+    assert len(cached) == 1
+    # the file the sweep waited for is the one the run wrote
+    monkeypatch.setenv("FLUIDBED_CACHE_DIR", e["FLUIDBED_CACHE_DIR"])
+    assert settle_cache_file(first.scene) == cached[0]

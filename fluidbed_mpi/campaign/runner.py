@@ -38,7 +38,7 @@ from .directory import (DirectoryLock, append_line, check_writable_dir,
 from ..errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, InputError
 
 __all__ = ["Sweep", "add_sweep_parser", "sweep_command", "child_environment",
-           "mpi_launcher", "available_cores"]
+           "mpi_launcher", "available_cores", "settle_cache_file"]
 
 # Running here
 
@@ -124,6 +124,18 @@ def point_action(d: Path) -> list[str]:
     return ["run", SCENE_FILE, "--output", TRAJECTORY_FILE, "--overwrite"]
 
 
+def settle_cache_file(scene: Any) -> Path | None:
+    """Where a ``fluidbed run`` of ``scene`` caches its settled bed (`dynamics.settling`), or
+    None when the scene does not settle (``particles.init`` not "settled") or caching is off."""
+    if scene.particles.init != "settled" or not scene.particles.n_mobile:
+        return None
+    from ..dynamics.settling import SETTLE_TOL, settle_cache_dir, settle_key
+    folder = settle_cache_dir()
+    if folder is None:
+        return None
+    return folder / f"{settle_key(scene, scene.particles.settle_steps, SETTLE_TOL)}.npz"
+
+
 def _process_alive(pid: int, needle: str) -> bool:
     """Whether ``pid`` is alive and its command line mentions ``needle`` (Linux /proc)."""
     try:
@@ -173,6 +185,8 @@ class Sweep:
         self._t0 = time.monotonic()
         self._last_status = 0.0
         self._sweep_log: TextIO | None = None
+        self._settle_files: dict[str, Path | None] = {}
+        self._held: set[str] = set()
 
     # -- messages ---------------------------------------------------------------------------
 
@@ -255,6 +269,34 @@ class Sweep:
 
     # -- one point --------------------------------------------------------------------------
 
+    def settle_file(self, p: Point) -> Path | None:
+        """`settle_cache_file` of the point's scene (computed once per point)."""
+        if p.id not in self._settle_files:
+            self._settle_files[p.id] = settle_cache_file(p.scene)
+        return self._settle_files[p.id]
+
+    def next_startable(self, queue: list[Point]) -> int | None:
+        """Index in ``queue`` of the first point that may start now, or None.
+
+        Points whose scenes settle the same bed (the same `settle_cache_file`: e.g. a u_inf line
+        from one settled scene) settle it once: while a running point is settling a bed that is
+        not in the cache yet, the points that need the same bed wait (they read it from the
+        cache when it is there) and the next point that does not need it starts instead.  A
+        point that resumes from its checkpoint does not settle and never waits.
+        """
+        busy = {self.settle_file(r.point) for r in self.running.values()} - {None}
+        for i, p in enumerate(queue):
+            f = self.settle_file(p)
+            if (f is None or f not in busy or f.exists()
+                    or point_action(point_dir(self.out, p))[0] == "resume"):
+                return i
+            if p.id not in self._held:
+                self._held.add(p.id)
+                holder = next(r.point.id for r in self.running.values()
+                              if self.settle_file(r.point) == f)
+                self.say(f"hold {p.id}: {holder} is settling the same bed (cached as {f})")
+        return None
+
     def _start(self, p: Point) -> None:
         d = point_dir(self.out, p)
         action = point_action(d)
@@ -325,7 +367,10 @@ class Sweep:
             queue = list(todo)
             while queue or self.running:
                 while queue and len(self.running) < self.jobs and self.stop_signal is None:
-                    self._start(queue.pop(0))
+                    i = self.next_startable(queue)
+                    if i is None:           # every pending point waits for a settling bed
+                        break
+                    self._start(queue.pop(i))
                     rows = write_summary(self.campaign, self.out, self.running)
                 changed = False
                 for pid, r in list(self.running.items()):
