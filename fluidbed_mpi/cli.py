@@ -393,7 +393,8 @@ def _settle_progress(rank: int) -> Any:
 
     def show(d: dict) -> None:
         line = (f"[{PROG}] settling: step {d['step']}/{d['max_steps']} (t = {d['t']:g} a/U0), "
-                f"mean speed {d['mean_speed']:.3g} U0 (stops below {d['tol']:g}), "
+                f"drift speed {d['mean_speed']:.3g} U0 (stops below {d['tol']:g}; this step "
+                f"{d.get('step_speed', float('nan')):.3g}), "
                 f"H = {d['height']:.2f} a, {_hms(time.perf_counter() - t0)}")
         if tty:
             print("\r" + line.ljust(110), end="", flush=True)

@@ -82,14 +82,19 @@ def test_breakdown_states_solve_without_recovery(name):
 
 @pytest.mark.mpi
 def test_ilu0_breakdown_is_recovered():
-    # the old default (ASM with ILU(0) subdomains) still breaks down on st03; the ladder
-    # retries from zero (breaks down again) and then solves with exact factors from the best
+    # the old default (ASM with ILU(0) subdomains) still fails on st03; the ladder
+    # retries from zero (fails again) and then solves with exact factors from the best
     # iterate; the answer meets the true-residual target and matches the dense solve.  (ASM
     # named: on several ranks the default for this size is PCREDUNDANT, see
     # `_attach_near_field_preconditioner`)
     V, info, Vd = _solve("st03", [("fb_pc_type", "asm"), ("fb_pc_asm_overlap", "2"),
                                   ("fb_sub_pc_type", "ilu")])
-    assert info["attempts"][0]["reason"] == "DIVERGED_BREAKDOWN"
+    # how ILU(0)'s GMRES fails depends on the machine's round-off: a breakdown (measured on the
+    # CI machine of session 9) or no progress until the iteration limit (1000; measured on the
+    # machine of session 10: true residual 1.8e-3 against the target 7.7e-5); either is a
+    # failure that the ladder must recover from the same way
+    assert info["attempts"][0]["reason"] in ("DIVERGED_BREAKDOWN", "DIVERGED_MAX_IT")
+    assert not info["attempts"][0]["accepted"]
     assert info["recoveries"] == {"zero_guess": 1, "exact_pc": 1}
     assert info["attempts"][-1]["rung"] == "exact_pc" and info["attempts"][-1]["accepted"]
     assert info["true_residual"] <= info["residual_target"]

@@ -4,8 +4,8 @@
 settled-bed cache.
 
 ``particles.init = "settled"``: the random placement (`placement`) is settled until the mean
-speed of the constrained motion is below ``SETTLE_TOL`` or ``particles.settle_steps`` steps are
-done (a bounded cost; how it ended is logged and recorded); cached per scene
+drift speed of the constrained motion over ``SETTLE_WINDOW`` steps is below ``SETTLE_TOL`` or
+``particles.settle_steps`` steps are done (a bounded cost; how it ended is logged and recorded); cached per scene
 (`settle_cache_dir`).  ``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
 ``"model"`` (default) the scene's own hydrodynamics, ``"stokes_drag"`` free draining (``V = F``
 for each sphere, no solve: the collision pass is the whole cost, what makes 1e4-1e5 spheres
@@ -32,12 +32,28 @@ from .placement import placed_mobile_positions
 from .simulation import Simulation, State
 
 __all__ = ["settle", "settle_bed", "cached_settled_bed", "SettleResult", "settle_cache_dir", "settle_key",
-           "SETTLE_TOL", "SETTLE_MAX_STEPS", "SETTLE_DT", "SETTLE_MAX_DISPLACEMENT"]
+           "SETTLE_TOL", "SETTLE_WINDOW", "SETTLE_MAX_STEPS", "SETTLE_DT", "SETTLE_MAX_DISPLACEMENT"]
 
 log = logging.getLogger(__name__)
 
-#: "settled": stop when the mean speed (1/N) sum |dx_a|/dt of a step drops below this (U0)
+#: "settled": stop when the mean drift speed of the spheres' time-averaged positions (mean over
+#: the last SETTLE_WINDOW steps against the mean over the SETTLE_WINDOW before, `_drift_speed`)
+#: drops below this (U0)
 SETTLE_TOL = 1e-3
+#: "settled": the averaging window (steps of SETTLE_DT).  Why averaged positions: a frictionless
+#: bed at rest under the non-overlap constraint never reaches a per-step speed of SETTLE_TOL.
+#: Each step the spheres are moved into their contacts (by up to 1 a free draining) and
+#: projected back (`collisions.project_overlaps`), which leaves them ~0.01-0.1 a from where they
+#: were without any net motion (measured, 32 spheres on a 4 x 4 lattice: the per-step speed
+#: stays at 0.03-0.13 U0 free draining, 0.01 U0 with the model, for 200 steps after the height
+#: stopped changing; 0.01-0.06 U0 for bed3d and bed3d_1e4).  That jiggle averages out over a
+#: window, while a bed still compacting (or a sphere still falling) moves its mean position by
+#: its speed times the window and is not stopped.  Measured on that bed (tol 0, 300 steps): the
+#: drift settles at 2-4e-4 U0 with the model (converged at step 109) and at 0.6-1.3e-3 U0 free
+#: draining (the jiggle's residual is at SETTLE_TOL there, with bursts of 6e-3 when a sphere
+#: slips into a lower seat: converged at step 140); the end-to-end displacement over 20 steps,
+#: tried first, left 2-7e-3 U0 free draining.
+SETTLE_WINDOW = 25
 #: "settled": at most this many settling steps of SETTLE_DT (the bound on its cost)
 SETTLE_MAX_STEPS = 500
 #: "settled": step (a/U0) and largest move per sub-step (a) of the settling run; collisions
@@ -46,8 +62,9 @@ SETTLE_DT = 1.0
 SETTLE_MAX_DISPLACEMENT = 0.5
 #: "settled": version of the settling algorithm, part of the cache key (bump when the
 #: settled bed of a scene changes: 2 = the non-overlap constraint replaced elastic bounces,
-#: 3 = the criterion is the constrained motion's speed)
-SETTLE_VERSION = 3
+#: 3 = the criterion is the constrained motion's speed, 4 = the drift of its SETTLE_WINDOW-step
+#: mean positions)
+SETTLE_VERSION = 4
 #: modules whose source is part of the cache key
 #: (paths relative to the package folder fluidbed_mpi/)
 _SETTLE_CODE = ("dynamics/settling.py", "dynamics/placement.py", "dynamics/packing.py",
@@ -72,8 +89,11 @@ class SettleResult:
     converged : bool -- mean terminal speed below the target
     steps : int -- settling steps of ``SETTLE_DT`` (0 when read from the cache)
     t : float -- settling time (a/U0)
-    mean_speed : float -- final mean speed (1/N) sum |dx_a| / dt of the constrained motion over
-        the last step (U0; before the first step: (1/N) sum |V_a|)
+    mean_speed : float -- final mean drift speed of the time-averaged positions (`_drift_speed`
+        over the last 2 W steps, W = ``window``; U0; before the first step: (1/N) sum |V_a|);
+        the criterion
+    step_speed : float -- the same over the last step alone (includes the constraint's jiggle
+        at the CONTACT_GAP scale; NaN before the first step)
     hydrodynamics : str -- ``particles.settle_hydrodynamics`` of the settling run ("model":
         the scene's physics.hydrodynamics; "stokes_drag": free draining)
     tol : float -- its target (U0)
@@ -97,6 +117,8 @@ class SettleResult:
     cache_file: str = ""
     from_cache: bool = False
     hydrodynamics: str = "model"
+    step_speed: float = float("nan")
+    window: int = SETTLE_WINDOW
 
     def record(self) -> dict:
         """The JSON-serialisable outcome (everything but the positions)."""
@@ -192,6 +214,21 @@ def cached_settled_bed(scene: Scene, comm=None, max_steps: int = SETTLE_MAX_STEP
 
 @stage("FB Settle")
 @profiled("FBSettle")
+def _drift_speed(track: list, dt: float) -> float:
+    """Mean drift speed (U0) of the spheres' time-averaged positions: ``track`` holds the last
+    ``n`` unwrapped configurations ((N, 3) each, one per step of ``dt``); the mean over its
+    newer half minus the mean over its older half, per sphere, over the time between the two
+    halves' centres (n/2 steps), averaged over the spheres.  With fewer than two configurations
+    in each half: the end-to-end displacement over the track instead."""
+    n = len(track)
+    if n < 4:
+        return float(np.mean(np.linalg.norm(track[-1] - track[0], axis=1))) / ((n - 1) * dt)
+    h = n // 2
+    older = np.mean(track[n - 2 * h:n - h], axis=0)
+    newer = np.mean(track[n - h:], axis=0)
+    return float(np.mean(np.linalg.norm(newer - older, axis=1))) / (h * dt)
+
+
 def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, comm=None,
                max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
                progress=None, cache: bool = True) -> SettleResult:
@@ -203,13 +240,17 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
     whole cost; the same constraint, steps and criterion); the hard core is the
     non-overlap constraint of overdamped motion (`collisions.project_overlaps`: spheres come
     to rest on each other, no bounces); steps of ``SETTLE_DT`` split so that no sphere moves
-    more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: the mean terminal speed
-    ``(1/N) sum_a |V_a|`` below ``tol`` (converged), else the step budget ``max_steps`` ends it
-    (status says so, ``converged`` False, a warning is logged).  Deterministic, so all ranks
-    stop together.
+    more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: after at least
+    2 W steps (W = SETTLE_WINDOW), the mean drift speed of the time-averaged positions
+    (`_drift_speed`: the mean over the last W steps minus the mean over the W before, per sphere,
+    over W dt) below ``tol`` (converged; why averaged: see
+    SETTLE_WINDOW), else the step budget ``max_steps`` ends it (status says so, ``converged``
+    False, a warning is logged).  Deterministic, so all ranks stop together.
 
     ``progress(dict)``, if given, is called on rank 0 after every step with ``step``,
-    ``max_steps``, ``t``, ``mean_speed``, ``tol``, ``height``.  With ``cache`` the settled bed
+    ``max_steps``, ``t``, ``mean_speed`` (the drift speed, over the steps so far while fewer
+    than 2 W),
+    ``step_speed`` (the last step's), ``tol``, ``height``.  With ``cache`` the settled bed
     is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
     gets rank 0's bytes), so the next run of the same scene does not settle again.
     ``x_mobile = None``: the scene's placement (`placement.placed_mobile_positions`), made only
@@ -252,31 +293,42 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
         # The criterion is the speed the spheres actually move at, (1/N) sum |dx_a| / dt over a
         # step (minimum image), not |V|: a sphere resting on others under the constraint keeps a
         # terminal velocity into its contact (V ~ gap/lubrication) that the constraint cancels.
+        # (over a window of steps: the drift, not the constraint's jiggle; see SETTLE_WINDOW)
         mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
+        step_v = float("nan")
         steps = 0
-        while mean_v >= tol and steps < max_steps:
+        # the unwrapped path: each step's minimum-image move added to the previous position,
+        # so a sphere crossing the periodic boundary is not counted as a jump of L
+        track = [sim.state.positions[:nm].copy()]
+        while (steps < 2 * SETTLE_WINDOW or mean_v >= tol) and steps < max_steps:
             x_before = sim.state.positions[:nm].copy()
             sim.step()
             steps += 1
             dx = sim.state.positions[:nm] - x_before
             dx -= box.L * np.round(dx / box.L)
-            mean_v = float(np.mean(np.linalg.norm(dx, axis=1))) / SETTLE_DT
+            step_v = float(np.mean(np.linalg.norm(dx, axis=1))) / SETTLE_DT
+            track.append(track[-1] + dx)
+            if len(track) > 2 * SETTLE_WINDOW:
+                track.pop(0)
+            mean_v = _drift_speed(track, SETTLE_DT)
             if progress is not None and rank0:
                 progress({"step": steps, "max_steps": int(max_steps), "t": sim.state.t,
-                          "mean_speed": mean_v, "tol": float(tol), "height": sim.height()})
+                          "mean_speed": mean_v, "step_speed": step_v, "tol": float(tol),
+                          "height": sim.height()})
     finally:
         sim.close()
-    converged = mean_v < tol
-    status = (f"converged: mean speed {mean_v:.3g} U0 below {tol:g}" if converged else
-              f"step budget reached: {max_steps} steps, mean speed {mean_v:.3g} U0 still above "
-              f"{tol:g}")
+    converged = steps >= 2 * SETTLE_WINDOW and mean_v < tol
+    over = f"of the mean positions over {SETTLE_WINDOW}-step windows"
+    status = (f"converged: mean drift speed {mean_v:.3g} U0 {over} below {tol:g}" if converged
+              else f"step budget reached: {max_steps} steps, mean drift speed {mean_v:.3g} U0 "
+                   f"{over} still above {tol:g}")
     res = SettleResult(positions=np.ascontiguousarray(sim.state.positions[:nm]), status=status,
                        converged=converged, steps=steps, t=float(sim.state.t),
                        mean_speed=mean_v, tol=float(tol), height=float(sim.height()),
                        solves=int(sim.total_solves),
                        wall_time=float(mcomm.bcast(time.perf_counter() - t_start, root=0)),
                        cache_file="" if path is None else str(path),
-                       hydrodynamics=s.particles.settle_hydrodynamics)
+                       hydrodynamics=s.particles.settle_hydrodynamics, step_speed=step_v)
     if rank0:
         (log.info if converged else log.warning)(
             "settled initial bed (%s): %s after %d steps of %g a/U0 (t = %g), %d solves, mean "

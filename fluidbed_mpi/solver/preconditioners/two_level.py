@@ -20,9 +20,15 @@ from .near_field import describe_pc
 #: apply gets cheaper (docs/solver_benchmarks.md §7g)
 INNER_FAR_TOL = 0.5
 #: inner relative residual and iteration limit: looser costs outer iterations, tighter inner
-#: ones (docs/solver_benchmarks.md §7c)
+#: ones (docs/solver_benchmarks.md §7c).  The limit was 100; 10 is measured (§15): random
+#: suspensions need 5-6 inner iterations an outer one (unchanged, N = 1e3-1e4), but in a packed
+#: bed (bed3d at u_inf 0.1, gaps 1e-6-1e-8) the inner solve ran to its limit, and the solve took
+#: 8x longer than with 10 (24 outer x 80 inner a step against ~11 x 10).  Why more inner work
+#: can make the preconditioner worse: A_c differs from A by its far-field error (~4e-2) times
+#: R_lub (~1/gap), so in near-contact directions an accurate A_c^-1 is a poor A^-1, while the
+#: first iterations, dominated by K^-1, are good there.
 INNER_RTOL = 0.1
-INNER_MAX_IT = 100
+INNER_MAX_IT = 10
 #: "auto" uses the two-level preconditioner from this many spheres on: it wins from N ~ 1e3 and
 #: ties in the thesis cell (docs/solver_benchmarks.md §7e, §7g)
 TWO_LEVEL_MIN_N = 1000
