@@ -15,8 +15,16 @@ table already made (``--table summary.csv``, e.g. a campaign's). Output in ``--o
 * ``comparison.md``   the tables of docs/results/thesis_chapter4.md: every run's numbers beside
                       the thesis's laws where it gives one, and the fits beside the thesis's
 
+* ``compare.md``      with ``--compare OTHER.csv``: this set's runs beside another set's (another
+                      summary table, e.g. the quasi-2D cell's beside the 3D bed's) at the same
+                      St and u_inf: flow state, E_bar, H_bar, expansion, var(H), T_bub, voids
+
 Run:  .venv/bin/python drivers/chapter4.py runs/*.h5 --out out/chapter4
       .venv/bin/python drivers/chapter4.py --table campaign/summary.csv --out out/chapter4
+      .venv/bin/python drivers/chapter4.py runs/*.h5 --with-json other_run.json \
+          --compare quasi2d/summary.csv --compare-label "quasi-2D" --out out/bed3d
+(``--with-json``: summaries made before, ``fluidbed analyze RUN.h5 --json``, added to the
+trajectories' own.)
 """
 from __future__ import annotations
 
@@ -93,6 +101,40 @@ def comparison_markdown(rows: list[dict], fits: dict, St_line_u: float, u_line_S
     return "\n".join(out) + "\n"
 
 
+#: the columns of compare.md: (summary key, heading, format)
+_COMPARE = (("E_bar", "E_bar (U0^2)", ".3g"), ("H_bar", "H_bar (a)", ".4g"),
+            ("expansion", "H_bar / H_rest", ".3g"), ("var_H", "var(H) (a^2)", ".3g"),
+            ("T_bub", "T_bub (a/U0)", ".4g"))
+
+
+def compare_markdown(rows: list[dict], other: list[dict], label: str, other_label: str) -> str:
+    """Markdown: every run of ``rows`` beside the runs of ``other`` at the same (St, u_inf)
+    (several seeds of a point: one line each; a point missing from ``other``: "-")."""
+    def key(r: dict) -> tuple[float, float]:
+        return round(float(r["physics.stokes"]), 9), round(float(r["physics.u_inf"]), 9)
+
+    def cells(r: dict | None) -> list[str]:
+        if r is None:
+            return ["-"] * (len(_COMPARE) + 2)
+        vf = r.get("void_fraction_of_frames")
+        return ([r.get("flow_state") or "-"] + [_pm(r, k, f) for k, _, f in _COMPARE]
+                + ["-" if vf is None else f"{100 * float(vf):.0f} %"])
+
+    heads = ["state"] + [h for _, h, _ in _COMPARE] + ["frames with voids"]
+    out = ["| St | u_inf | " + " | ".join(f"{label}: {h}" for h in heads) + " | "
+           + " | ".join(f"{other_label}: {h}" for h in heads) + " |",
+           "|" + "---|" * (2 + 2 * len(heads))]
+    by_key: dict[tuple[float, float], list[dict]] = {}
+    for r in other:
+        by_key.setdefault(key(r), []).append(r)
+    for r in sorted(rows, key=key):
+        St, u = key(r)
+        for o in by_key.get((St, u)) or [None]:
+            out.append(f"| {St:g} | {u:g} | " + " | ".join(cells(r)) + " | "
+                       + " | ".join(cells(o)) + " |")
+    return "\n".join(out) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     p.add_argument("files", nargs="*", metavar="FILE", help="trajectory files")
@@ -100,18 +142,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", metavar="DIR", default="out/chapter4", help="output folder")
     p.add_argument("--St-line-u", type=float, default=0.3, help="u_inf of the St line (0.3)")
     p.add_argument("--u-line-St", type=float, default=10.0, help="St of the u_inf line (10)")
+    p.add_argument("--with-json", nargs="+", default=[], metavar="JSON",
+                   help="summaries made before (fluidbed analyze --json), added to the files'")
+    p.add_argument("--compare", metavar="CSV", help="another set's summary table: compare.md")
+    p.add_argument("--label", default="this set", help="this set's name in compare.md")
+    p.add_argument("--compare-label", default="other", help="the other set's name in compare.md")
     args = p.parse_args(argv)
-    if bool(args.files) == bool(args.table):
-        p.error("give trajectory files or --table, not both or neither")
+    if bool(args.files or args.with_json) == bool(args.table):
+        p.error("give trajectory files (or --with-json) or --table, not both or neither")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if args.files:
+    if args.files or args.with_json:
         summaries = []
         for f in args.files:
             try:
                 summaries.append(summarize(f))
             except InputError as exc:     # one unusable run does not stop the others
                 print(f"chapter4: skipped {f}: {exc}", file=sys.stderr)
+        for f in args.with_json:
+            try:
+                s = json.loads(Path(f).read_text())
+            except (OSError, ValueError) as exc:
+                raise SystemExit(f"chapter4: --with-json {f}: not a readable summary ({exc})")
+            if not isinstance(s, dict) or "physics.stokes" not in s or "physics.u_inf" not in s:
+                raise SystemExit(f"chapter4: --with-json {f}: not a run summary (no "
+                                 "physics.stokes / physics.u_inf; made by fluidbed analyze --json?)")
+            summaries.append(s)
         (out / "summaries.json").write_text(json.dumps(summaries, indent=1))
         rows = [flatten_summary(s) for s in summaries]
         keys = list(dict.fromkeys(k for r in rows for k in r))
@@ -134,7 +190,11 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in THESIS[eq].items()))
     (out / "comparison.md").write_text(comparison_markdown(table, res["fits"], args.St_line_u,
                                                           args.u_line_St))
-    print(f"{len(table)} runs; {len(res['files'])} figures and comparison.md in {out}")
+    if args.compare:
+        (out / "compare.md").write_text(compare_markdown(table, read_summary_table(args.compare),
+                                                         args.label, args.compare_label))
+    print(f"{len(table)} runs; {len(res['files'])} figures and comparison.md"
+          + (" and compare.md" if args.compare else "") + f" in {out}")
     return 0
 
 

@@ -49,3 +49,44 @@ def test_synthetic_st_line_gives_back_the_thesis_fit(tmp_path):
         ours = float(line.split("|")[3].split("+-")[0])
         assert ours == pytest.approx(value, rel=1e-6), line
         assert line.rstrip().endswith("+0.0 |") or line.rstrip().endswith("-0.0 |"), line
+
+
+def test_compare_two_sets_with_a_json_summary(tmp_path):
+    """--with-json adds a summary made before (fluidbed analyze --json); --compare writes this
+    set's runs beside another table's at the same (St, u_inf), "-" where it has none."""
+    import json
+    ch4 = _driver()
+    summ = {"physics.stokes": 10.0, "physics.u_inf": 0.3, "flow_state": "bubbling",
+            "E_bar": {"value": 0.08, "stderr": 0.026, "n": 5},
+            "H_bar": {"value": 19.2, "stderr": 0.7, "n": 5},
+            "voids": {"fraction_with_bubbles": 0.56, "mean_count": 0.6, "radius_mean": 5.8,
+                      "rise_velocity": None},
+            "not_estimated": {"T_bub": "2 upward crossings"}, "T_bub": None}
+    js = tmp_path / "point.json"
+    js.write_text(json.dumps(summ))
+    other = tmp_path / "other.csv"
+    with open(other, "w", newline="") as fh:
+        w = csv.DictWriter(fh, ["physics.stokes", "physics.u_inf", "flow_state", "E_bar",
+                                "E_bar_err", "T_bub", "T_bub_err"])
+        w.writeheader()
+        w.writerow({"physics.stokes": 10, "physics.u_inf": 0.3, "flow_state": "bubbling",
+                    "E_bar": 0.1227, "E_bar_err": 0.004, "T_bub": 99.0, "T_bub_err": 18.0})
+        w.writerow({"physics.stokes": 10, "physics.u_inf": 0.5, "flow_state": "bubbling",
+                    "E_bar": 0.27, "E_bar_err": 0.01})
+    out = tmp_path / "out"
+    assert ch4.main(["--with-json", str(js), "--compare", str(other), "--label", "3D",
+                     "--compare-label", "quasi-2D", "--out", str(out)]) == 0
+    lines = (out / "compare.md").read_text().splitlines()
+    assert lines[0].startswith("| St | u_inf | 3D: state | 3D: E_bar (U0^2) |")
+    assert "quasi-2D: T_bub (a/U0)" in lines[0]
+    assert len(lines) == 3                     # the one run of this set; 0.5 only in the other
+    row = [c.strip() for c in lines[2].split("|")[1:-1]]
+    assert row[:4] == ["10", "0.3", "bubbling", "0.08 +- 0.026"]
+    assert row[8] == "56 %" and row[9] == "bubbling" and row[10] == "0.123 +- 0.004"
+    assert row[14] == "99 +- 18"               # the other set's T_bub; ours "-" (not estimated)
+    assert row[7] == "-"
+    # a JSON that is not a run summary is refused by name
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(SystemExit, match="not a run summary"):
+        ch4.main(["--with-json", str(bad), "--out", str(out)])
