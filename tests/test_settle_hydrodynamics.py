@@ -88,3 +88,40 @@ def test_both_preparations_end_in_a_packed_bed_at_rest_on_the_lattice():
     assert runs["model"].solves > 0
     h_m, h_s = runs["model"].height, runs["stokes_drag"].height
     assert abs(h_m / h_s - 1.0) < 0.16, (h_m, h_s)
+
+
+def test_drift_speed_sees_drift_and_not_jiggle():
+    """The settle criterion (`settling._drift_speed`): spheres jiggling about fixed places by
+    +-0.05 a every step (the constraint's back-and-forth in a bed at rest) have a drift far below
+    one step's speed; spheres drifting at v keep drift v whatever the jiggle on top."""
+    from fluidbed_mpi.dynamics.settling import SETTLE_WINDOW, _drift_speed
+    rng = np.random.default_rng(4)
+    n, w = 500, SETTLE_WINDOW
+    base = rng.uniform(0, 10, (n, 3))
+    jiggle = [base + rng.choice([-0.05, 0.05], (n, 3)) for _ in range(2 * w)]
+    step = np.mean(np.linalg.norm(jiggle[-1] - jiggle[-2], axis=1))     # ~0.1 a per step of 1
+    still = _drift_speed(jiggle, 1.0)
+    # independent +-0.05 a per component: the mean of w of them has sd 0.05 / sqrt(w) per
+    # component, the difference of two means sqrt(2) x that, its norm ~ sqrt(3) x, over w steps
+    expect = np.sqrt(3.0 * 2.0) * 0.05 / np.sqrt(w) / w
+    assert step > 0.08 and 0.5 * expect < still < 1.5 * expect and still < 1e-3
+    v = 0.01
+    drift = [x + np.array([0.0, 0.0, -v]) * k for k, x in enumerate(jiggle)]
+    assert abs(_drift_speed(drift, 1.0) - v) < 0.3 * v
+    # fewer than four configurations: the end-to-end displacement
+    assert _drift_speed(drift[:3], 1.0) == pytest.approx(
+        np.mean(np.linalg.norm(drift[2] - drift[0], axis=1)) / 2.0)
+
+
+def test_model_settle_stops_on_its_criterion():
+    # the 32-sphere bed settled by the model reaches the criterion before its budget (measured:
+    # step 109 of 200, drift 8.8e-4 U0), never before two windows, and one step's speed is still
+    # several times the drift there (the jiggle that the criterion averages out)
+    from fluidbed_mpi.dynamics.settling import SETTLE_TOL, SETTLE_WINDOW
+    sc = _bed(settle_steps=200)
+    res = settle_bed(sc, None, fixed_layer_positions(sc), max_steps=200, cache=False)
+    assert res.converged and "converged" in res.status
+    assert 2 * SETTLE_WINDOW <= res.steps < 200
+    assert res.mean_speed < SETTLE_TOL < res.step_speed
+    rec = res.record()
+    assert rec["window"] == SETTLE_WINDOW and rec["step_speed"] == res.step_speed
