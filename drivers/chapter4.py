@@ -17,7 +17,8 @@ table already made (``--table summary.csv``, e.g. a campaign's). Output in ``--o
 
 * ``compare.md``      with ``--compare OTHER.csv``: this set's runs beside another set's (another
                       summary table, e.g. the quasi-2D cell's beside the 3D bed's) at the same
-                      St and u_inf: flow state, E_bar, H_bar, expansion, var(H), T_bub, voids
+                      St and u_inf: flow state, E_bar, H_bar, expansion, var(H), T_bub, voids,
+                      the lateral uniformity of the bed's columns (analysis.voids)
 
 Run:  .venv/bin/python drivers/chapter4.py runs/*.h5 --out out/chapter4
       .venv/bin/python drivers/chapter4.py --table campaign/summary.csv --out out/chapter4
@@ -117,10 +118,13 @@ def compare_markdown(rows: list[dict], other: list[dict], label: str, other_labe
         if r is None:
             return ["-"] * (len(_COMPARE) + 2)
         vf = r.get("void_fraction_of_frames")
+        cm, cs = r.get("column_min_over_mean"), r.get("column_std_over_mean")
         return ([r.get("flow_state") or "-"] + [_pm(r, k, f) for k, _, f in _COMPARE]
-                + ["-" if vf is None else f"{100 * float(vf):.0f} %"])
+                + ["-" if vf is None else f"{100 * float(vf):.0f} %"]
+                + ["-" if cm is None else f"{float(cm):.2f} / {float(cs):.3f}"])
 
-    heads = ["state"] + [h for _, h, _ in _COMPARE] + ["frames with voids"]
+    heads = (["state"] + [h for _, h, _ in _COMPARE]
+             + ["frames with voids", "columns min/mean / std/mean"])
     out = ["| St | u_inf | " + " | ".join(f"{label}: {h}" for h in heads) + " | "
            + " | ".join(f"{other_label}: {h}" for h in heads) + " |",
            "|" + "---|" * (2 + 2 * len(heads))]

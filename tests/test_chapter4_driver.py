@@ -61,6 +61,9 @@ def test_compare_two_sets_with_a_json_summary(tmp_path):
             "H_bar": {"value": 19.2, "stderr": 0.7, "n": 5},
             "voids": {"fraction_with_bubbles": 0.56, "mean_count": 0.6, "radius_mean": 5.8,
                       "rise_velocity": None},
+            "columns": {"frames": 45, "z_range": [3.0, 21.5], "phi_mean": 0.40,
+                        "min_over_mean": 0.8153, "std_over_mean": 0.0983,
+                        "frame_std_over_mean": 0.112},
             "not_estimated": {"T_bub": "2 upward crossings"}, "T_bub": None}
     js = tmp_path / "point.json"
     js.write_text(json.dumps(summ))
@@ -82,9 +85,10 @@ def test_compare_two_sets_with_a_json_summary(tmp_path):
     assert len(lines) == 3                     # the one run of this set; 0.5 only in the other
     row = [c.strip() for c in lines[2].split("|")[1:-1]]
     assert row[:4] == ["10", "0.3", "bubbling", "0.08 +- 0.026"]
-    assert row[8] == "56 %" and row[9] == "bubbling" and row[10] == "0.123 +- 0.004"
-    assert row[14] == "99 +- 18"               # the other set's T_bub; ours "-" (not estimated)
-    assert row[7] == "-"
+    assert row[8] == "56 %" and row[9] == "0.82 / 0.098"
+    assert row[10] == "bubbling" and row[11] == "0.123 +- 0.004"
+    assert row[15] == "99 +- 18"               # the other set's T_bub; ours "-" (not estimated)
+    assert row[7] == "-" and row[17] == "-"    # no columns in the other table
     # a JSON that is not a run summary is refused by name
     bad = tmp_path / "bad.json"
     bad.write_text("[1, 2]")

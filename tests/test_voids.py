@@ -121,3 +121,48 @@ def test_bad_input_names_the_problem():
         local_volume_fraction(lattice_bed(), (1.0, -1.0, 2.0))
     with pytest.raises(InputError, match="shape"):
         bubble_statistics(np.arange(3.0), np.zeros((2, 5, 3)), BOX)
+
+
+def cut_column(x, centre_xy, radius, box=BOX):
+    """Remove the spheres of a vertical column (a channel through the whole bed)."""
+    d = x[:, :2] - np.asarray(centre_xy)
+    d -= np.asarray(box[:2]) * np.round(d / np.asarray(box[:2]))
+    return x[(d ** 2).sum(1) > radius ** 2]
+
+
+def test_column_uniformity_sees_a_lasting_channel_and_not_moving_voids():
+    from fluidbed_mpi.analysis.voids import column_uniformity
+    # a lattice of spacing 2 a on the grid of 1 a cells (the 2.2 a lattice of the other tests
+    # beats against the grid: a 12-cell modulation of +-15 % that the smoothing keeps)
+    box = (24.0, 24.0, 60.0)
+
+    def bed(seed):
+        return lattice_bed(seed=seed, a=2.0, box=box)
+
+    # a uniform bed (a new jitter each frame): every column has the bed's volume fraction
+    # (measured: min/mean 0.955, std/mean 0.015)
+    uni = column_uniformity([bed(s) for s in range(6)], box)
+    assert uni["min_over_mean"] > 0.9 and uni["std_over_mean"] < 0.03
+    assert uni["phi_mean"] == pytest.approx((4 * math.pi / 3) / 2.0 ** 3, rel=0.05)
+    # interior: from the floor (3 a) to the bed's surface (~ztop 25 a, cells of 1 a) less 3 a
+    assert uni["z_range"][0] == 3.0 and 20.0 < uni["z_range"][1] < 23.0
+    # a channel of radius 3 a through the whole bed, in the same place in every frame: its
+    # columns are nearly empty on average (the 1.5 a smoothing fills its centre to ~1/3 of the
+    # bed's volume fraction: measured 0.36), and the time average is as non-uniform as a frame
+    chan = column_uniformity([cut_column(bed(s), (12.0, 12.0), 3.0, box) for s in range(6)], box)
+    assert chan["min_over_mean"] < 0.5
+    assert chan["std_over_mean"] > 0.9 * chan["frame_std_over_mean"]
+    # the same hole in a new place every frame (bubbles passing, not a channel): each frame is
+    # as non-uniform, the time average much less (measured: min 0.885, std 0.051 against 0.153
+    # in one frame)
+    rng = np.random.default_rng(3)
+    mov = column_uniformity([cut_column(bed(s), rng.uniform(0, 24.0, 2), 3.0, box)
+                             for s in range(6)], box)
+    assert mov["frame_std_over_mean"] > 0.8 * chan["frame_std_over_mean"]
+    assert mov["std_over_mean"] < 0.6 * mov["frame_std_over_mean"]
+    assert mov["min_over_mean"] > 0.8
+    # no interior: a bed 4 a deep has none above the floor and below its surface less 3 a
+    with pytest.raises(InputError, match="no interior"):
+        column_uniformity([lattice_bed(ztop=4.0, a=2.0, box=box)], box)
+    with pytest.raises(InputError, match="no frames"):
+        column_uniformity([], box)

@@ -952,13 +952,19 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
 
     # voids (analysis.voids): every sphere, the fixed layer one radius above the grid's floor;
     # the last VOID_FRAMES contiguous steady frames (bubbles are followed frame to frame)
-    from .voids import bubble_statistics
+    from .voids import bubble_statistics, column_uniformity
     sel = np.flatnonzero(steady)[-VOID_FRAMES:]
     Pv = P[sel].copy()
     Pv[..., 2] = np.mod(Pv[..., 2] - z_ref + 1.0, scene.box.size[2])
     vs = attempt("voids", lambda: bubble_statistics(t[sel], Pv, scene.box.size))
     if vs is not None:
         out["voids"] = vs
+    # the bed across its cross-section (channels join the freeboard: no bubbles, but a lasting
+    # loose column); the map itself is left out of the summary (nx ny numbers)
+    cu = attempt("columns", lambda: column_uniformity(Pv, scene.box.size))
+    if cu is not None:
+        cu.pop("columns")
+        out["columns"] = cu
 
     if E_bar is not None and var_H is not None:
         out["flow_state"] = flow_state(E_bar.value, var_H.value, dead_E=dead_E,
@@ -987,6 +993,11 @@ def flatten_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
             rv = v.get("rise_velocity")
             row["void_rise_velocity"], row["void_rise_velocity_err"], row["void_rise_velocity_n"] = (
                 (rv["value"], rv["stderr"], rv["n"]) if rv else (None, None, None))
+            continue
+        if key == "columns" and isinstance(v, Mapping):
+            # lateral uniformity (analysis.voids.column_uniformity)
+            for k in ("min_over_mean", "std_over_mean", "frame_std_over_mean"):
+                row[f"column_{k}"] = v[k]
             continue
         if isinstance(v, Mapping) and "value" in v:
             row[key], row[key + "_err"], row[key + "_n"] = v["value"], v["stderr"], v["n"]
@@ -1044,6 +1055,12 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                      + (f", mean radius {v['radius_mean']:.3g} a" if v["radius_mean"] else "")
                      + f"; {v['tracks']} tracks, rise velocity "
                      + (f"{rv['value']:.4g} +- {rv['stderr']:.2g} U0" if rv else "-"))
+    c = s.get("columns")
+    if c:
+        lines.append(f"columns:     time-averaged volume fraction of the bed's columns (z "
+                     f"{c['z_range'][0]:.3g}-{c['z_range'][1]:.3g} a, {c['frames']} frames): "
+                     f"min/mean {c['min_over_mean']:.3g}, std/mean {c['std_over_mean']:.3g} "
+                     f"(one frame's: {c['frame_std_over_mean']:.3g})")
     h = s.get("velocity_histogram")
     if h:
         lines.append(f"P(U_x/sigma): sigma = {h['sigma']:.4g} U0, {len(h['density'])} bins over "

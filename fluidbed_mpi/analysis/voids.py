@@ -37,7 +37,8 @@ from ..errors import InputError
 from .observables import Estimate
 
 __all__ = ["local_volume_fraction", "find_bubbles", "bubbles_in_field", "track_bubbles", "bubble_statistics",
-           "VOID_FRACTION", "SMOOTH", "SPACING", "MIN_VOLUME"]
+           "column_uniformity", "VOID_FRACTION", "SMOOTH", "SPACING", "MIN_VOLUME",
+           "COLUMN_FLOOR", "COLUMN_MARGIN"]
 
 #: grid spacing (a): half a diameter resolves a void of a few diameters
 SPACING = 1.0
@@ -57,6 +58,14 @@ VOID_FRACTION = 0.3
 #: smallest bubble (a^3): the volume of a sphere of radius 2 a (8 sphere volumes), so that the
 #: gaps of a loose but uniform suspension are not counted as bubbles
 MIN_VOLUME = 4.0 * math.pi / 3.0 * 8.0
+
+
+#: column_uniformity: the bed's interior starts at this height (a) of the grid (`summarize` puts
+#: the fixed layer's centres at z = 1, so one diameter above them: the lattice and the first
+#: layer resting in it are a packing of their own)
+COLUMN_FLOOR = 3.0
+#: column_uniformity: and ends this far (a) below the bed's surface (its rough top)
+COLUMN_MARGIN = 3.0
 
 
 def _grid_shape(box: Sequence[float], spacing: float) -> tuple[int, int, int]:
@@ -279,3 +288,61 @@ def bubble_statistics(t: Any, positions: Any, box: Sequence[float], *, min_track
         out["rise_velocity_reason"] = (f"{slopes.size} bubble track(s) followed over >= "
                                        f"{min_track} frames; at least 2 needed")
     return out
+
+
+def column_uniformity(positions: Any, box: Sequence[float], *, spacing: float = SPACING,
+                      smooth: float = SMOOTH, floor: float = COLUMN_FLOOR,
+                      margin: float = COLUMN_MARGIN) -> dict[str, Any]:
+    """How uniform a bed is across its cross-section: the volume fraction of its vertical
+    columns, averaged in height over the bed's interior and in time over the frames.
+
+    A bubble that erupts through the surface, and a *channel* (a lasting column of low volume
+    fraction through which the fluid escapes, the thesis's channelling state), join the freeboard
+    and are no bubbles to :func:`find_bubbles`; they are seen here.  Per frame, phi
+    (:func:`local_volume_fraction`) is averaged over the heights ``floor`` <= z <= (bed surface -
+    ``margin``), the surface being the highest height whose horizontally averaged phi is at
+    least half the bed's volume fraction (the lowest surface over the frames is used, so every
+    frame's interior is inside its bed); c(x, y) is that column average, C(x, y) its mean over
+    the frames.
+
+    positions: (T, N, 3) or T arrays (N_t, 3), all sphere centres (a); box (a).  Returns a
+    JSON-ready dict: ``frames``; ``z_range`` [z_lo, z_hi] (a) of the interior; ``phi_mean`` (the
+    interior's mean volume fraction); ``min_over_mean`` = min C / mean C (a channel that stays
+    where it is makes it small; a bed that is uniform on average has it near 1);
+    ``std_over_mean`` = std C / mean C; ``frame_std_over_mean``: the mean over the frames of a
+    frame's own std c / mean c (the instantaneous lateral spread, which moving bubbles and
+    random packing give as well); ``columns`` (nx, ny) C as nested lists.  Raises InputError
+    with no frames or when the bed has no interior (surface - margin <= floor).
+    """
+    X = [np.asarray(x, dtype=float) for x in positions]
+    if not X:
+        raise InputError("column uniformity: no frames")
+    phis = [local_volume_fraction(x, box, spacing=spacing, smooth=smooth) for x in X]
+    nz = phis[0].shape[2]
+    hz = float(box[2]) / nz
+    zc = (np.arange(nz) + 0.5) * hz
+    tops = []
+    for phi in phis:
+        prof = phi.mean(axis=(0, 1))
+        dense = phi[phi >= 0.5 * phi.max()]
+        phi_bed = float(dense.mean()) if dense.size else 0.0
+        inside = np.nonzero(prof >= 0.5 * phi_bed)[0]
+        tops.append(zc[inside[-1]] if inside.size and phi_bed > 0 else 0.0)
+    z_lo, z_hi = float(floor), float(min(tops)) - float(margin)
+    sel = (zc >= z_lo) & (zc <= z_hi)
+    if not sel.any():
+        raise InputError(f"column uniformity: the bed has no interior between z = {z_lo:g} a "
+                         f"(floor) and its lowest surface {min(tops):g} a less the margin "
+                         f"{margin:g} a")
+    cols = np.array([phi[:, :, sel].mean(axis=2) for phi in phis])    # (T, nx, ny)
+    C = cols.mean(axis=0)
+    mean = float(C.mean())
+    frame_spread = cols.reshape(len(cols), -1)
+    return {
+        "frames": len(X), "z_range": [z_lo, z_hi], "phi_mean": mean,
+        "min_over_mean": float(C.min() / mean) if mean > 0 else None,
+        "std_over_mean": float(C.std() / mean) if mean > 0 else None,
+        "frame_std_over_mean": float(np.mean(frame_spread.std(axis=1)
+                                             / frame_spread.mean(axis=1))),
+        "columns": C.tolist(),
+    }
