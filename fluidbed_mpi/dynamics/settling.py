@@ -4,9 +4,9 @@
 settled-bed cache.
 
 ``particles.init = "settled"``: the random placement (`placement`) is settled until the mean
-drift speed of the constrained motion over ``SETTLE_WINDOW`` steps is below ``SETTLE_TOL`` or
-``particles.settle_steps`` steps are done (a bounded cost; how it ended is logged and recorded); cached per scene
-(`settle_cache_dir`).  ``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
+drift speed of the constrained motion's ``SETTLE_WINDOW``-step mean positions is below
+``SETTLE_TOL`` or ``particles.settle_steps`` steps are done (a bounded cost; how it ended is
+logged and recorded); cached per scene (`settle_cache_dir`).  ``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
 ``"model"`` (default) the scene's own hydrodynamics, ``"stokes_drag"`` free draining (``V = F``
 for each sphere, no solve: the collision pass is the whole cost, what makes 1e4-1e5 spheres
 affordable; the end state is again a frictionless packed bed at rest on the fixed layer).
@@ -86,7 +86,7 @@ class SettleResult:
     ----------
     positions : (N_mobile, 3) float64 -- settled centres (a)
     status : str -- why it stopped (``converged: ...`` or ``step budget reached: ...``)
-    converged : bool -- mean terminal speed below the target
+    converged : bool -- the drift speed (``mean_speed``) below the target
     steps : int -- settling steps of ``SETTLE_DT`` (0 when read from the cache)
     t : float -- settling time (a/U0)
     mean_speed : float -- final mean drift speed of the time-averaged positions (`_drift_speed`
@@ -212,8 +212,6 @@ def cached_settled_bed(scene: Scene, comm=None, max_steps: int = SETTLE_MAX_STEP
     return res
 
 
-@stage("FB Settle")
-@profiled("FBSettle")
 def _drift_speed(track: list, dt: float) -> float:
     """Mean drift speed (U0) of the spheres' time-averaged positions: ``track`` holds the last
     ``n`` unwrapped configurations ((N, 3) each, one per step of ``dt``); the mean over its
@@ -229,6 +227,8 @@ def _drift_speed(track: list, dt: float) -> float:
     return float(np.mean(np.linalg.norm(newer - older, axis=1))) / (h * dt)
 
 
+@stage("FB Settle")
+@profiled("FBSettle")
 def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, comm=None,
                max_steps: int = SETTLE_MAX_STEPS, tol: float = SETTLE_TOL,
                progress=None, cache: bool = True) -> SettleResult:
@@ -243,14 +243,12 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
     more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: after at least
     2 W steps (W = SETTLE_WINDOW), the mean drift speed of the time-averaged positions
     (`_drift_speed`: the mean over the last W steps minus the mean over the W before, per sphere,
-    over W dt) below ``tol`` (converged; why averaged: see
-    SETTLE_WINDOW), else the step budget ``max_steps`` ends it (status says so, ``converged``
+    over W dt) below ``tol`` (converged; why averaged: see SETTLE_WINDOW), else the step budget ``max_steps`` ends it (status says so, ``converged``
     False, a warning is logged).  Deterministic, so all ranks stop together.
 
     ``progress(dict)``, if given, is called on rank 0 after every step with ``step``,
     ``max_steps``, ``t``, ``mean_speed`` (the drift speed, over the steps so far while fewer
-    than 2 W),
-    ``step_speed`` (the last step's), ``tol``, ``height``.  With ``cache`` the settled bed
+    than 2 W), ``step_speed`` (the last step's), ``tol``, ``height``.  With ``cache`` the settled bed
     is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
     gets rank 0's bytes), so the next run of the same scene does not settle again.
     ``x_mobile = None``: the scene's placement (`placement.placed_mobile_positions`), made only
@@ -290,10 +288,10 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
     sim = Simulation(settle_scene, comm=comm, state=state0, log_steps=False)
     box = Box(s.box.size)
     try:
-        # The criterion is the speed the spheres actually move at, (1/N) sum |dx_a| / dt over a
-        # step (minimum image), not |V|: a sphere resting on others under the constraint keeps a
-        # terminal velocity into its contact (V ~ gap/lubrication) that the constraint cancels.
-        # (over a window of steps: the drift, not the constraint's jiggle; see SETTLE_WINDOW)
+        # The criterion is how the spheres actually move (the constrained displacements, minimum
+        # image), not |V|: a sphere resting on others under the constraint keeps a terminal
+        # velocity into its contact (V ~ gap/lubrication) that the constraint cancels; and their
+        # drift over windows of steps, not one step's jiggle (SETTLE_WINDOW)
         mean_v = float(np.mean(np.linalg.norm(sim.state.V, axis=1)))
         step_v = float("nan")
         steps = 0
