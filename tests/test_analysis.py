@@ -445,7 +445,7 @@ def write_trajectory(path, t, z_mobile, U, *, init="settled", Lz=40.0, motion="q
     return scene
 
 
-def bubbling_file(path, rng, *, period=40.0, cycles=8, dt=2.0, M=8, motion="quasi2d"):
+def bubbling_file(path, rng, *, period=40.0, cycles=8, dt=2.0, M=8, motion="quasi2d", Lz=40.0):
     """E(t) = transient + cosine cycles (period ``period``) carried by |U|^2, H = 10 + 2 sin."""
     t_gen, E = transient_then_cycles(rng, [period] * cycles, dt=dt, noise=0.0)
     T = t_gen.size
@@ -456,7 +456,7 @@ def bubbling_file(path, rng, *, period=40.0, cycles=8, dt=2.0, M=8, motion="quas
     H = 10.0 + 2.0 * np.sin(2 * np.pi * t_gen / period)
     H[0] = 8.0                                                         # the bed at rest
     z = H[:, None] + np.linspace(-3, 3, M)[None, :]
-    write_trajectory(path, t_gen, z, U, motion=motion)
+    write_trajectory(path, t_gen, z, U, motion=motion, Lz=Lz)
     return t_gen, 0.05 * E, H
 
 
@@ -623,3 +623,21 @@ def test_summarize_3d_and_t0(tmp_path):
     assert A.summarize(path, t0=100.0)["t0_rule"] == "given"
     with pytest.raises(InputError, match="t0 = 5000 a/U0 is outside the run"):
         A.summarize(path, t0=5000.0)
+
+
+def test_a_bed_that_reaches_the_top_of_the_box_is_flagged(tmp_path):
+    # the same bubbling bed (H = 10 +- 2, spheres spread +-3 a about H) in a box of Lz = 40 (no
+    # warning) and Lz = 16, where its top sphere (1 of 8) comes within 3 a of the periodic image
+    # of the fixed layer whenever H > 10: in about half the steady frames
+    from fluidbed_mpi.analysis.observables import summarize
+    rng = np.random.default_rng(21)
+    bubbling_file(tmp_path / "free.h5", rng)
+    free = summarize(tmp_path / "free.h5")
+    assert not any("top of the box" in w for w in free["warnings"])
+    rng = np.random.default_rng(21)
+    bubbling_file(tmp_path / "low.h5", rng, Lz=16.0)
+    low = summarize(tmp_path / "low.h5")
+    msg = [w for w in low["warnings"] if "top of the box" in w]
+    assert len(msg) == 1 and "Lz = 16 a" in msg[0]
+    frac = float(msg[0].split("box in ")[1].split(" %")[0])
+    assert 35 <= frac <= 65

@@ -63,6 +63,15 @@ DEAD_E = 1e-3
 #: the issue's part 3 (Fig 4.10's jump at St_c) is to calibrate it.
 BUBBLING_VAR_H = 0.25
 
+#: summarize: a bed "reaches the top of the box" in a frame when at least TOP_SPHERES of its
+#: mobile spheres are within TOP_MARGIN a of the periodic image of the fixed layer (z = Lz above
+#: it); a warning when that holds in more than TOP_FRAMES of the steady frames.  Such a bed packs
+#: under the image (measured: bed3d, Lz = 60, at u_inf = 0.5: a dense band at z = 55-60) and its
+#: expansion, H_bar and E_bar are the box's, not a free bed's.
+TOP_MARGIN = 3.0
+TOP_SPHERES = 0.01
+TOP_FRAMES = 0.1
+
 #: summarize: the voids (bubbles in 3D, `analysis.voids`) are sought in the last this many
 #: steady-state frames (~5 ms a frame in the thesis cell, ~10 ms in bed3d)
 VOID_FRAMES = 1000
@@ -861,6 +870,14 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     out["t0"] = float(t0)
     out["t0_rule"] = rule
     out["steady_time"] = float(t[-1] - t0)
+    Lz = float(scene.box.size[2])
+    top = (z[t >= t0] > Lz - TOP_MARGIN).mean(axis=1) >= TOP_SPHERES
+    if top.mean() > TOP_FRAMES:
+        out["warnings"].append(
+            f"the bed reaches the top of the box in {100 * top.mean():.0f} % of the steady frames "
+            f"(>= {100 * TOP_SPHERES:g} % of the mobile spheres within {TOP_MARGIN:g} a of the "
+            f"periodic image of the fixed layer at z = Lz = {Lz:g} a above it): its expansion, "
+            "H_bar and E_bar are confined by the box; a taller box (box.size) is needed")
 
     T_bub = None if dead else attempt("T_bub", lambda: bubble_period(t, E, t0))
     if dead:
