@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"chapter4: --with-json {f}: not a readable summary ({exc})")
             if not isinstance(s, dict) or "physics.stokes" not in s or "physics.u_inf" not in s:
                 raise SystemExit(f"chapter4: --with-json {f}: not a run summary (no "
-                                 "physics.stokes / physics.u_inf; made by fluidbed analyze --json?)")
+                                 "physics.stokes / physics.u_inf; made by fluidbed analyze "
+                                 "--json?)")
             summaries.append(s)
         (out / "summaries.json").write_text(json.dumps(summaries, indent=1))
         rows = [flatten_summary(s) for s in summaries]

@@ -37,8 +37,8 @@ from ..errors import InputError
 from .observables import Estimate
 
 __all__ = ["local_volume_fraction", "find_bubbles", "bubbles_in_field", "track_bubbles", "bubble_statistics",
-           "column_uniformity", "VOID_FRACTION", "SMOOTH", "SPACING", "MIN_VOLUME",
-           "COLUMN_FLOOR", "COLUMN_MARGIN"]
+           "column_uniformity", "bed_volume_fraction", "VOID_FRACTION", "SMOOTH", "SPACING",
+           "MIN_VOLUME", "COLUMN_FLOOR", "COLUMN_MARGIN"]
 
 #: grid spacing (a): half a diameter resolves a void of a few diameters
 SPACING = 1.0
@@ -145,6 +145,12 @@ def find_bubbles(x: Any, box: Sequence[float], *, spacing: float = SPACING,
                             void_fraction=void_fraction, min_volume=min_volume)
 
 
+def bed_volume_fraction(phi: np.ndarray) -> float:
+    """phi_bed of a field of `local_volume_fraction`: the mean of phi over the cells where it is
+    at least half its maximum (the dense part of the bed; module docstring)."""
+    return float(phi[phi >= 0.5 * phi.max()].mean())
+
+
 def bubbles_in_field(phi: np.ndarray, box: Sequence[float], *,
                      void_fraction: float = VOID_FRACTION,
                      min_volume: float = MIN_VOLUME) -> dict[str, Any]:
@@ -157,8 +163,7 @@ def bubbles_in_field(phi: np.ndarray, box: Sequence[float], *,
         raise InputError(f"find_bubbles: min_volume = {min_volume}: must be >= 0 (a^3)")
     L = np.asarray(box, dtype=float)
     h = L / np.asarray(phi.shape)
-    dense = phi >= 0.5 * phi.max()
-    phi_bed = float(phi[dense].mean())
+    phi_bed = bed_volume_fraction(phi)
     thr = void_fraction * phi_bed
     lab, n = _periodic_labels(phi < thr)
     empty = {"phi_bed": phi_bed, "threshold": thr, "volume": np.zeros(0),
@@ -317,16 +322,19 @@ def column_uniformity(positions: Any, box: Sequence[float], *, spacing: float = 
     X = [np.asarray(x, dtype=float) for x in positions]
     if not X:
         raise InputError("column uniformity: no frames")
-    phis = [local_volume_fraction(x, box, spacing=spacing, smooth=smooth) for x in X]
-    nz = phis[0].shape[2]
-    hz = float(box[2]) / nz
-    zc = (np.arange(nz) + 0.5) * hz
+
+    def field(x: np.ndarray) -> np.ndarray:
+        return local_volume_fraction(x, box, spacing=spacing, smooth=smooth)
+
+    # two passes over the frames, each field made and dropped in turn (a 1e5-sphere bed's field
+    # is ~20 MB: a thousand of them would not fit): the surfaces first, then the columns of the
+    # interior they leave
     tops = []
-    for phi in phis:
-        prof = phi.mean(axis=(0, 1))
-        dense = phi[phi >= 0.5 * phi.max()]
-        phi_bed = float(dense.mean()) if dense.size else 0.0
-        inside = np.nonzero(prof >= 0.5 * phi_bed)[0]
+    for x in X:
+        phi = field(x)
+        zc = (np.arange(phi.shape[2]) + 0.5) * (float(box[2]) / phi.shape[2])
+        phi_bed = bed_volume_fraction(phi)
+        inside = np.nonzero(phi.mean(axis=(0, 1)) >= 0.5 * phi_bed)[0]
         tops.append(zc[inside[-1]] if inside.size and phi_bed > 0 else 0.0)
     z_lo, z_hi = float(floor), float(min(tops)) - float(margin)
     sel = (zc >= z_lo) & (zc <= z_hi)
@@ -334,15 +342,17 @@ def column_uniformity(positions: Any, box: Sequence[float], *, spacing: float = 
         raise InputError(f"column uniformity: the bed has no interior between z = {z_lo:g} a "
                          f"(floor) and its lowest surface {min(tops):g} a less the margin "
                          f"{margin:g} a")
-    cols = np.array([phi[:, :, sel].mean(axis=2) for phi in phis])    # (T, nx, ny)
-    C = cols.mean(axis=0)
+    C = 0.0
+    spread = []
+    for x in X:
+        c = field(x)[:, :, sel].mean(axis=2)               # (nx, ny) column averages
+        C = C + c / len(X)
+        spread.append(c.std() / c.mean())
     mean = float(C.mean())
-    frame_spread = cols.reshape(len(cols), -1)
     return {
         "frames": len(X), "z_range": [z_lo, z_hi], "phi_mean": mean,
         "min_over_mean": float(C.min() / mean) if mean > 0 else None,
         "std_over_mean": float(C.std() / mean) if mean > 0 else None,
-        "frame_std_over_mean": float(np.mean(frame_spread.std(axis=1)
-                                             / frame_spread.mean(axis=1))),
+        "frame_std_over_mean": float(np.mean(spread)),
         "columns": C.tolist(),
     }

@@ -6,7 +6,8 @@ settled-bed cache.
 ``particles.init = "settled"``: the random placement (`placement`) is settled until the mean
 drift speed of the constrained motion's ``SETTLE_WINDOW``-step mean positions is below
 ``SETTLE_TOL`` or ``particles.settle_steps`` steps are done (a bounded cost; how it ended is
-logged and recorded); cached per scene (`settle_cache_dir`).  ``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
+logged and recorded); cached per scene (`settle_cache_dir`).
+``particles.settle_hydrodynamics`` says how the spheres move meanwhile:
 ``"model"`` (default) the scene's own hydrodynamics, ``"stokes_drag"`` free draining (``V = F``
 for each sphere, no solve: the collision pass is the whole cost, what makes 1e4-1e5 spheres
 affordable; the end state is again a frictionless packed bed at rest on the fixed layer).
@@ -32,7 +33,8 @@ from .placement import placed_mobile_positions
 from .simulation import Simulation, State
 
 __all__ = ["settle", "settle_bed", "cached_settled_bed", "SettleResult", "settle_cache_dir", "settle_key",
-           "SETTLE_TOL", "SETTLE_WINDOW", "SETTLE_MAX_STEPS", "SETTLE_DT", "SETTLE_MAX_DISPLACEMENT"]
+           "SETTLE_TOL", "SETTLE_WINDOW", "SETTLE_MAX_STEPS", "SETTLE_DT",
+           "SETTLE_MAX_DISPLACEMENT"]
 
 log = logging.getLogger(__name__)
 
@@ -243,13 +245,14 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
     more than ``SETTLE_MAX_DISPLACEMENT`` per sub-step.  The criterion: after at least
     2 W steps (W = SETTLE_WINDOW), the mean drift speed of the time-averaged positions
     (`_drift_speed`: the mean over the last W steps minus the mean over the W before, per sphere,
-    over W dt) below ``tol`` (converged; why averaged: see SETTLE_WINDOW), else the step budget ``max_steps`` ends it (status says so, ``converged``
-    False, a warning is logged).  Deterministic, so all ranks stop together.
+    over W dt) below ``tol`` (converged; why averaged: see SETTLE_WINDOW), else the step budget
+    ``max_steps`` ends it (status says so, ``converged`` False, a warning is logged).
+    Deterministic, so all ranks stop together.
 
     ``progress(dict)``, if given, is called on rank 0 after every step with ``step``,
     ``max_steps``, ``t``, ``mean_speed`` (the drift speed, over the steps so far while fewer
-    than 2 W), ``step_speed`` (the last step's), ``tol``, ``height``.  With ``cache`` the settled bed
-    is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
+    than 2 W), ``step_speed`` (the last step's), ``tol``, ``height``.  With ``cache`` the settled
+    bed is kept in `settle_cache_dir` under `settle_key` (rank 0 reads and writes it; every rank
     gets rank 0's bytes), so the next run of the same scene does not settle again.
     ``x_mobile = None``: the scene's placement (`placement.placed_mobile_positions`), made only
     when the bed is not read from the cache (~0.4 s of hard-sphere Monte Carlo in the thesis
