@@ -176,3 +176,120 @@ def test_jammed_heap_steps_with_full_hydrodynamics(heap, stokes):
         assert np.all(np.isfinite(sim.state.positions)) and np.all(np.isfinite(sim.state.U))
     finally:
         sim.close()
+
+
+# -- the velocity level: contact impulses, their warm start and their keys -----------------
+
+def _column(n=5, gap=0.01):
+    """``n`` mobile spheres stacked straight up above one fixed sphere, gaps ``gap``."""
+    box = Box((10.0, 10.0, 40.0))
+    xf = np.array([[5.0, 5.0, 1.0]])
+    x = np.array([[5.0, 5.0, 1.0 + (k + 1) * (2.0 + gap)] for k in range(n)])
+    return box, x, xf
+
+
+def _approach(x, v, box, xf, lam=None, sweeps=5000, tol=1e-13):
+    """`_remove_approach` on the pairs of the contact band: (velocities, impulses, sweeps)."""
+    from fluidbed_mpi.dynamics.collisions import CONTACT, _remove_approach
+    nm = x.shape[0]
+    x_all = np.ascontiguousarray(np.vstack([wrap(x, box), xf]))
+    pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP)
+    lam = np.zeros(pi.size) if lam is None else np.array(lam, dtype=np.float64)
+    v_all = np.ascontiguousarray(np.vstack([v, np.zeros((xf.shape[0], 3))]))
+    used = _remove_approach(x_all, v_all, nm, pi, pj, np.ascontiguousarray(shift),
+                            CONTACT + 2.0 * CONTACT_GAP, sweeps, lam, tol)
+    return v_all[:nm], lam, used, (pi, pj, shift)
+
+
+def test_velocity_level_carries_a_column_s_weight_exactly():
+    # n spheres falling at U0 onto a fixed sphere, each resting on the one below: the answer
+    # is rest (w = 0), with the impulses of a static column: the contact below sphere k
+    # carries the spheres above it, 2 (n - k) in the half-each-way convention of a mobile
+    # pair, and the fixed contact all n (the exact solution of the complementarity problem)
+    box, x, xf = _column()
+    n = x.shape[0]
+    down = np.tile([0.0, 0.0, -1.0], (n, 1))
+    v, lam, used, (pi, pj, _) = _approach(x, down, box, xf)
+    assert used <= 5000 and np.abs(v).max() < 1e-10
+    expect = np.where(pj >= n, float(n), 2.0 * (n - 1 - np.minimum(pi, pj)))
+    assert np.allclose(lam, expect, atol=1e-9)
+    # warm start from those impulses: the answer at once (one sweep that changes nothing)
+    v2, lam2, used2, _ = _approach(x, down, box, xf, lam=lam)
+    assert used2 == 1 and np.abs(v2).max() < 1e-10 and np.allclose(lam2, lam, atol=1e-12)
+
+
+def test_velocity_level_lowers_an_impulse_found_too_large():
+    # a warm start with every impulse twice its value (the column pushed upward) is brought back
+    # to the same answer: an accumulated impulse can decrease (projected Gauss-Seidel), so
+    # the warm start never leaves spheres separating that should rest
+    box, x, xf = _column()
+    down = np.tile([0.0, 0.0, -1.0], (x.shape[0], 1))
+    v, lam, _, _ = _approach(x, down, box, xf)
+    v2, lam2, used2, _ = _approach(x, down, box, xf, lam=2.0 * lam)
+    assert used2 > 1 and np.abs(v2).max() < 1e-9 and np.allclose(lam2, lam, atol=1e-8)
+    # a separating column (moving up) needs no impulse at all: every remembered one goes to 0
+    v3, lam3, _, _ = _approach(x, -down, box, xf, lam=lam)
+    assert lam3.max() < 1e-10 and np.allclose(v3, -down, atol=1e-10)
+
+
+def test_velocity_level_on_a_heap_is_complementary(heap):
+    # the jammed heap falling onto its lattice: no contact approaches, no impulse is negative,
+    # and a contact that carries an impulse does not separate (lam (normal velocity) = 0),
+    # to the sweeps' tolerance; warm-started from that answer the sweeps end at once
+    box, x, xf = heap
+    n = x.shape[0]
+    down = np.tile([0.0, 0.0, -1.0], (n, 1))
+    v, lam, used, (pi, pj, shift) = _approach(x, down, box, xf, sweeps=200000, tol=1e-11)
+    assert used <= 200000
+    x_all = np.vstack([wrap(x, box), xf])
+    r = x_all[pj] + shift - x_all[pi]
+    nrm = r / np.linalg.norm(r, axis=1)[:, None]
+    v_all = np.vstack([v, np.zeros((xf.shape[0], 3))])
+    dn = np.einsum("ij,ij->i", v_all[pj] - v_all[pi], nrm)     # separating > 0
+    assert lam.min() >= 0.0 and (lam > 0).sum() > n
+    assert dn.min() > -1e-8 and np.abs(lam * dn).max() < 1e-7
+    _, lam2, used2, _ = _approach(x, down, box, xf, lam=lam, tol=1e-11)
+    assert used2 <= 3
+
+
+def test_contact_keys_do_not_depend_on_the_numbering(heap):
+    # the spheres renumbered (as `_constrained` does, bottom-up): the same pair images get
+    # the same keys, so the memory of one sub-step finds its contacts in the next
+    from fluidbed_mpi.dynamics.collisions import contact_keys
+    box, x, xf = heap
+    n = x.shape[0]
+    ids = np.random.default_rng(3).permutation(n)
+    a = np.vstack([wrap(x, box), xf])
+    b = np.vstack([wrap(x[ids], box), xf])
+    ka = contact_keys(*collision_pairs(a, n, box, 2.5), box, a.shape[0])
+    kb = contact_keys(*collision_pairs(b, n, box, 2.5), box, b.shape[0], n, ids)
+    assert ka.size > n and np.unique(ka).size == ka.size
+    assert np.array_equal(np.sort(ka), np.sort(kb))
+
+
+def test_contact_memory_lookup():
+    from fluidbed_mpi.dynamics.collisions import ContactMemory
+    mem = ContactMemory.from_pairs(np.array([40, 7, 19, 3]), np.array([1.0, 0.0, 2.5, 0.5]))
+    assert np.array_equal(mem.keys, [3, 19, 40]) and np.array_equal(mem.impulses, [0.5, 2.5, 1.0])
+    assert np.array_equal(mem.lookup(np.array([19, 5, 3, 41, 40])), [2.5, 0.0, 0.5, 0.0, 1.0])
+    assert np.array_equal(ContactMemory.empty().lookup(np.array([1, 2])), [0.0, 0.0])
+
+
+def test_warm_started_constraint_agrees_with_a_cold_one(heap):
+    # a free-draining sub-step of the heap with and without the memory of the previous one:
+    # the same non-overlapping answer to the constraint's tolerance (its contact band)
+    # (the sweeps saved are measured at scale: docs/solver_benchmarks.md §17)
+    box, x, xf = heap
+    n = x.shape[0]
+    down = np.tile([0.0, 0.0, -1.0], (n, 1))
+    first = resolve_collisions(x, down, 0.5, box, xf, contact="constraint")
+    x1 = wrap(first.positions, box)
+    cold = resolve_collisions(x1, down, 0.5, box, xf, contact="constraint")
+    warm = resolve_collisions(x1, down, 0.5, box, xf, contact="constraint",
+                              memory=first.contacts)
+    assert first.contacts.keys.size > n
+    mask = np.r_[np.zeros(n, bool), np.ones(len(xf), bool)]
+    for r in (cold, warm):
+        assert min_gap(np.vstack([wrap(r.positions, box), xf]), box, mask) >= -ROUND_OFF
+    # both rest on the heap: they differ by less than the contact band's width
+    assert np.abs(warm.positions - cold.positions).max() < 2.0 * CONTACT_GAP

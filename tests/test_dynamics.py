@@ -388,6 +388,46 @@ def test_restart_from_checkpoint_file_is_bit_identical(tmp_path):
     assert np.array_equal(cont.U, ref.U) and np.array_equal(cont.V, ref.V)
 
 
+@pytest.mark.mpi
+def test_restart_at_st0_keeps_the_contact_memory(tmp_path):
+    """St = 0 (the non-overlap constraint) on a packed heap: the contact impulses that
+    warm-start the constraint (State.contact_keys / contact_impulses) go through the HDF5
+    checkpoint, so the resumed run repeats the uninterrupted one bit for bit; a resume without
+    them (a cold start) rests the same heap."""
+    from test_contacts import jammed_heap
+    from fluidbed_mpi.dynamics.collisions import CONTACT_GAP
+    from fluidbed_mpi.io import TrajectoryWriter, read_checkpoint
+    box, x, xf = jammed_heap(n=60, L=8.0, H=24.0)
+    n = x.shape[0]
+    scene = make_scene(box={"size": [float(v) for v in box.L]},
+                       particles={"n_mobile": n, "init": "random"},
+                       fixed_layer={"arrangement": "lattice", "count": [4, 4]},
+                       physics={"hydrodynamics": "stokes_drag", "lubrication": False,
+                                "stokes": 0.0, "u_inf": 0.0, "motion": "3d"},
+                       time={"dt": 0.5, "t_end": 3.0, "scheme": "exp1",
+                             "max_displacement": 0.5})
+    state0 = State(0, 0.0, np.vstack([x, xf]), np.zeros((n, 3)), None,
+                   np.r_[np.zeros(n, bool), np.ones(len(xf), bool)])
+    ref = Simulation(scene, state=state0, log_steps=False).run(6)
+    mid = Simulation(scene, state=state0, log_steps=False).run(3)
+    assert mid.contact_keys is not None and mid.contact_keys.size > n
+    path = MPI.COMM_WORLD.bcast(str(tmp_path / "ck.h5"), root=0)
+    with TrajectoryWriter(path, scene, MPI.COMM_WORLD, overwrite=True) as w:
+        w.write_checkpoint(mid)
+    _, back = read_checkpoint(path)
+    assert np.array_equal(back.contact_keys, mid.contact_keys)
+    assert np.array_equal(back.contact_impulses, mid.contact_impulses)
+    cont = Simulation(scene, state=back, log_steps=False).run(3)
+    assert cont.step == ref.step and np.array_equal(cont.positions, ref.positions)
+    cold = mid.copy()
+    cold.contact_keys = cold.contact_impulses = None
+    again = Simulation(scene, state=cold, log_steps=False).run(3)
+    # the frictionless heap still slides into lower seats, so paths that differ by the
+    # constraint's tolerance part by a few 0.01 a (measured: median 0.025 a after 3 steps);
+    # the heap itself is the same: mean height within 0.004 a (measured)
+    assert abs(again.positions[:n, 2].mean() - ref.positions[:n, 2].mean()) < CONTACT_GAP
+
+
 def test_extrapolated_solver_guess():
     """The first solve of a sub-step starts from z0 + c (z0 - z_prev), c = (stage time)/h_prev:
     exact for unknowns linear in time; falls back to z0 without history."""

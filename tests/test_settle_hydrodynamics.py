@@ -115,13 +115,15 @@ def test_drift_speed_sees_drift_and_not_jiggle():
 
 def test_model_settle_stops_on_its_criterion():
     # the 32-sphere bed settled by the model reaches the criterion before its budget (measured:
-    # step 109 of 200, drift 8.8e-4 U0), never before two windows, and one step's speed is still
-    # several times the drift there (the jiggle that the criterion averages out)
+    # step 103 of 200, drift 9.9e-4 U0), never before two windows; and it is at rest: one
+    # step's speed is 5e-8 U0 at the end (the contact impulses of the constraint's velocity
+    # level, warm-started from step to step, carry the bed's weight; before that warm start one
+    # step's speed stayed at ~0.01 U0, a jiggle that the criterion averaged out)
     from fluidbed_mpi.dynamics.settling import SETTLE_TOL, SETTLE_WINDOW
     sc = _bed(settle_steps=200)
     res = settle_bed(sc, None, fixed_layer_positions(sc), max_steps=200, cache=False)
     assert res.converged and "converged" in res.status
     assert 2 * SETTLE_WINDOW <= res.steps < 200
-    assert res.mean_speed < SETTLE_TOL < res.step_speed
+    assert res.mean_speed < SETTLE_TOL and res.step_speed < 1e-2 * SETTLE_TOL
     rec = res.record()
     assert rec["window"] == SETTLE_WINDOW and rec["step_speed"] == res.step_speed

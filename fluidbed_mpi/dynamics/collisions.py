@@ -47,7 +47,8 @@ from ..geometry import Box, image_pairs, wrap
 from ..profiling import profiled
 
 __all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "project_overlaps",
-           "collision_pairs", "min_gap", "CONTACT", "CONTACT_GAP", "CONTACT_MODES"]
+           "collision_pairs", "min_gap", "CONTACT", "CONTACT_GAP", "CONTACT_MODES",
+           "ContactMemory", "contact_keys"]
 
 #: contact centre distance of two unit spheres (a)
 CONTACT = 2.0
@@ -74,6 +75,7 @@ PROJECTION_MAX_SWEEPS = 40000
 #: sweeps removing approach velocities at contacts (converges geometrically; what is left
 #: only makes the next sub-step's projection do a little more: positions never overlap)
 _APPROACH_SWEEPS = 500
+_APPROACH_TOL = 1e-12
 #: a sphere may move this far (a) in the projection before the pair list is searched again
 _PROJECTION_DRIFT = 0.5
 #: over-relaxation of the projection's first phase (1: none; > 1 converges faster in tall
@@ -104,6 +106,8 @@ class CollisionResult:
     fallback : the elastic pass found a jammed cluster and the constraint resolved the sub-step
     corrections : pair corrections of the projection (0 in elastic mode)
     sweeps : projection sweeps (0 in elastic mode)
+    contacts : `ContactMemory` or None -- the contact impulses of the constraint (its warm
+        start for the next sub-step; None in elastic mode)
     """
 
     positions: np.ndarray
@@ -116,6 +120,7 @@ class CollisionResult:
     fallback: bool = False
     corrections: int = 0
     sweeps: int = 0
+    contacts: "ContactMemory | None" = None
 
     @property
     def total(self) -> int:
@@ -286,9 +291,15 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
     A pair closer than ``d_ok`` is set to the centre distance ``target`` (slightly above
     2) along its line of centres: a mobile-mobile pair moves half each way (the move
     conserves the pair's centroid), a mobile-fixed pair moves the mobile sphere alone.  Sweeps
-    repeat until one finds no pair below ``d_ok`` (converged), ``max_sweeps`` are used, or a
-    sphere is more than ``drift_max`` from where the pair list was built (``p0``; the caller
-    then re-searches pairs).
+    repeat until one finds no pair below ``d_ok`` (converged), ``max_sweeps`` are used, or, at
+    the end of a sweep, a sphere is more than ``drift_max`` from where the pair list was built
+    (``p0``; the caller then re-searches pairs and goes on from these positions).  Why at the
+    end of a sweep and not at the first sphere that drifts: in a large bed some sphere drifts
+    in nearly every sweep while spheres land on the heap, and stopping there re-searched the
+    whole pair list for each of them (measured: 41 searches in the first settle step of
+    bed3d_1e5, 0.14 s each).  Nothing is lost by finishing the sweep: a pair missing from the
+    list can only be missed for the rest of that sweep; it is found by the re-search, and
+    convergence needs a sweep without corrections *and* without drift.
 
     ``omega`` > 1 over-relaxes each correction (projected SOR; 1 in use, see
     _PROJECTION_OMEGA); the pairs are swept in ``order`` (bottom-up by the height of their lower
@@ -328,19 +339,20 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
                     rc = r0 if c == 0 else (r1 if c == 1 else r2)
                     p[i, c] -= hp * rc
                     p[j, c] += hp * rc
-                if _moved2(p, p0, j) > drift_max * drift_max:
-                    out[0] += sweep + 1
-                    out[2] = worst
-                    return 1
             else:
                 for c in range(3):
                     rc = r0 if c == 0 else (r1 if c == 1 else r2)
                     p[i, c] -= push * rc
-            if _moved2(p, p0, i) > drift_max * drift_max:
-                out[0] += sweep + 1
-                out[2] = worst
-                return 1
         out[2] = worst
+        drifted = False
+        if fixes:
+            for a in range(n_mobile):
+                if _moved2(p, p0, a) > drift_max * drift_max:
+                    drifted = True
+                    break
+        if drifted:
+            out[0] += sweep + 1
+            return 1
         if fixes == 0:
             out[0] += sweep + 1
             return 0
@@ -349,17 +361,46 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
 
 
 @numba.njit(cache=True)
-def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps):
-    """Perfectly inelastic normal contacts for the carried velocities ``cv`` (in place).
+def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps, lam, tol):
+    """Perfectly inelastic normal contacts for the velocities ``cv`` (in place).
 
-    For every pair closer than ``contact`` (centre distance) whose carried velocities
-    approach along the line of centres n, the approaching normal component is removed: a
-    mobile pair gets the common normal velocity (momentum conserved, energy lost), a sphere on
-    a fixed one loses its normal velocity into it.  Gauss-Seidel sweeps until no contact
-    approaches (a pair's change can make a neighbour's contact approach again).
+    For every pair closer than ``contact`` (centre distance) the normal velocity impulse
+    ``lam[k] >= 0`` (U0; in/out) is found such that no contact approaches along its line of
+    centres n and no impulse pulls (``lam[k] (relative normal velocity) = 0``): a mobile pair
+    i, j gets ``cv_i -= lam n / 2, cv_j += lam n / 2`` (momentum conserved, energy lost), a
+    sphere on a fixed one ``cv_i -= lam n``.  Projected Gauss-Seidel on the accumulated
+    impulses (Moreau / Jean's contact dynamics): an impulse found too large by a later pair
+    is lowered again, down to 0, so the sweeps converge to the complementarity solution
+    rather than to the first one-sided answer.
+
+    Warm start: the ``lam`` passed in are applied first (pairs at or beyond ``contact`` get
+    0).  With the impulses of the previous sub-step, a bed resting on the fixed layer starts
+    at its answer (the load of the spheres above is carried by the same contacts) and needs a
+    few sweeps instead of hundreds: a cold start converges one layer of the heap per sweep or
+    slower.  Sweeps stop when no impulse changes by more than ``tol`` (U0).
     Returns the sweeps used (``max_sweeps + 1`` if not settled; the remainder is then left).
     """
     npair = pi.shape[0]
+    for k in range(npair):
+        if lam[k] == 0.0:
+            continue
+        i = pi[k]
+        j = pj[k]
+        r0 = p[j, 0] + shift[k, 0] - p[i, 0]
+        r1 = p[j, 1] + shift[k, 1] - p[i, 1]
+        r2 = p[j, 2] + shift[k, 2] - p[i, 2]
+        d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        if d >= contact or lam[k] < 0.0:
+            lam[k] = 0.0
+            continue
+        g = (0.5 if j < n_mobile else 1.0) * lam[k] / d
+        cv[i, 0] -= g * r0
+        cv[i, 1] -= g * r1
+        cv[i, 2] -= g * r2
+        if j < n_mobile:
+            cv[j, 0] += g * r0
+            cv[j, 1] += g * r1
+            cv[j, 2] += g * r2
     for sweep in range(max_sweeps):
         changed = False
         for k in range(npair):
@@ -375,41 +416,133 @@ def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps):
             n1 = r1 / d
             n2 = r2 / d
             if j < n_mobile:
+                # relative normal velocity (separating > 0); an impulse dl raises it by dl
                 dn = ((cv[j, 0] - cv[i, 0]) * n0 + (cv[j, 1] - cv[i, 1]) * n1
                       + (cv[j, 2] - cv[i, 2]) * n2)
-                if dn < -1e-15:
-                    h = 0.5 * dn
-                    cv[i, 0] += h * n0
-                    cv[i, 1] += h * n1
-                    cv[i, 2] += h * n2
-                    cv[j, 0] -= h * n0
-                    cv[j, 1] -= h * n1
-                    cv[j, 2] -= h * n2
+                new = lam[k] - dn
+                if new < 0.0:
+                    new = 0.0
+                dl = new - lam[k]
+                if dl > tol or dl < -tol:
+                    lam[k] = new
+                    h = 0.5 * dl
+                    cv[i, 0] -= h * n0
+                    cv[i, 1] -= h * n1
+                    cv[i, 2] -= h * n2
+                    cv[j, 0] += h * n0
+                    cv[j, 1] += h * n1
+                    cv[j, 2] += h * n2
                     changed = True
             else:
+                # velocity into the fixed sphere (approaching > 0); an impulse dl lowers it by dl
                 cn = cv[i, 0] * n0 + cv[i, 1] * n1 + cv[i, 2] * n2
-                if cn > 1e-15:
-                    cv[i, 0] -= cn * n0
-                    cv[i, 1] -= cn * n1
-                    cv[i, 2] -= cn * n2
+                new = lam[k] + cn
+                if new < 0.0:
+                    new = 0.0
+                dl = new - lam[k]
+                if dl > tol or dl < -tol:
+                    lam[k] = new
+                    cv[i, 0] -= dl * n0
+                    cv[i, 1] -= dl * n1
+                    cv[i, 2] -= dl * n2
                     changed = True
         if not changed:
             return sweep + 1
     return max_sweeps + 1
 
 
+#: image offsets n = shift / L enter a pair's key with this base (|n_c| <= 3: a cut-off below
+#: 3 box lengths; the contact cut-offs are ~2 a and every box side is > 2 a)
+_KEY_IMAGE_BASE = 8
+
+
+def contact_keys(pi: np.ndarray, pj: np.ndarray, shift: np.ndarray, box: Box,
+                 n_all: int, n_mobile: int | None = None,
+                 ids: np.ndarray | None = None) -> np.ndarray:
+    """One int64 key per pair image ``(i, j, n)`` (``shift = n L``), the same in every sub-step
+    while both spheres stay in the box (a sphere wrapped across a face changes its pairs' n,
+    and so their keys: their memory is dropped, a cold start for those pairs only).
+
+    ``ids`` (n_mobile,), if given: the mobile spheres are numbered ``ids[i]`` in the key (the
+    caller's numbers when the pairs come from renumbered spheres; the fixed ones, from
+    ``n_mobile`` on, keep theirs).  A mobile pair is keyed from its lower number, with the
+    image offset seen from that end, so both numberings give the same key."""
+    pi = np.asarray(pi, np.int64)
+    pj = np.asarray(pj, np.int64)
+    shift = np.asarray(shift, np.float64)
+    if ids is not None:
+        mob = pj < n_mobile
+        oi = ids[pi]
+        oj = pj.copy()
+        oj[mob] = ids[pj[mob]]
+        swap = mob & (oj < oi)
+        pi = np.where(swap, oj, oi)
+        pj = np.where(swap, oi, oj)
+        shift = np.where(swap[:, None], -shift, shift)
+    n = np.rint(shift / box.L).astype(np.int64) + _KEY_IMAGE_BASE // 2
+    code = (n[:, 0] * _KEY_IMAGE_BASE + n[:, 1]) * _KEY_IMAGE_BASE + n[:, 2]
+    return (pi * n_all + pj) * _KEY_IMAGE_BASE ** 3 + code
+
+
+@dataclass
+class ContactMemory:
+    """The normal velocity impulses of the constraint's last sub-step, for its warm start.
+
+    ``keys`` (K,) int64 sorted (`contact_keys`), ``impulses`` (K,) float64 > 0 (U0): the
+    contacts that carried load.  Part of the simulation's `State` (``contact_keys``,
+    ``contact_impulses``), so a run resumed from a checkpoint repeats the uninterrupted one.
+    """
+
+    keys: np.ndarray
+    impulses: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "ContactMemory":
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.float64))
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        """The remembered impulse of each pair key (0 for pairs not remembered), a new array."""
+        lam = np.zeros(keys.shape[0])
+        if self.keys.size and keys.size:
+            at = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+            hit = self.keys[at] == keys
+            lam[hit] = self.impulses[at[hit]]
+        return lam
+
+    @classmethod
+    def from_pairs(cls, keys: np.ndarray, lam: np.ndarray) -> "ContactMemory":
+        keep = lam > 0.0
+        k, v = keys[keep], lam[keep]
+        order = np.argsort(k, kind="stable")
+        return cls(np.ascontiguousarray(k[order]), np.ascontiguousarray(v[order]))
+
+
+def _height_order(x: np.ndarray, box: Box) -> np.ndarray:
+    """(N_m,) int64: the mobile spheres ordered by the height of their wrapped centres (stable,
+    so ties keep their order)."""
+    if x.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    return np.argsort(wrap(x, box)[:, 2], kind="stable").astype(np.int64)
+
+
 def _without_contact_approach(x: np.ndarray, v: np.ndarray, box: Box, xf: np.ndarray,
-                              quasi2d: bool) -> np.ndarray:
+                              quasi2d: bool, memory: ContactMemory | None = None,
+                              ids: np.ndarray | None = None):
     """``v`` (N_m, 3) with the approaching normal part removed at every contact of the mobile
     spheres at ``x`` (any periodic representative) among themselves and with the fixed ``xf``:
-    pairs closer than ``2 + 2 CONTACT_GAP`` (`_remove_approach`). Returns a new array."""
+    pairs closer than ``2 + 2 CONTACT_GAP`` (`_remove_approach`), warm-started from
+    ``memory`` if given.  ``ids`` (N_m,): the caller's number of each mobile sphere, if
+    they are passed renumbered (the memory's keys are in the caller's numbers).
+    Returns ``(new velocities (N_m, 3), ContactMemory of this solve)``."""
     nm = x.shape[0]
     x_all = np.ascontiguousarray(np.vstack([wrap(x, box), xf]))
     pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
+    keys = contact_keys(pi, pj, shift, box, x_all.shape[0], nm, ids)
+    lam = np.zeros(keys.size) if memory is None else memory.lookup(keys)
     v_all = np.ascontiguousarray(np.vstack([v, np.zeros((xf.shape[0], 3))]))
     _remove_approach(x_all, v_all, nm, pi, pj, np.ascontiguousarray(shift),
-                     CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS)
-    return v_all[:nm].copy()
+                     CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS, lam, _APPROACH_TOL)
+    return v_all[:nm].copy(), ContactMemory.from_pairs(keys, lam)
 
 
 def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
@@ -504,7 +637,7 @@ def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None 
             f"overlap projection: {int(counts[0])} sweeps did not separate every pair (largest "
             f"overlap left {counts[2]:.3g} a); lower time.max_displacement or time.dt")
     if cv is not None and nm:
-        cv = _without_contact_approach(x, cv, box, xf, quasi2d)
+        cv, _ = _without_contact_approach(x, cv, box, xf, quasi2d)
     if quasi2d:
         x[:, 1] = x0[:, 1]
     return x, cv, int(counts[1]), int(counts[0])
@@ -514,7 +647,8 @@ def project_overlaps(x_mobile: np.ndarray, box: Box, x_fixed: np.ndarray | None 
 def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, box: Box,
                        x_fixed: np.ndarray | None = None, *, quasi2d: bool = False,
                        carried: np.ndarray | None = None, contact: str = "elastic",
-                       max_events: int | None = None) -> CollisionResult:
+                       max_events: int | None = None,
+                       memory: ContactMemory | None = None) -> CollisionResult:
     """Move the mobile spheres along straight paths for ``dt`` without any overlap.
 
     Parameters
@@ -537,6 +671,10 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
         (`project_overlaps`), contacts are kept at rest.
     max_events : events allowed in the elastic pass (default ``ELASTIC_EVENTS_BASE +
         ELASTIC_EVENTS_PER_SPHERE N_m``)
+    memory : `ContactMemory` or None -- ``contact = "constraint"`` only: the contact impulses
+        of the previous sub-step (``CollisionResult.contacts``), the warm start of the velocity
+        level (see `_constrained`); the answer agrees with a cold start to the constraint's
+        tolerance, it is only found in fewer sweeps
 
     Returns a `CollisionResult`; ``positions`` are start + displacement, not wrapped.
     """
@@ -548,7 +686,8 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
     if quasi2d:
         w[:, 1] = 0.0
     if contact == "constraint":
-        return _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, fallback=False)
+        return _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, fallback=False,
+                            memory=memory)
     cv = (np.zeros((nm, 3)) if carried is None else
           np.array(carried, dtype=np.float64, copy=True).reshape(nm, 3))
     xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
@@ -591,7 +730,7 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
                            mobile=int(counts[0]), fixed=int(counts[1]), searches=searches)
 
 
-def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback):
+def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback, memory=None):
     """The sub-step as a non-overlap constraint.
 
     First the velocity level: at every contact present at the start (centre distance below
@@ -600,16 +739,40 @@ def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback):
     them (otherwise it would sink into the contact band and be pushed back every sub-step, a
     jiggle of ~CONTACT_GAP per step); then the positions ``x0 + w dt`` are projected onto the
     non-overlap set (`project_overlaps`), which catches the contacts made during the sub-step.
+
+    The velocity level is warm-started from ``memory`` (the previous sub-step's impulses).
+    Why it matters: in a packed bed under gravity every sphere's load is passed down through
+    ~10 layers of contacts; from a cold start the 500 Gauss-Seidel sweeps of the velocity level
+    did not carry it, so each sub-step pushed the bed ~0.5 a into itself and the position
+    projection lifted it back in thousands of sweeps (measured: 3000-5000 sweeps per sub-step
+    in the free-draining settle of bed3d_1e4, 95 % of its time).
+
+    Both levels work on the spheres renumbered bottom-up (`_height_order`), and the answer is
+    numbered back.  Why: their Gauss-Seidel sweeps visit the pairs bottom-up, and with the
+    spheres stored in that order the pairs of one height are near each other in memory
+    (measured at 1e5 spheres, 0.5 M pairs: 25 ns per pair and sweep in random order, against
+    5 ns at 1e4 spheres, whose positions fit the cache).
     """
-    if x0.shape[0]:
+    contacts = None
+    nm = x0.shape[0]
+    ids = _height_order(x0, box)
+    xs, ws = x0[ids], w[ids]
+    cs = None if carried is None else np.asarray(carried, np.float64).reshape(nm, 3)[ids]
+    if nm:
         xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
-        w = _without_contact_approach(x0, w, box, xf, quasi2d)
-    x1, cv, corrections, sweeps = project_overlaps(x0 + w * dt, box, x_fixed,
-                                                   quasi2d=quasi2d, carried=carried)
+        ws, contacts = _without_contact_approach(xs, ws, box, xf, quasi2d, memory, ids)
+    x1s, cvs, corrections, sweeps = project_overlaps(xs + ws * dt, box, x_fixed,
+                                                     quasi2d=quasi2d, carried=cs)
+    x1 = np.empty_like(x1s)
+    x1[ids] = x1s
+    cv = None
+    if cvs is not None:
+        cv = np.empty_like(cvs)
+        cv[ids] = cvs
     wv = (x1 - x0) / dt if dt > 0.0 else np.zeros_like(x0)
     return CollisionResult(positions=x1, velocities=wv, carried=cv, mobile=0, fixed=0,
                            searches=1, mode="constraint", fallback=fallback,
-                           corrections=corrections, sweeps=sweeps)
+                           corrections=corrections, sweeps=sweeps, contacts=contacts)
 
 
 def min_gap(positions: np.ndarray, box: Box, fixed: np.ndarray | None = None,

@@ -43,12 +43,15 @@ log = logging.getLogger(__name__)
 #: drops below this (U0)
 SETTLE_TOL = 1e-3
 #: "settled": the averaging window (steps of SETTLE_DT).  Why averaged positions: a frictionless
-#: bed at rest under the non-overlap constraint never reaches a per-step speed of SETTLE_TOL.
+#: bed at rest under the non-overlap constraint need not reach a per-step speed of SETTLE_TOL.
 #: Each step the spheres are moved into their contacts (by up to 1 a free draining) and
-#: projected back (`collisions.project_overlaps`), which leaves them ~0.01-0.1 a from where they
-#: were without any net motion (measured, 32 spheres on a 4 x 4 lattice: the per-step speed
-#: stays at 0.03-0.13 U0 free draining, 0.01 U0 with the model, for 200 steps after the height
-#: stopped changing; 0.01-0.06 U0 for bed3d and bed3d_1e4).  That jiggle averages out over a
+#: projected back (`collisions.project_overlaps`), which can leave them ~0.01-0.1 a from where
+#: they were without any net motion (measured before the constraint's contact impulses were
+#: warm-started (SETTLE_VERSION 5), 32 spheres on a 4 x 4 lattice: the per-step speed stayed at
+#: 0.03-0.13 U0 free draining, 0.01 U0 with the model, for 200 steps after the height stopped
+#: changing; 0.01-0.06 U0 for bed3d and bed3d_1e4.  Since then the model's beds come to rest,
+#: one step's speed 5e-8 U0 for the 32 spheres, 1e-5 thesis_cell, 1e-3 bed3d, while free
+#: draining still jiggles at ~0.05 U0).  That jiggle averages out over a
 #: window, while a bed still compacting (or a sphere still falling) moves its mean position by
 #: its speed times the window and is not stopped.  Measured on that bed (tol 0, 300 steps): the
 #: drift settles at 2-4e-4 U0 with the model (converged at step 109) and at 0.6-1.3e-3 U0 free
@@ -65,8 +68,9 @@ SETTLE_MAX_DISPLACEMENT = 0.5
 #: "settled": version of the settling algorithm, part of the cache key (bump when the
 #: settled bed of a scene changes: 2 = the non-overlap constraint replaced elastic bounces,
 #: 3 = the criterion is the constrained motion's speed, 4 = the drift of its SETTLE_WINDOW-step
-#: mean positions)
-SETTLE_VERSION = 4
+#: mean positions, 5 = the constraint's contact impulses warm-started from sub-step to sub-step:
+#: the beds come to rest without the jiggle that compacted them, ~0.2 a higher, in fewer steps)
+SETTLE_VERSION = 5
 #: modules whose source is part of the cache key
 #: (paths relative to the package folder fluidbed_mpi/)
 _SETTLE_CODE = ("dynamics/settling.py", "dynamics/placement.py", "dynamics/packing.py",

@@ -35,7 +35,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from . import integrator
-from .collisions import min_gap, resolve_collisions
+from .collisions import ContactMemory, min_gap, resolve_collisions
 from ..config import Scene
 from ..errors import InputError, NonFiniteStateError
 from ..geometry import Box, validate_positions, wrap
@@ -71,6 +71,10 @@ class State:
     V_prev : (N_mobile, 3) float64 or None -- the terminal velocities at the start of the
         previous (sub)step, ``prev_h`` before ``V`` (the history of the multistep "exp2ab")
     prev_h : float -- the length (a/U0) of the previous (sub)step (0: no history)
+    contact_keys, contact_impulses : (K,) int64 sorted, (K,) float64 > 0, or None -- the
+        normal impulses (U0) at the contacts of the last sub-step of the St = 0 non-overlap
+        constraint (`collisions.ContactMemory`), the warm start of the next sub-step's
+        velocity level (None: a cold start; elastic runs, St > 0, keep none)
     """
 
     step: int
@@ -83,6 +87,8 @@ class State:
     solver_guess_prev: np.ndarray | None = None
     V_prev: np.ndarray | None = None
     prev_h: float = 0.0
+    contact_keys: np.ndarray | None = None
+    contact_impulses: np.ndarray | None = None
 
     @property
     def n_mobile(self) -> int:
@@ -97,7 +103,10 @@ class State:
                      None if self.solver_guess_prev is None
                      else np.array(self.solver_guess_prev, np.float64),
                      None if self.V_prev is None else np.array(self.V_prev, np.float64),
-                     float(self.prev_h))
+                     float(self.prev_h),
+                     None if self.contact_keys is None else np.array(self.contact_keys, np.int64),
+                     None if self.contact_impulses is None
+                     else np.array(self.contact_impulses, np.float64))
 
 
 @dataclass
@@ -257,6 +266,9 @@ class Simulation:
         g = self.state.V_prev
         self._V_prev = None if g is None else np.array(g, np.float64)
         self._prev_h = float(self.state.prev_h)
+        ck, ci = self.state.contact_keys, self.state.contact_impulses
+        self._contacts = (None if ck is None or ci is None
+                          else ContactMemory(np.array(ck, np.int64), np.array(ci, np.float64)))
         if self.state.V is None:
             self.state.V = self._solve(self.state.positions[self.mobile])
         if self.stokes == 0.0:
@@ -312,6 +324,15 @@ class Simulation:
                                  f"{g.shape}")
         if not (math.isfinite(s.prev_h) and s.prev_h >= 0.0):
             raise InputError(f"state.prev_h = {s.prev_h}: must be finite and >= 0 (a/U0)")
+        ck, ci = s.contact_keys, s.contact_impulses
+        if (ck is None) != (ci is None):
+            raise InputError("state.contact_keys, state.contact_impulses: give both or neither")
+        if ck is not None and (ck.ndim != 1 or ci.shape != ck.shape
+                               or not np.all(np.isfinite(ci)) or np.any(ci < 0.0)
+                               or np.any(np.diff(ck) <= 0)):
+            raise InputError(f"state.contact_keys {ck.shape}, state.contact_impulses {ci.shape}: "
+                             "expected equal 1-D shapes, keys strictly increasing, impulses "
+                             "finite and >= 0 (U0)")
         return s
 
     # -- terminal velocity ----------------------------------------------------------------
@@ -383,11 +404,18 @@ class Simulation:
         c = (0.5 if scheme == "rk4" else 1.0) * h / self._prev_h
         return z0 + c * (z0 - self._guess_prev)
 
-    def _collide(self, x0: np.ndarray, dx: np.ndarray, h: float, carried=None):
+    def _collide(self, x0: np.ndarray, dx: np.ndarray, h: float, carried=None,
+                 final: bool = False):
         # St = 0: no inertia, an elastic bounce means nothing; the hard core is a non-overlap
-        # constraint on the overdamped move (resting contacts stay at rest)
+        # constraint on the overdamped move (resting contacts stay at rest), warm-started from
+        # the contact impulses of the last sub-step's final move (a scheme's stage moves read
+        # them, ``final`` (the move the step keeps) replaces them)
+        constraint = self.contact == "constraint"
         res = resolve_collisions(x0, dx / h, h, self.box, self.x_fixed, quasi2d=self.quasi2d,
-                                 carried=carried, contact=self.contact)
+                                 carried=carried, contact=self.contact,
+                                 memory=self._contacts if constraint else None)
+        if final and constraint and res.contacts is not None:
+            self._contacts = res.contacts
         self._contact_fallbacks += int(res.fallback)
         self._contact_corrections += res.corrections
         return res
@@ -429,7 +457,8 @@ class Simulation:
                                               V_prev=self._V_prev, h_prev=self._prev_h)
             V_start = V
             if self.collisions:
-                res = self._collide(x, x1 - x, h, carried=None if self.stokes == 0.0 else U1)
+                res = self._collide(x, x1 - x, h, carried=None if self.stokes == 0.0 else U1,
+                                    final=True)
                 x1 = res.positions
                 if res.carried is not None:
                     U1 = res.carried
@@ -456,7 +485,10 @@ class Simulation:
         # t from the step count: accumulating t + dt drifts (4.999999999999998 after 50 steps)
         self.state = State(st.step + 1, (st.step + 1) * tm.dt, positions, U, V, self.fixed,
                            solver_guess=self._guess, solver_guess_prev=self._guess_prev,
-                           V_prev=self._V_prev, prev_h=self._prev_h)
+                           V_prev=self._V_prev, prev_h=self._prev_h,
+                           contact_keys=None if self._contacts is None else self._contacts.keys,
+                           contact_impulses=None if self._contacts is None
+                           else self._contacts.impulses)
         stats = StepStats(
             step=self.state.step, t=self.state.t, E=self.energy(U), H=self.height(x),
             iterations=self._its, residual=self._res, solves=self.total_solves - solves0,
