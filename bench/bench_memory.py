@@ -140,8 +140,9 @@ HELD = {"far field: real-space Ewald matrix": ("far.m_real",),
         "rough far field: reciprocal": ("far_inner.recip", "far_inner"),
         "R_lub": ("rlub",),
         "K (near-field preconditioner matrix)": ("pcmat",),
-        "preconditioner factors (ILU/ASM of K), two-level and long-wave state": (
-            "ksp", "near_pcs", "two_level_pc", "long_wave", "_rlub_rows"),
+        "preconditioner factors (ILU/ASM blocks of K), two-level state": (
+            "near_pcs", "ksp", "two_level_pc"),
+        "long-wave correction (its modes and their products)": ("long_wave", "_rlub_rows"),
         "Krylov vectors (est.)": ()}
 
 

@@ -41,6 +41,19 @@ def test_settle_hydrodynamics_is_part_of_the_cache_key():
     assert settle_key(a, 10, 1e-3) != settle_key(b, 10, 1e-3)
 
 
+def test_free_draining_key_ignores_what_it_does_not_use():
+    # free draining solves nothing: the Ewald split, lubrication and solver method leave its key
+    # (and so its cached bed) alone; the model's settle depends on them
+    fd = _bed(settle_hydrodynamics="stokes_drag")
+    model = _bed()
+    for ov in (["accuracy.ewald_xi=0.7"], ["physics.lubrication=false"], ["accuracy.tol=1e-3"],
+               ["solver.method=direct"]):
+        assert settle_key(apply_overrides(fd, ov), 10, 1e-3) == settle_key(fd, 10, 1e-3)
+        assert settle_key(apply_overrides(model, ov), 10, 1e-3) != settle_key(model, 10, 1e-3)
+    assert settle_key(apply_overrides(fd, ["particles.seed=5"]), 10, 1e-3) != settle_key(
+        fd, 10, 1e-3)
+
+
 def test_model_settle_is_main_s_code_path():
     # The default ("model") must settle exactly as before the knob: the fixture holds the
     # positions that main's code (commit in the file) gave for this tiny bed, 10 steps, dense

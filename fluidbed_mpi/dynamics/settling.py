@@ -155,6 +155,14 @@ def settle_key(scene: Scene, max_steps: int, tol: float) -> str:
              "accuracy": d["accuracy"], "solver_method": d["solver"]["method"],
              "settle": [SETTLE_DT, SETTLE_MAX_DISPLACEMENT, SETTLE_MIN_TOL, int(max_steps),
                         float(tol)]}
+    if scene.particles.settle_hydrodynamics == "stokes_drag":
+        # free draining solves nothing: the scene's hydrodynamics, accuracy and solver do not
+        # reach the settled bed (a run of bed3d_1e5 with another Ewald split must not settle
+        # its 1e5 spheres again)
+        for k in ("accuracy", "solver_method"):
+            del keyed[k]
+        for k in ("hydrodynamics", "lubrication"):
+            del keyed["physics"][k]
     # and the code that moves the spheres: an edit of these modules settles anew
     h = hashlib.sha256(json.dumps(keyed, sort_keys=True, default=str).encode())
     for mod in _SETTLE_CODE:
