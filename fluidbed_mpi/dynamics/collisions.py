@@ -275,6 +275,15 @@ def _event_loop(p, w, cv, use_c, n_mobile, pi, pj, shift, adj_ptr, adj, h, vmax2
 
 
 @numba.njit(cache=True, inline="always")
+def _pair_vector(p, shift, i, j, k):
+    """Centre vector ``r = p_j + shift_k - p_i`` of pair k and its length ``d``."""
+    r0 = p[j, 0] + shift[k, 0] - p[i, 0]
+    r1 = p[j, 1] + shift[k, 1] - p[i, 1]
+    r2 = p[j, 2] + shift[k, 2] - p[i, 2]
+    return r0, r1, r2, math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+
+
+@numba.njit(cache=True, inline="always")
 def _moved2(p, p0, a):
     """Squared distance of sphere ``a`` from its position ``p0[a]``."""
     d0 = p[a, 0] - p0[a, 0]
@@ -320,10 +329,7 @@ def _project_overlaps(p, n_mobile, pi, pj, shift, order, omega, target, d_ok, ma
             k = order[q]
             i = pi[k]
             j = pj[k]
-            r0 = p[j, 0] + shift[k, 0] - p[i, 0]
-            r1 = p[j, 1] + shift[k, 1] - p[i, 1]
-            r2 = p[j, 2] + shift[k, 2] - p[i, 2]
-            d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            r0, r1, r2, d = _pair_vector(p, shift, i, j, k)
             if d >= d_ok:
                 continue
             if d < 1e-12:               # coincident centres (never from a sub-step's move):
@@ -386,10 +392,7 @@ def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps, lam, t
             continue
         i = pi[k]
         j = pj[k]
-        r0 = p[j, 0] + shift[k, 0] - p[i, 0]
-        r1 = p[j, 1] + shift[k, 1] - p[i, 1]
-        r2 = p[j, 2] + shift[k, 2] - p[i, 2]
-        d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        r0, r1, r2, d = _pair_vector(p, shift, i, j, k)
         if d >= contact or lam[k] < 0.0:
             lam[k] = 0.0
             continue
@@ -406,10 +409,7 @@ def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps, lam, t
         for k in range(npair):
             i = pi[k]
             j = pj[k]
-            r0 = p[j, 0] + shift[k, 0] - p[i, 0]
-            r1 = p[j, 1] + shift[k, 1] - p[i, 1]
-            r2 = p[j, 2] + shift[k, 2] - p[i, 2]
-            d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            r0, r1, r2, d = _pair_vector(p, shift, i, j, k)
             if d >= contact:
                 continue
             n0 = r0 / d
