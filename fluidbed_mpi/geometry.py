@@ -19,6 +19,7 @@ exactly once, so the search is correct for any box and cut-off.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -194,6 +195,24 @@ def _build_cells(x, L, nc):
     return head, nxt, cell_of
 
 
+@numba.njit(cache=True, inline="always")
+def _y_images(r0, r2, dy, L1, rc2):
+    """The y-images ``s1`` (an integer range ``lo..hi``) of a partner at in-plane offset
+    (r0, r2) and ``dy`` = y_j - y_i with ``r0^2 + (dy + s1 L1)^2 + r2^2 < rc2`` (empty: lo > hi).
+
+    Used when one cell spans the box in y (a thin box such as the quasi-2D cell, Ly = 2 against
+    cut-offs of 4-10 a): the y-images then follow from the in-plane distance at once, instead of
+    walking the same x-z cells once for each of the 2 D_y + 1 y-offsets."""
+    rem = rc2 - r0 * r0 - r2 * r2
+    if rem <= 0.0:
+        return 1, 0
+    w = math.sqrt(rem)
+    lo = int(math.ceil((-w - dy) / L1))
+    hi = int(math.floor((w - dy) / L1))
+    # the bounds are exact up to round-off: the caller tests |r|^2 < rc2 itself
+    return lo - 1, hi + 1
+
+
 @numba.njit(cache=True)
 def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_i, out_j, out_r,
                  rank_of):
@@ -204,11 +223,44 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
     npair = 0
     cap = out_i.shape[0]
     upper = rank_of.shape[0] > 0
+    thin_y = nc[1] == 1
     for kk in range(rows.shape[0]):
         i = rows[kk]
         xi0 = x[i, 0]
         xi1 = x[i, 1]
         xi2 = x[i, 2]
+        if thin_y:
+            # one cell spans y: each x-z neighbour is visited once and its y-images follow
+            # from the in-plane distance (`_y_images`); pairs come in the order (x cell, z cell,
+            # partner, y-image)
+            for d0 in range(-D[0], D[0] + 1):
+                t0 = cell_of[i, 0] + d0
+                c0 = t0 % nc[0]
+                s0 = (t0 - c0) // nc[0]
+                for d2 in range(-D[2], D[2] + 1):
+                    t2 = cell_of[i, 2] + d2
+                    c2 = t2 % nc[2]
+                    s2 = (t2 - c2) // nc[2]
+                    j = head[c0 * nc[2] + c2]
+                    while j >= 0:
+                        if not (upper and rank_of[j] < rank_of[i]):
+                            r0 = (x[j, 0] - xi0) + s0 * L[0]
+                            r2 = (x[j, 2] - xi2) + s2 * L[2]
+                            lo, hi = _y_images(r0, r2, x[j, 1] - xi1, L[1], rc2)
+                            for s1 in range(lo, hi + 1):
+                                if j == i and s0 == 0 and s1 == 0 and s2 == 0:
+                                    continue
+                                r1 = (x[j, 1] - xi1) + s1 * L[1]
+                                if r0 * r0 + r1 * r1 + r2 * r2 < rc2:
+                                    if not count_only and npair < cap:
+                                        out_i[npair] = i
+                                        out_j[npair] = j
+                                        out_r[npair, 0] = r0
+                                        out_r[npair, 1] = r1
+                                        out_r[npair, 2] = r2
+                                    npair += 1
+                        j = nxt[j]
+            continue
         for d0 in range(-D[0], D[0] + 1):
             t0 = cell_of[i, 0] + d0
             c0 = t0 % nc[0]
@@ -254,11 +306,38 @@ def _pair_row_counts(x, L, nc, D, cutoff, rows, head, nxt, cell_of, group, rank_
     upper = rank_of.shape[0] > 0
     G = out.shape[1] // 2
     rc2 = cutoff * cutoff
+    thin_y = nc[1] == 1
     for kk in range(rows.shape[0]):
         i = rows[kk]
         xi0 = x[i, 0]
         xi1 = x[i, 1]
         xi2 = x[i, 2]
+        if thin_y:
+            # as in _pair_search
+            for d0 in range(-D[0], D[0] + 1):
+                t0 = cell_of[i, 0] + d0
+                c0 = t0 % nc[0]
+                s0 = (t0 - c0) // nc[0]
+                for d2 in range(-D[2], D[2] + 1):
+                    t2 = cell_of[i, 2] + d2
+                    c2 = t2 % nc[2]
+                    s2 = (t2 - c2) // nc[2]
+                    j = head[c0 * nc[2] + c2]
+                    while j >= 0:
+                        r0 = (x[j, 0] - xi0) + s0 * L[0]
+                        r2 = (x[j, 2] - xi2) + s2 * L[2]
+                        lo, hi = _y_images(r0, r2, x[j, 1] - xi1, L[1], rc2)
+                        for s1 in range(lo, hi + 1):
+                            if j == i and s0 == 0 and s1 == 0 and s2 == 0:
+                                continue
+                            r1 = (x[j, 1] - xi1) + s1 * L[1]
+                            if r0 * r0 + r1 * r1 + r2 * r2 < rc2:
+                                if upper and rank_of[j] >= rank_of[i]:
+                                    out[kk, group[j] + G] += 1
+                                else:
+                                    out[kk, group[j]] += 1
+                        j = nxt[j]
+            continue
         for d0 in range(-D[0], D[0] + 1):
             t0 = cell_of[i, 0] + d0
             c0 = t0 % nc[0]

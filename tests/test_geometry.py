@@ -44,6 +44,32 @@ def test_image_pairs_match_brute_force(L, rc, n):
     assert len(got) == len(i)          # no image counted twice
 
 
+@pytest.mark.parametrize("rc", [10.0, 4.0, 2.5])
+def test_thin_box_search_in_one_plane(rc):
+    # the quasi-2D cell (Ly = 2, all centres at one y): one cell spans y, and the search takes
+    # each x-z neighbour once with its y-images from the in-plane distance (geometry._y_images);
+    # against the brute force, and the row counts of image_pair_counts (the same visit) against
+    # the pairs, upper triangle included
+    from fluidbed_mpi.geometry import _cell_geometry, image_pair_counts
+    box = Box((14.0, 2.0, 30.0))
+    rng = np.random.default_rng(5)
+    x = rng.random((40, 3)) * box.L
+    x[:, 1] = 1.0
+    assert _cell_geometry(box.L, rc, 40)[0][1] == 1
+    i, j, r = image_pairs(x, box, rc)
+    shifts = np.round((x[i] + r - x[j]) / box.L).astype(int)
+    got = {(a, b, *s) for a, b, s in zip(i.tolist(), j.tolist(), shifts.tolist())}
+    assert got == brute_force_pairs(x, box.L, rc) and len(got) == len(i)
+    assert np.all(np.abs(r[:, 1] - np.round(r[:, 1] / 2.0) * 2.0) < 1e-12)   # y-images only
+    rows = np.arange(0, 40, 3)
+    order = np.arange(40)[::-1].copy()
+    counts = image_pair_counts(x, box, rc, rows, np.arange(40) % 4, upper_by=order)
+    iu, ju, _ = image_pairs(x, box, rc, rows=rows, upper_by=order)
+    full = image_pairs(x, box, rc, rows=rows)[0]
+    assert counts.sum() == full.size and counts[:, 4:].sum() == iu.size
+    assert np.all(order[ju] >= order[iu])
+
+
 def test_wrap_and_minimum_image():
     box = Box((5.0, 2.0, 7.0))
     x = np.array([[-0.5, 2.0, 14.5], [5.0, -1e-17, 3.0]])
