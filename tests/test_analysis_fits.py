@@ -188,3 +188,23 @@ def test_velocity_histogram_figures(tmp_path):
     files = F.plot_velocity_histograms(summaries, tmp_path)
     assert [f.split("/")[-1] for f in files] == ["P_Ux_vs_u.png", "P_Ux_vs_St.png"]
     assert all((tmp_path / f.split("/")[-1]).stat().st_size > 1000 for f in files)
+
+
+def test_replica_statistics_against_known_scatter():
+    # three points, replicas drawn with a known scatter: the sample sd, its error of the mean,
+    # the runs' error bars and their ratio; a point with one run has no replica scatter
+    from fluidbed_mpi.analysis.fits import replica_statistics
+    rows = []
+    for St, vals, err in ((1.0, [10.0, 12.0, 14.0], 1.0), (10.0, [50.0, 50.0, 53.0], 3.0),
+                          (30.0, [7.0], 0.5)):
+        for seed, v in enumerate(vals, 1):
+            rows.append({"physics.stokes": St, "physics.u_inf": 0.3, "seed": seed,
+                         "T_bub": v, "T_bub_err": err})
+    rows.append({"physics.stokes": 1.0, "physics.u_inf": 0.3, "seed": 9, "T_bub": None,
+                 "T_bub_err": None})             # a run without a period: left out
+    a, b, c = replica_statistics(rows, "T_bub")
+    assert (a["physics.stokes"], a["n"], a["mean"]) == (1.0, 3, 12.0)
+    assert a["sd"] == pytest.approx(2.0) and a["sem"] == pytest.approx(2.0 / np.sqrt(3))
+    assert a["err_rms"] == pytest.approx(1.0) and a["ratio"] == pytest.approx(2.0)
+    assert b["sd"] == pytest.approx(np.sqrt(3.0)) and b["ratio"] == pytest.approx(np.sqrt(3) / 3)
+    assert c["n"] == 1 and np.isnan(c["sd"]) and np.isnan(c["ratio"])

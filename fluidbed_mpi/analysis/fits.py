@@ -41,6 +41,7 @@ from ..errors import InputError
 
 __all__ = ["FitResult", "weighted_least_squares", "fit_bubble_period", "fit_rise_velocity",
            "fit_energy", "fit_height", "fit_viscosity", "THESIS", "read_summary_table",
+           "replica_statistics",
            "plot_thesis_figures", "plot_velocity_histograms"]
 
 #: The thesis's fitted values (value, stderr; None where it gives none), ch. 4 (N = 266, box
@@ -227,6 +228,39 @@ def read_summary_table(path: str | Path) -> list[dict[str, Any]]:
         if rows and need not in rows[0]:
             raise InputError(f"summary table {str(path)!r}: column {need!r} is missing")
     return rows
+
+
+def replica_statistics(rows: Sequence[Mapping[str, Any]], key: str,
+                       by: Sequence[str] = ("physics.stokes", "physics.u_inf")) -> list[dict]:
+    """Replicas (runs of one point with other seeds) of ``key`` against its error bars.
+
+    ``rows``: summary-table rows (`read_summary_table`) with ``key`` and ``key_err`` (the run's
+    block-averaging standard error); grouped by the columns ``by``.  Per group with a value:
+    ``n`` runs, ``mean``, ``sd`` (the sample standard deviation of the runs, n - 1), ``sem``
+    (sd / sqrt(n): the error of the mean from the replicas alone), ``err_rms`` (the rms of the
+    runs' own error bars) and ``ratio`` = sd / err_rms: ~1 when one run's error bar describes its
+    scatter, > 1 when a single run's error bar is too small (with 3 replicas, sd itself is
+    uncertain by ~50 %, so a ratio of 2 is not distinct from 1).  NaN where undefined (n < 2).
+    Groups are in the order of first appearance.
+    """
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        if r.get(key) is None or not np.isfinite(float(r[key])):
+            continue
+        g = tuple(None if r.get(b) is None else float(r[b]) for b in by)
+        groups.setdefault(g, []).append(r)
+    out = []
+    for g, rs in groups.items():
+        v = np.array([float(r[key]) for r in rs])
+        e = np.array([np.nan if r.get(key + "_err") is None else float(r[key + "_err"])
+                      for r in rs])
+        n = v.size
+        sd = float(np.std(v, ddof=1)) if n > 1 else float("nan")
+        rms = float(np.sqrt(np.mean(e ** 2))) if np.all(np.isfinite(e)) else float("nan")
+        out.append({**dict(zip(by, g)), "n": n, "mean": float(v.mean()), "sd": sd,
+                    "sem": sd / math.sqrt(n) if n > 1 else float("nan"), "err_rms": rms,
+                    "ratio": sd / rms if n > 1 and rms > 0 else float("nan")})
+    return out
 
 
 def _column(rows: Sequence[Mapping[str, Any]], key: str) -> np.ndarray:
