@@ -381,9 +381,13 @@ def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps, lam, t
 
     Warm start: the ``lam`` passed in are applied first (pairs at or beyond ``contact`` get
     0).  With the impulses of the previous sub-step, a bed resting on the fixed layer starts
-    at its answer (the load of the spheres above is carried by the same contacts) and needs a
-    few sweeps instead of hundreds: a cold start converges one layer of the heap per sweep or
-    slower.  Sweeps stop when no impulse changes by more than ``tol`` (U0).
+    near its answer (the load of the spheres above is carried by the same contacts): a cold
+    start carries the load down about one layer of the heap per sweep or slower.  Measured: the
+    jammed heap of tests/test_contacts.py ends in <= 3 sweeps from its own answer; in the
+    free-draining settle of bed3d_1e4 (spheres still sliding) the sweeps still reach their
+    limit, but the load left over is small, and the position projection's sweeps fell 2-3x
+    (docs/solver_benchmarks.md §17).  Sweeps stop when no impulse changes by more than ``tol``
+    (U0).
     Returns the sweeps used (``max_sweeps + 1`` if not settled; the remainder is then left).
     """
     npair = pi.shape[0]
