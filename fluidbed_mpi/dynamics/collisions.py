@@ -385,7 +385,7 @@ def _remove_approach(p, cv, n_mobile, pi, pj, shift, contact, max_sweeps, lam, t
     start carries the load down about one layer of the heap per sweep or slower.  Measured: the
     jammed heap of tests/test_contacts.py ends in <= 3 sweeps from its own answer; in the
     free-draining settle of bed3d_1e4 (spheres still sliding) the sweeps still reach their
-    limit, but the load left over is small, and the position projection's sweeps fell 2-3x
+    limit, but the load left over is small, and the position projection's sweeps fell 4-5x
     (docs/solver_benchmarks.md §17).  Sweeps stop when no impulse changes by more than ``tol``
     (U0).
     Returns the sweeps used (``max_sweeps + 1`` if not settled; the remainder is then left).
