@@ -94,3 +94,33 @@ def test_compare_two_sets_with_a_json_summary(tmp_path):
     bad.write_text("[1, 2]")
     with pytest.raises(SystemExit, match="not a run summary"):
         ch4.main(["--with-json", str(bad), "--out", str(out)])
+
+
+def test_replicas_driver_fits_every_replica(tmp_path):
+    # two tables (seed 1; seeds 2, 3) of a synthetic St line on T = 5 St + 40 with replicas
+    # scattered by +-3 about it and error bars of 3: the table lists the three runs per St with
+    # their sd / rms (~1), and both fits give back A_T = 5, B_T = 40 within their errors
+    spec = importlib.util.spec_from_file_location("replicas", ROOT / "drivers" / "replicas.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cols = ["physics.stokes", "physics.u_inf", "seed", "T_bub", "T_bub_err"]
+    offsets = {1: 0.0, 2: 3.0, 3: -3.0}
+    paths = []
+    for name, seeds in (("a.csv", [1]), ("b.csv", [2, 3])):
+        p = tmp_path / name
+        with open(p, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for St in (1.0, 3.0, 10.0, 30.0, 100.0):
+                for s in seeds:
+                    w.writerow([St, 0.3, s, 5.0 * St + 40.0 + offsets[s], 3.0])
+        paths.append(str(p))
+    out = tmp_path / "r.md"
+    assert mod.main(paths + ["--out", str(out)]) == 0
+    text = out.read_text()
+    row10 = [ln for ln in text.splitlines() if ln.startswith("| T_bub | 10 |")][0]
+    assert "1: 90 +- 3, 2: 93 +- 3, 3: 87 +- 3" in row10 and "| 3 | 90 | 3 |" in row10
+    assert row10.rstrip().endswith("| 1 |")                     # sd 3 against error bars 3
+    fits = [ln for ln in text.splitlines() if ln.startswith("| seed 1") or ln.startswith("| every")]
+    assert "5.00 +- " in fits[0] and "40.0 +- " in fits[0] and "| 5 |" in fits[0]
+    assert "5.00 +- " in fits[1] and "40.0 +- " in fits[1] and "| 15 |" in fits[1]
