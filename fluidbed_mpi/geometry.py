@@ -232,7 +232,10 @@ def _pair_search(x, L, nc, D, cutoff, rows, head, nxt, cell_of, count_only, out_
         if thin_y:
             # one cell spans y: each x-z neighbour is visited once and its y-images follow
             # from the in-plane distance (`_y_images`); pairs come in the order (x cell, z cell,
-            # partner, y-image)
+            # partner, y-image).  A loop nest of its own, twin of the general one below (and
+            # of _pair_row_counts'): folding the y-image range into the general nest gave the
+            # same pairs but made the 3D search 20-30 % slower (measured at 1e5 spheres, cut-off
+            # 8.3), so the general nest is left as it was
             for d0 in range(-D[0], D[0] + 1):
                 t0 = cell_of[i, 0] + d0
                 c0 = t0 % nc[0]

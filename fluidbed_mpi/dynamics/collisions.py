@@ -531,22 +531,25 @@ def _height_order(x: np.ndarray, box: Box) -> np.ndarray:
 
 def _without_contact_approach(x: np.ndarray, v: np.ndarray, box: Box, xf: np.ndarray,
                               quasi2d: bool, memory: ContactMemory | None = None,
-                              ids: np.ndarray | None = None):
+                              ids: np.ndarray | None = None, remember: bool = False):
     """``v`` (N_m, 3) with the approaching normal part removed at every contact of the mobile
     spheres at ``x`` (any periodic representative) among themselves and with the fixed ``xf``:
     pairs closer than ``2 + 2 CONTACT_GAP`` (`_remove_approach`), warm-started from
     ``memory`` if given.  ``ids`` (N_m,): the caller's number of each mobile sphere, if
     they are passed renumbered (the memory's keys are in the caller's numbers).
-    Returns ``(new velocities (N_m, 3), ContactMemory of this solve)``."""
+    Returns ``(new velocities (N_m, 3), ContactMemory of this solve)``; the memory is None
+    (and no pair keys are made) unless ``memory`` is given or ``remember`` is set."""
     nm = x.shape[0]
     x_all = np.ascontiguousarray(np.vstack([wrap(x, box), xf]))
     pi, pj, shift = collision_pairs(x_all, nm, box, CONTACT + 2.0 * CONTACT_GAP, quasi2d)
-    keys = contact_keys(pi, pj, shift, box, x_all.shape[0], nm, ids)
-    lam = np.zeros(keys.size) if memory is None else memory.lookup(keys)
+    keys = None
+    if memory is not None or remember:
+        keys = contact_keys(pi, pj, shift, box, x_all.shape[0], nm, ids)
+    lam = np.zeros(pi.size) if memory is None else memory.lookup(keys)
     v_all = np.ascontiguousarray(np.vstack([v, np.zeros((xf.shape[0], 3))]))
     _remove_approach(x_all, v_all, nm, pi, pj, np.ascontiguousarray(shift),
                      CONTACT + 2.0 * CONTACT_GAP, _APPROACH_SWEEPS, lam, _APPROACH_TOL)
-    return v_all[:nm].copy(), ContactMemory.from_pairs(keys, lam)
+    return v_all[:nm].copy(), None if keys is None else ContactMemory.from_pairs(keys, lam)
 
 
 def _adjacency(pi: np.ndarray, pj: np.ndarray, n_mobile: int):
@@ -764,7 +767,8 @@ def _constrained(x0, w, dt, box, x_fixed, quasi2d, carried, *, fallback, memory=
     cs = None if carried is None else np.asarray(carried, np.float64).reshape(nm, 3)[ids]
     if nm:
         xf = np.zeros((0, 3)) if x_fixed is None else np.ascontiguousarray(x_fixed, np.float64)
-        ws, contacts = _without_contact_approach(xs, ws, box, xf, quasi2d, memory, ids)
+        ws, contacts = _without_contact_approach(xs, ws, box, xf, quasi2d, memory, ids,
+                                                 remember=True)
     x1s, cvs, corrections, sweeps = project_overlaps(xs + ws * dt, box, x_fixed,
                                                      quasi2d=quasi2d, carried=cs)
     x1 = np.empty_like(x1s)
