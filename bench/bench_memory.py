@@ -47,6 +47,11 @@ def rss() -> float:
         return int(f.read().split()[1]) * PAGE
 
 
+def maxrss() -> float:
+    """Peak resident memory of this process so far (bytes)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0
+
+
 def krylov_bytes(ksp, n_local3: int, restart: int, its: int) -> float:
     """Work vectors a (F)GMRES KSP of local size n_local3 has allocated after ``its``
     iterations (bytes; 0 for other types).  PETSc's GMRES allocates its directions in chunks
@@ -159,6 +164,7 @@ def measure(N: int, args, comm) -> dict:
     F = np.tile([0.0, 0.0, -1.0], (N, 1))
     mpi.Barrier()
     base = rss()
+    peak_config = maxrss()
     t0 = time.perf_counter()
     kw = dict(tol=args.tol)
     if args.xi:
@@ -170,6 +176,7 @@ def measure(N: int, args, comm) -> dict:
     ewald = (f"xi {p.xi:.3g}, real cut-off {p.real_cutoff:.2f} a, grid {p.grid}, "
              f"lub_cutoff {s.lub_cutoff:g}")
     setup = time.perf_counter() - t0
+    peak_build = maxrss()
     t0 = time.perf_counter()
     V, info = s.solve(F, np.zeros(3))
     first = time.perf_counter() - t0
@@ -185,7 +192,9 @@ def measure(N: int, args, comm) -> dict:
         kry += krylov_bytes(s.two_level_pc.ksp, n3, two_level.INNER_RESTART, inner_max)
     row["Krylov vectors (est.)"] = float(kry)
     row["resident growth"] = float(rss() - base)
-    row["peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0
+    row["peak"] = maxrss()
+    row["peak after the configuration"] = peak_config
+    row["peak after the build"] = peak_build
     row["base"] = float(base)
     s.destroy()
     out = {k: mpi.allreduce(v, op=MPI.MAX) for k, v in row.items()}
@@ -225,16 +234,20 @@ def main() -> None:
           f"{r['setup']:.1f} s, first solve {r['first']:.1f} s; {r['ewald']}\n")
     print("| part | MB, largest rank | MB, all ranks | bytes per sphere | scaled to 1e6: GB |")
     print("|---|---|---|---|---|")
-    parts = list(HELD) + ["resident growth", "peak", "base"]
+    parts = list(HELD) + ["resident growth", "peak after the configuration", "peak after the build",
+                          "peak", "base"]
     for k in parts:
         tot = r[k + " (sum)"]
         per = tot / N
         name = {"resident growth": "resident growth over the build and first solve (all of "
                 "the above and the rest: Python objects, temporaries kept by the allocator)",
                 "peak": "peak resident (ru_maxrss)",
+                "peak after the configuration": "... peak before the solver is built (the "
+                "configuration, the warm-up solve)",
+                "peak after the build": "... peak after the solver's build, before its first solve",
                 "base": "resident before the solver (Python, NumPy, PETSc, MPI, the positions)"
                 }.get(k, k)
-        scaled = f"{per * 1e6 / 1024 ** 3:.1f}" if k != "base" else ""
+        scaled = f"{per * 1e6 / 1024 ** 3:.1f}" if k not in ("base", "peak after the configuration") else ""
         print(f"| {name} | {r[k] / mb:.0f} | {tot / mb:.0f} | {per:.0f} | {scaled} |")
 
 

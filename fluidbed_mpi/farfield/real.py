@@ -146,14 +146,43 @@ def assemble_real_space_spatial(layout, positions: np.ndarray, box: Box, params:
     return A
 
 
+#: how `assemble_real_operator` stores M_real: "matrix" (MATMPISBAIJ), "pairs" (the compact
+#: pair list of `farfield.real_pairs`: ~1/3.7 of the memory, applies ~1.1-1.5x as long), or
+#: "auto" (the default: pairs where they fit, i.e. every cut-off below L/2; measured in
+#: docs/solver_benchmarks.md §21); the PETSc option ``-<prefix>storage`` (prefix of M_real,
+#: e.g. ``-fb_minf_real_storage``) chooses
+REAL_STORAGE = ("auto", "matrix", "pairs")
+
+
+def real_storage(prefix: str, box: Box, params: EwaldParameters) -> str:
+    """"matrix" or "pairs": the storage M_real under options ``prefix`` gets (`REAL_STORAGE`)."""
+    from .real_pairs import pair_list_fits
+    from ..errors import InputError
+    choice = PETSc.Options(prefix).getString("storage", "auto") if prefix else "auto"
+    if choice not in REAL_STORAGE:
+        raise InputError(f"-{prefix}storage {choice}: allowed values are {REAL_STORAGE}")
+    fits = pair_list_fits(box, params)
+    if choice == "pairs" and not fits:
+        raise InputError(f"-{prefix}storage pairs: the real-space cut-off {params.real_cutoff:.3g} a "
+                         f"must be below half of every box length {box.L.tolist()} (one image a "
+                         "pair); use matrix")
+    if choice == "auto":
+        return "pairs" if fits else "matrix"
+    return choice
+
+
 def assemble_real_operator(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
                            prefix: str = "fb_mreal_", pairs=None):
-    """M_real for `FarFieldMobility`: `assemble_real_space_spatial` (python-type wrapper of a
-    MATMPISBAIJ in spatial order), or with a shared ``pairs`` list the MATMPIBAIJ of
-    `assemble_real_space` (small systems)."""
-    if pairs is None:
-        return assemble_real_space_spatial(layout, positions, box, params, prefix=prefix)
-    return assemble_real_space(layout, positions, box, params, prefix=prefix, pairs=pairs)
+    """M_real for `FarFieldMobility`: with a shared ``pairs`` list the MATMPIBAIJ of
+    `assemble_real_space` (small systems); otherwise as `real_storage` chooses, the compact
+    pair list (`farfield.real_pairs.real_space_pair_operator`) or
+    `assemble_real_space_spatial` (python-type wrapper of a MATMPISBAIJ in spatial order)."""
+    if pairs is not None:
+        return assemble_real_space(layout, positions, box, params, prefix=prefix, pairs=pairs)
+    if real_storage(prefix, box, params) == "pairs":
+        from .real_pairs import real_space_pair_operator
+        return real_space_pair_operator(layout, positions, box, params, prefix=prefix)
+    return assemble_real_space_spatial(layout, positions, box, params, prefix=prefix)
 
 
 @profiled("FBFarRealAsm")

@@ -1,0 +1,217 @@
+"""Real-space Ewald sum M_real applied from a compact pair list (no 3x3 blocks stored).
+
+Same operator as `farfield.real.assemble_real_space` (physics.md §3.2):
+
+    (M_real x)_a = (1 - (6 xi - 40/3 xi^3)/sqrt(pi)) x_a + sum_{b: |r_ab| < rc} (F I + G e e) x_b,
+    r_ab = x_b - x_a (nearest image),  e = r_ab / |r_ab|,  F, G = `real_space_FG_pairs`(|r_ab|)
+
+but instead of the symmetric block matrix (MATMPISBAIJ: 72 bytes of values and a column index,
+76 bytes a stored pair), each rank keeps per pair only the partner's index (int32) and F, G
+(float64): 20 bytes a pair, and e is recomputed from the positions in every apply.  At N = 1e6,
+phi 0.3, tol 1e-4 (cut-off 8.33 a) the fine far field's real space drops from 6.2 GB to
+~1.7 GB on two ranks (docs/solver_benchmarks.md §21); the apply does a few more flops a pair and
+reads fewer bytes.
+
+Which pairs a rank stores, for its owned spheres in PETSc order (local index k):
+
+* partners it owns with a higher local index, once: the apply adds the pair to both rows (the
+  block is symmetric, e e^T = (e e^T)^T, and r_ba = -r_ab gives the same e e);
+* partners owned by another rank ("ghosts"), from its own side only: that rank stores the pair
+  from its side too, so no contributions travel back; the ghosts' x is gathered before each
+  apply (one PETSc scatter).
+
+Needs one image per pair: every real-space cut-off below half of every box length
+(`pair_list_fits`); thinner boxes (the thesis cell) keep the assembled matrix.
+
+Units: lengths in a; mobility in 1/(6 pi mu a).
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+from petsc4py import PETSc
+
+from ..geometry import Box, image_pair_counts, image_pairs
+from ..profiling import profiled
+from .parameters import EwaldParameters, self_term
+from .real import CHUNK_PAIRS, _chunk_bounds, real_space_FG_pairs
+
+
+def pair_list_fits(box: Box, params: EwaldParameters) -> bool:
+    """Whether `RealSpacePairs` applies: 2 x real cut-off < every box length (one image a pair)."""
+    return bool(2.0 * float(params.real_cutoff) < float(np.min(box.L)))
+
+
+@numba.njit(cache=True, fastmath=True)
+def _apply_pairs(indptr, col, F, G, pos, L, x, n_local, shift, y):
+    """y = shift x + sum over the stored pairs (both rows where the partner is local).
+
+    indptr (n_local+1,), col (P,) int32 local (< n_local) or ghost (>= n_local) index, F, G (P,),
+    pos (n_local + n_ghost, 3), x (n_local + n_ghost, 3) (ghost rows gathered), y (n_local, 3).
+    """
+    L0, L1, L2 = L[0], L[1], L[2]
+    i0, i1, i2 = 1.0 / L0, 1.0 / L1, 1.0 / L2
+    for k in range(n_local):
+        y[k, 0] = shift * x[k, 0]
+        y[k, 1] = shift * x[k, 1]
+        y[k, 2] = shift * x[k, 2]
+    for k in range(n_local):
+        p0, p1, p2 = pos[k, 0], pos[k, 1], pos[k, 2]
+        xk0, xk1, xk2 = x[k, 0], x[k, 1], x[k, 2]
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for p in range(indptr[k], indptr[k + 1]):
+            j = col[p]
+            r0 = pos[j, 0] - p0
+            r1 = pos[j, 1] - p1
+            r2 = pos[j, 2] - p2
+            # nearest image: |r| < cut-off < L/2 on each axis
+            r0 -= L0 * np.rint(r0 * i0)
+            r1 -= L1 * np.rint(r1 * i1)
+            r2 -= L2 * np.rint(r2 * i2)
+            inv = 1.0 / np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            e0 = r0 * inv
+            e1 = r1 * inv
+            e2 = r2 * inv
+            f = F[p]
+            g = G[p]
+            xj0, xj1, xj2 = x[j, 0], x[j, 1], x[j, 2]
+            s = g * (e0 * xj0 + e1 * xj1 + e2 * xj2)
+            a0 += f * xj0 + s * e0
+            a1 += f * xj1 + s * e1
+            a2 += f * xj2 + s * e2
+            if j < n_local:
+                t = g * (e0 * xk0 + e1 * xk1 + e2 * xk2)
+                y[j, 0] += f * xk0 + t * e0
+                y[j, 1] += f * xk1 + t * e1
+                y[j, 2] += f * xk2 + t * e2
+        y[k, 0] += a0
+        y[k, 1] += a1
+        y[k, 2] += a2
+
+
+class RealSpacePairs:
+    """MatPython context: y = M_real x from the compact pair list (module docstring).
+
+    Parameters
+    ----------
+    layout : ParticleLayout (the operator's vector layout: owned spheres in PETSc order)
+    positions : (N, 3) float64 global centres (a)
+    box : Box (every cut-off < L/2: `pair_list_fits`)
+    params : EwaldParameters (``xi``, ``real_cutoff``)
+
+    Attributes: ``indptr`` (n_local+1,) int64, ``col`` (P,) int32, ``F``, ``G`` (P,) float64,
+    ``pos`` (n_local + n_ghost, 3), ``ghosts`` (n_ghost,) global sphere indices; ``nbytes``
+    what they hold.
+    """
+
+    def __init__(self, layout, positions: np.ndarray, box: Box, params: EwaldParameters):
+        if not pair_list_fits(box, params):
+            raise ValueError(f"real_cutoff {params.real_cutoff} >= L/2 of box {box.L.tolist()}: "
+                             "the pair list needs one image a pair (use the assembled matrix)")
+        self.layout = layout
+        self.L = np.ascontiguousarray(box.L, dtype=np.float64)
+        self.shift = float(self_term(params.xi))
+        self._build(layout, np.ascontiguousarray(positions, dtype=np.float64), box, params)
+        self._x = np.zeros((self.pos.shape[0], 3))
+        self._scatter = self._xg = None
+        if self.ghosts.size and layout.comm.getSize() > 1:
+            vec = layout.create_vec()
+            iset = PETSc.IS().createBlock(3, layout.iperm[self.ghosts].astype(PETSc.IntType),
+                                          comm=PETSc.COMM_SELF)
+            self._xg = PETSc.Vec().createSeq(3 * self.ghosts.size, bsize=3, comm=PETSc.COMM_SELF)
+            self._scatter = PETSc.Scatter().create(vec, iset, self._xg, None)
+            iset.destroy()
+            vec.destroy()
+
+    @profiled("FBFarRealAsm")
+    def _build(self, layout, x, box, params):
+        rc = float(params.real_cutoff)
+        owned = layout.owned
+        n_local = owned.size
+        N = x.shape[0]
+        is_local = np.zeros(N, np.int64)
+        is_local[owned] = 1
+        # exact per-row counts of what is stored: owned partners of higher index, all ghosts
+        counts = image_pair_counts(x, box, rc, owned, is_local, upper_by=layout.iperm)
+        if counts.shape[1] == 2:                            # this rank owns nothing
+            counts = np.zeros((0, 4), np.int64)
+        stored = counts[:, 0] + counts[:, 2] + counts[:, 3]
+        self.indptr = np.zeros(n_local + 1, np.int64)
+        np.cumsum(stored, out=self.indptr[1:])
+        P = int(self.indptr[-1])
+        self.col = np.empty(P, np.int32)
+        self.F = np.empty(P)
+        self.G = np.empty(P)
+        # local index of each sphere: owned ones 0..n_local-1, ghosts numbered as first met
+        index = np.full(N, -1, np.int64)
+        index[owned] = np.arange(n_local)
+        ghosts = []
+        n_ghost = 0
+        fill = 0
+        bounds = _chunk_bounds(counts.sum(axis=1), CHUNK_PAIRS)
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            pi, pj, r = image_pairs(x, box, rc, rows=owned[a:b],
+                                    n_pairs=int(counts[a:b].sum()))
+            ki = index[pi]
+            kj = index[pj]
+            keep = (is_local[pj] == 0) | (kj > ki)
+            pj, r = pj[keep], r[keep]
+            new = np.unique(pj[index[pj] < 0])
+            if new.size:
+                index[new] = n_local + n_ghost + np.arange(new.size)
+                ghosts.append(new)
+                n_ghost += new.size
+            m = pj.size
+            self.col[fill:fill + m] = index[pj]
+            self.F[fill:fill + m], self.G[fill:fill + m] = real_space_FG_pairs(
+                np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
+            fill += m
+            del pi, pj, r, ki, kj, keep
+        if fill != P:
+            raise RuntimeError(f"real-space pair list: counted {P} pairs, found {fill}")
+        self.ghosts = np.concatenate(ghosts) if ghosts else np.zeros(0, np.int64)
+        self.pos = np.ascontiguousarray(np.concatenate([x[owned], x[self.ghosts]]))
+        self.n_local = n_local
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in (self.indptr, self.col, self.F, self.G, self.pos,
+                                          self.ghosts, self._x)))
+
+    def mult(self, A, x, y):
+        n = self.n_local
+        self._x[:n] = x.getArray(readonly=True).reshape(-1, 3)
+        if self._scatter is not None:
+            self._scatter.scatter(x, self._xg, addv=PETSc.InsertMode.INSERT_VALUES,
+                                  mode=PETSc.ScatterMode.FORWARD)
+            self._x[n:] = self._xg.getArray(readonly=True).reshape(-1, 3)
+        with y as ya:
+            _apply_pairs(self.indptr, self.col, self.F, self.G, self.pos, self.L, self._x, n,
+                         self.shift, ya.reshape(-1, 3))
+
+    def multTranspose(self, A, x, y):   # symmetric
+        self.mult(A, x, y)
+
+    def destroy(self, A=None):
+        if not PETSc.Sys.isFinalized():
+            for obj in (self._scatter, self._xg):
+                if obj is not None:
+                    obj.destroy()
+        self._scatter = self._xg = None
+
+
+def real_space_pair_operator(layout, positions: np.ndarray, box: Box, params: EwaldParameters,
+                             prefix: str = "fb_mreal_"):
+    """M_real as a PETSc Mat of type python around `RealSpacePairs` (global size 3N x 3N,
+    block size 3, ``layout``'s vector layout); the caller destroys it (and so the context)."""
+    ctx = RealSpacePairs(layout, positions, box, params)
+    n = 3 * layout.n_global
+    nl = 3 * layout.n_local
+    A = PETSc.Mat().createPython(((nl, n), (nl, n)), context=ctx, comm=layout.comm)
+    A.setBlockSize(3)
+    if prefix:
+        A.setOptionsPrefix(prefix)
+    A.setUp()
+    return A
