@@ -11,7 +11,8 @@ grouped into the parts of `HELD`; the Krylov vectors are estimated from the iter
 allocates GMRES directions in chunks of 10).  The resident growth of the process (from before the
 build to after the first solve, /proc/self/statm) and the peak (ru_maxrss) check the accounting:
 what they show beyond the parts is Python objects and memory the allocator kept.  The last
-column scales each part per sphere linearly to N = 1e6 on the same number of ranks.
+column scales each part per sphere linearly to N = 1e6 on the same number of ranks (the peaks:
+their growth above the base, plus the base).
 
     for n in 10000 30000 100000; do
         OMP_NUM_THREADS=1 mpirun -n 2 .venv/bin/python bench/bench_memory.py --n $n; done
@@ -113,6 +114,10 @@ def held_bytes(obj, seen: set, depth: int = 0) -> float:
         seen.add(id(base))
         return float(base.nbytes)
     if isinstance(obj, PETSc.Mat):
+        if obj.getType() == "python":
+            # a matrix-free operator (the pair-list M_real, a spatially ordered wrapper): what
+            # its context holds
+            return held_bytes(obj.getPythonContext(), seen, depth + 1)
         return mat_bytes(obj)
     if isinstance(obj, PETSc.Vec):
         return obj.getLocalSize() * 8.0
@@ -234,6 +239,7 @@ def main() -> None:
           f"{r['setup']:.1f} s, first solve {r['first']:.1f} s; {r['ewald']}\n")
     print("| part | MB, largest rank | MB, all ranks | bytes per sphere | scaled to 1e6: GB |")
     print("|---|---|---|---|---|")
+    base = r["base (sum)"]
     parts = list(HELD) + ["resident growth", "peak after the configuration", "peak after the build",
                           "peak", "base"]
     for k in parts:
@@ -247,7 +253,13 @@ def main() -> None:
                 "peak after the build": "... peak after the solver's build, before its first solve",
                 "base": "resident before the solver (Python, NumPy, PETSc, MPI, the positions)"
                 }.get(k, k)
-        scaled = f"{per * 1e6 / 1024 ** 3:.1f}" if k not in ("base", "peak after the configuration") else ""
+        if k in ("base", "peak after the configuration"):
+            scaled = ""
+        elif k.startswith("peak"):
+            # the peak holds the process's base (Python, PETSc, MPI), which does not grow with N
+            scaled = f"{((tot - base) / N * 1e6 + base) / 1024 ** 3:.1f}"
+        else:
+            scaled = f"{per * 1e6 / 1024 ** 3:.1f}"
         print(f"| {name} | {r[k] / mb:.0f} | {tot / mb:.0f} | {per:.0f} | {scaled} |")
 
 

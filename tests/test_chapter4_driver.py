@@ -124,3 +124,27 @@ def test_replicas_driver_fits_every_replica(tmp_path):
     fits = [ln for ln in text.splitlines() if ln.startswith("| seed 1") or ln.startswith("| every")]
     assert "5.00 +- " in fits[0] and "40.0 +- " in fits[0] and "| 5 |" in fits[0]
     assert "5.00 +- " in fits[1] and "40.0 +- " in fits[1] and "| 15 |" in fits[1]
+
+
+def test_replicas_driver_on_the_u_line(tmp_path):
+    # the u_inf line at St = 10 with three seeds of mu_e per point: one table row per u_inf,
+    # the runs in seed order, and the St line's (4.3) section left out
+    spec = importlib.util.spec_from_file_location("replicas", ROOT / "drivers" / "replicas.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    p = tmp_path / "u.csv"
+    with open(p, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["physics.stokes", "physics.u_inf", "seed", "mu_e", "mu_e_err"])
+        for u in (0.1, 0.2, 0.3):
+            for s, off in ((3, -0.02), (1, 0.0), (2, 0.02)):
+                w.writerow([10.0, u, s, 0.2 + off, 0.02])
+        w.writerow([3.0, 0.3, 1, 9.0, 1.0])          # another line: not in the table
+    out = tmp_path / "u.md"
+    assert mod.main([str(p), "--line", "u", "--St", "10", "--out", str(out)]) == 0
+    text = out.read_text()
+    rows = [ln for ln in text.splitlines() if ln.startswith("| mu_e |")]
+    assert len(rows) == 3 and text.startswith("## Replicas of the u_inf line at St = 10")
+    assert "| mu_e | 0.2 | 1: 0.2 +- 0.02, 2: 0.22 +- 0.02, 3: 0.18 +- 0.02 | 3 | 0.2 | 0.02 |" in rows[1]
+    assert rows[1].rstrip().endswith("| 1 |")                 # sd 0.02 against error bars 0.02
+    assert "(4.3)" not in text
