@@ -109,6 +109,7 @@ def test_storage_option_chooses_and_the_solve_agrees():
             m = s.far.m_real
             is_pairs = m.getType() == "python" and isinstance(m.getPythonContext(), RealSpacePairs)
             assert is_pairs == (storage == "pairs")
+            assert s.describe()["real_storage"] == storage
             V, info = s.solve(F, np.zeros(3))
             out[storage] = V
             s.destroy()

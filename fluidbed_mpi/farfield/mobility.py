@@ -191,6 +191,14 @@ class FarFieldMobility:
             M[:, col] = self.apply_global(f).reshape(-1)
         return M
 
+    @property
+    def real_storage(self) -> str:
+        """How M_real is held: "pairs" (`farfield.real_pairs`), "matrix" (assembled BAIJ/SBAIJ)."""
+        m = self.m_real
+        if m.getType() == "python" and type(m.getPythonContext()).__name__ == "RealSpacePairs":
+            return "pairs"
+        return "matrix"
+
     def release_recip(self) -> ReciprocalEwald:
         """Hand the reciprocal operator (FFT plans) to the caller, who destroys it; `destroy`
         then leaves it alone."""

@@ -30,6 +30,23 @@ from ..geometry import Box, image_pair_counts, image_pairs, pairs_within
 from ..profiling import profiled
 
 
+_SQRT_PI_INV = 1.0 / math.sqrt(math.pi)
+
+
+@numba.njit(cache=True, inline="always")
+def real_space_FG(r, xi, x3, x5, x7):
+    """F(r), G(r) of physics.md §3.2 at one separation r (a); x3, x5, x7 = xi^3, xi^5, xi^7.
+    The one compiled copy of the formulas (`real_space_FG_pairs`, `real_pairs`)."""
+    r2 = r * r
+    e = math.exp(-xi * xi * r2) * _SQRT_PI_INV
+    c = math.erfc(xi * r)
+    F = c * (0.75 / r + 0.5 / (r2 * r)) + e * (
+        4 * x7 * r2 * r2 + 3 * x3 * r2 - 20 * x5 * r2 - 4.5 * xi + 14 * x3 + xi / r2)
+    G = c * (0.75 / r - 1.5 / (r2 * r)) + e * (
+        -4 * x7 * r2 * r2 - 3 * x3 * r2 + 16 * x5 * r2 + 1.5 * xi - 2 * x3 - 3 * xi / r2)
+    return F, G
+
+
 @numba.njit(cache=True)
 def real_space_FG_pairs(d, xi):
     """Compiled F(r), G(r) of physics.md §3.2 for an array of separations d (P,).
@@ -40,19 +57,11 @@ def real_space_FG_pairs(d, xi):
     n = d.shape[0]
     F = np.empty(n)
     G = np.empty(n)
-    sp = 1.0 / math.sqrt(math.pi)
     x3 = xi**3
     x5 = xi**5
     x7 = xi**7
     for p in range(n):
-        r = d[p]
-        r2 = r * r
-        e = math.exp(-xi * xi * r2) * sp
-        c = math.erfc(xi * r)
-        F[p] = c * (0.75 / r + 0.5 / (r2 * r)) + e * (
-            4 * x7 * r2 * r2 + 3 * x3 * r2 - 20 * x5 * r2 - 4.5 * xi + 14 * x3 + xi / r2)
-        G[p] = c * (0.75 / r - 1.5 / (r2 * r)) + e * (
-            -4 * x7 * r2 * r2 - 3 * x3 * r2 + 16 * x5 * r2 + 1.5 * xi - 2 * x3 - 3 * xi / r2)
+        F[p], G[p] = real_space_FG(d[p], xi, x3, x5, x7)
     return F, G
 
 

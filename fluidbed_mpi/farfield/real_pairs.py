@@ -27,14 +27,16 @@ Units: lengths in a; mobility in 1/(6 pi mu a).
 """
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 from petsc4py import PETSc
 
-from ..geometry import Box, image_pair_counts, image_pairs
+from ..geometry import Box, _build_cells, _cell_geometry
 from ..profiling import profiled
 from .parameters import EwaldParameters, self_term
-from .real import CHUNK_PAIRS, _chunk_bounds, real_space_FG_pairs
+from .real import real_space_FG
 
 
 def pair_list_fits(box: Box, params: EwaldParameters) -> bool:
@@ -91,6 +93,65 @@ def _apply_pairs(indptr, col, F, G, pos, L, x, n_local, shift, y):
         y[k, 2] += a2
 
 
+@numba.njit(cache=True)
+def _pair_list_pass(x, L, nc, D, rc2, xi, rows, head, nxt, cell_of, index, n_local, count_only,
+                    stored, indptr, col, F, G, ghost_list):
+    """One pass over the owned rows' partners within the cut-off (cell list of
+    `geometry._build_cells`, the visiting order of `geometry._pair_search`), keeping an owned
+    partner of higher local index or any partner owned elsewhere.  count_only: stored[k] = the
+    kept pairs of row k.  Otherwise fill col, F, G at indptr[k]..: the partner's local index
+    (ghosts numbered n_local, n_local + 1, ... as first met, their sphere index in ghost_list;
+    ``index`` is updated) and F, G of `real.real_space_FG`; returns the number of ghosts."""
+    x3 = xi ** 3
+    x5 = xi ** 5
+    x7 = xi ** 7
+    n_ghost = 0
+    for k in range(rows.shape[0]):
+        i = rows[k]
+        xi0 = x[i, 0]
+        xi1 = x[i, 1]
+        xi2 = x[i, 2]
+        q = 0 if count_only else indptr[k]
+        for d0 in range(-D[0], D[0] + 1):
+            t0 = cell_of[i, 0] + d0
+            c0 = t0 % nc[0]
+            s0 = (t0 - c0) // nc[0]
+            for d1 in range(-D[1], D[1] + 1):
+                t1 = cell_of[i, 1] + d1
+                c1 = t1 % nc[1]
+                s1 = (t1 - c1) // nc[1]
+                for d2 in range(-D[2], D[2] + 1):
+                    t2 = cell_of[i, 2] + d2
+                    c2 = t2 % nc[2]
+                    s2 = (t2 - c2) // nc[2]
+                    j = head[(c0 * nc[1] + c1) * nc[2] + c2]
+                    while j >= 0:
+                        kj = index[j]
+                        if (0 <= kj < n_local) and kj <= k:
+                            j = nxt[j]
+                            continue
+                        r0 = (x[j, 0] - xi0) + s0 * L[0]
+                        r1 = (x[j, 1] - xi1) + s1 * L[1]
+                        r2 = (x[j, 2] - xi2) + s2 * L[2]
+                        rr = r0 * r0 + r1 * r1 + r2 * r2
+                        if rr < rc2:
+                            if not count_only:
+                                if kj < 0:
+                                    kj = n_local + n_ghost
+                                    index[j] = kj
+                                    ghost_list[n_ghost] = j
+                                    n_ghost += 1
+                                col[q] = kj
+                                # the distance as the matrix path computes it (einsum order)
+                                F[q], G[q] = real_space_FG(math.sqrt((r0 * r0 + r1 * r1) + r2 * r2),
+                                                           xi, x3, x5, x7)
+                            q += 1
+                        j = nxt[j]
+        if count_only:
+            stored[k] = q
+    return n_ghost
+
+
 class RealSpacePairs:
     """MatPython context: y = M_real x from the compact pair list (module docstring).
 
@@ -128,50 +189,30 @@ class RealSpacePairs:
     @profiled("FBFarRealAsm")
     def _build(self, layout, x, box, params):
         rc = float(params.real_cutoff)
-        owned = layout.owned
+        owned = np.ascontiguousarray(layout.owned, dtype=np.int64)
         n_local = owned.size
         N = x.shape[0]
-        is_local = np.zeros(N, np.int64)
-        is_local[owned] = 1
-        # exact per-row counts of what is stored: owned partners of higher index, all ghosts
-        counts = image_pair_counts(x, box, rc, owned, is_local, upper_by=layout.iperm)
-        if counts.shape[1] == 2:                            # this rank owns nothing
-            counts = np.zeros((0, 4), np.int64)
-        stored = counts[:, 0] + counts[:, 2] + counts[:, 3]
+        nc, D = _cell_geometry(box.L, rc, N)
+        head, nxt, cell_of = _build_cells(x, box.L, nc)
+        # local index of each sphere: owned ones 0..n_local-1 (PETSc order), the others -1
+        # until the fill pass numbers them as ghosts in the order it meets them
+        index = np.full(N, -1, np.int64)
+        index[owned] = np.arange(n_local)
+        args = (x, box.L, nc, D, rc * rc, float(params.xi), owned, head, nxt, cell_of, index,
+                n_local)
+        stored = np.zeros(n_local, np.int64)
+        _pair_list_pass(*args, True, stored, np.zeros(0, np.int64), np.zeros(0, np.int32),
+                        np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
         self.indptr = np.zeros(n_local + 1, np.int64)
         np.cumsum(stored, out=self.indptr[1:])
         P = int(self.indptr[-1])
         self.col = np.empty(P, np.int32)
         self.F = np.empty(P)
         self.G = np.empty(P)
-        # local index of each sphere: owned ones 0..n_local-1, ghosts numbered as first met
-        index = np.full(N, -1, np.int64)
-        index[owned] = np.arange(n_local)
-        ghosts = []
-        n_ghost = 0
-        fill = 0
-        bounds = _chunk_bounds(counts.sum(axis=1), CHUNK_PAIRS)
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            pi, pj, r = image_pairs(x, box, rc, rows=owned[a:b],
-                                    n_pairs=int(counts[a:b].sum()))
-            ki = index[pi]
-            kj = index[pj]
-            keep = (is_local[pj] == 0) | (kj > ki)
-            pj, r = pj[keep], r[keep]
-            new = np.unique(pj[index[pj] < 0])
-            if new.size:
-                index[new] = n_local + n_ghost + np.arange(new.size)
-                ghosts.append(new)
-                n_ghost += new.size
-            m = pj.size
-            self.col[fill:fill + m] = index[pj]
-            self.F[fill:fill + m], self.G[fill:fill + m] = real_space_FG_pairs(
-                np.sqrt(np.einsum("ij,ij->i", r, r)), float(params.xi))
-            fill += m
-            del pi, pj, r, ki, kj, keep
-        if fill != P:
-            raise RuntimeError(f"real-space pair list: counted {P} pairs, found {fill}")
-        self.ghosts = np.concatenate(ghosts) if ghosts else np.zeros(0, np.int64)
+        ghost_list = np.empty(N - n_local, np.int64)
+        n_ghost = _pair_list_pass(*args, False, stored, self.indptr, self.col, self.F, self.G,
+                                  ghost_list)
+        self.ghosts = ghost_list[:n_ghost].copy()
         self.pos = np.ascontiguousarray(np.concatenate([x[owned], x[self.ghosts]]))
         self.n_local = n_local
 

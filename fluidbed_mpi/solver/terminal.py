@@ -678,6 +678,9 @@ class TerminalVelocitySolver:
                        inner_parameters=self.inner_params.to_dict())
         if self.far is not None:
             out["reciprocal"] = type(self.far.recip).__name__
+            out["real_storage"] = self.far.real_storage
+        if self.far_inner is not None:
+            out["inner_real_storage"] = self.far_inner.real_storage
         return out
 
     def take_reciprocal(self):
