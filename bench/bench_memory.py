@@ -162,10 +162,24 @@ def _attr(obj, dotted: str):
     return obj
 
 
+def configuration(N: int, box, path: str | None, mpi) -> np.ndarray:
+    """bench_solve's table-1 configuration (seed 11), read from ``path`` (.npy) if it holds one
+    of N spheres, else made (on every rank: it is deterministic) and written there by rank 0.
+    At N = 1e6 making it takes minutes (random_hard_spheres, the near-contact moves)."""
+    if path and os.path.exists(path):
+        x = np.load(path)
+        if x.shape == (N, 3):
+            return x
+    x, _ = near_contact_configuration(N, box, seed=11, fraction=0.3)
+    if path and mpi.Get_rank() == 0:
+        np.save(path, x)
+    return x
+
+
 def measure(N: int, args, comm) -> dict:
     mpi = comm.tompi4py()
     box = cubic_box(N, args.phi)
-    x, _ = near_contact_configuration(N, box, seed=11, fraction=0.3)
+    x = configuration(N, box, args.positions, mpi)
     F = np.tile([0.0, 0.0, -1.0], (N, 1))
     mpi.Barrier()
     base = rss()
@@ -220,6 +234,8 @@ def main() -> None:
                     "(0: derived from tol); larger: shorter real space, larger grids")
     ap.add_argument("--lub-cutoff", type=float, default=0.0, help="R_lub cut-off (a; 0: the "
                     "library default)")
+    ap.add_argument("--positions", help="a .npy file: the configuration is read from it if it "
+                    "holds N spheres, else made and written there")
     a, _ = ap.parse_known_args()
     comm = PETSc.COMM_WORLD
     # warm-up (numba kernels loaded, FFTW and PETSc initialised): a small solve, not measured
