@@ -332,8 +332,9 @@ class LongWaveCorrection:
         self.bt_modes = bt_modes
         self.box_lengths = box_lengths
         self.n2 = n2
-        self.Q, self.s = long_wave_modes(np.asarray(x_local, float), box_lengths, n2)
-        self.n_modes = self.Q.shape[1]
+        self._x = np.asarray(x_local, float)
+        self._Q, self.s = long_wave_modes(self._x, box_lengths, n2)
+        self.n_modes = self._Q.shape[1]
         self.storage = np.dtype(storage)
         self.ZT = None                   # (K^-1 Q)^T, (n_c, 3 n_local) in `storage`
         self.WT = None                   # (B^T Q)^T, (n_c, 3 n_local) in `storage`
@@ -341,11 +342,21 @@ class LongWaveCorrection:
         self.setup_time = 0.0            # seconds of the set-up beyond K's own (setUp)
         self.setup_times = {}
 
+    @property
+    def Q(self) -> np.ndarray:
+        """The modes (3 n_local, n_c) at the owned centres.  Dropped once the set-up has made Z
+        and W from them (at N = 1e6 on 2 ranks they are 1.2 GB, half of the correction's memory:
+        docs/solver_benchmarks.md §21) and evaluated again when asked for."""
+        if self._Q is None:
+            self._Q, self.s = long_wave_modes(self._x, self.box_lengths, self.n2)
+        return self._Q
+
     def update_positions(self, x_local, bt_modes=None):
         """New owned centres (n_local, 3), same ranks and modes: the modes are re-evaluated and
         the set-up is redone on the next apply (the caller resets ``near_pc`` with the new K)."""
-        self.Q, self.s = long_wave_modes(np.asarray(x_local, float), self.box_lengths, self.n2)
-        self.n_modes = self.Q.shape[1]
+        self._x = np.asarray(x_local, float)
+        self._Q, self.s = long_wave_modes(self._x, self.box_lengths, self.n2)
+        self.n_modes = self._Q.shape[1]
         self.bt_modes = bt_modes
         self.ZT = self.WT = self.Einv = None
 
@@ -382,7 +393,8 @@ class LongWaveCorrection:
         # (stored transposed, one mode per contiguous row, as `modes_dot` reads them)
         self.ZT = np.ascontiguousarray(Z.T, dtype=self.storage)
         self.WT = np.ascontiguousarray(W.T, dtype=self.storage)
-        del Z, W
+        del Z, W, Q
+        self._Q = None                           # the applies need Z and W only
         self.Einv = np.linalg.inv(E) if self.n_modes else np.zeros((0, 0))
         t4 = time.perf_counter()
         #: seconds of the set-up's parts (K's own factorisation, K^-1 Q, B^T Q, E^-1)
@@ -410,4 +422,4 @@ class LongWaveCorrection:
         return "long-wave correction of " + pc_text(self.near_pc)
 
     def destroy(self, pc=None):
-        self.ZT = self.Q = self.WT = self.Einv = None
+        self.ZT = self._Q = self.WT = self.Einv = None
