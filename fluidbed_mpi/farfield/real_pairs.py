@@ -101,7 +101,14 @@ def _pair_list_pass(x, L, nc, D, rc2, xi, rows, head, nxt, cell_of, index, n_loc
     partner of higher local index or any partner owned elsewhere.  count_only: stored[k] = the
     kept pairs of row k.  Otherwise fill col, F, G at indptr[k]..: the partner's local index
     (ghosts numbered n_local, n_local + 1, ... as first met, their sphere index in ghost_list;
-    ``index`` is updated) and F, G of `real.real_space_FG`; returns the number of ghosts."""
+    ``index`` is updated) and F, G of `real.real_space_FG`; returns the number of ghosts.
+
+    The cell loop nest is the one of `geometry._pair_search` (and `short_range._search`), kept
+    here rather than called so that the filter, the ghost numbering and F, G run inside the
+    visit: the first version called `geometry.image_pairs` in chunks and filtered the pair
+    arrays, and its build took ~2.5x as long (1.33 s of search and 0.53 s of |r| against 0.39 s
+    of F, G at N = 3e4).  One visitor for the three kernels is left for later (it must be
+    measured not to slow the searches, as folding the thin-box nest into the general one did)."""
     x3 = xi ** 3
     x5 = xi ** 5
     x7 = xi ** 7
