@@ -106,8 +106,8 @@ def _pair_list_pass(x, L, nc, D, rc2, xi, rows, head, nxt, cell_of, index, n_loc
     The cell loop nest is the one of `geometry._pair_search` (and `short_range._search`), kept
     here rather than called so that the filter, the ghost numbering and F, G run inside the
     visit: the first version called `geometry.image_pairs` in chunks and filtered the pair
-    arrays, and its build took ~2.5x as long (1.33 s of search and 0.53 s of |r| against 0.39 s
-    of F, G at N = 3e4).  One visitor for the three kernels is left for later (it must be
+    arrays, and its build took 1.6-1.8x as long (N = 3e4, one rank, back to back on a busy
+    machine: 0.49-0.57 s against 0.31-0.34 s).  One visitor for the three kernels is left for later (it must be
     measured not to slow the searches, as folding the thin-box nest into the general one did)."""
     x3 = xi ** 3
     x5 = xi ** 5
