@@ -97,11 +97,19 @@ def main():
         setup = time.perf_counter() - t0
         t_all, t_real, t_rec = timed_applies(op, layout.local_from_global(F), args.repeat, mpi)
         A = op.m_real
-        if A.getType() == "python":                      # spatially ordered wrapper (farfield.real)
-            A = A.getPythonContext().inner
-        nnzb = A.getInfo()["nz_used"] / 9.0              # global sum over ranks
-        if "sbaij" in A.getType():
-            nnzb = 2 * nnzb - N                          # blocks of the full matrix (upper triangle stored)
+        ctx = A.getPythonContext() if A.getType() == "python" else None
+        if ctx is not None and hasattr(ctx, "col"):
+            # the pair list (farfield.real_pairs): owned pairs stored once, ghost pairs by both
+            # ranks; blocks of the full matrix = 2 x pairs + the diagonal
+            n_ghost_pairs = int(np.count_nonzero(ctx.col >= ctx.n_local))
+            pairs = mpi.allreduce(int(ctx.col.size) - n_ghost_pairs) + mpi.allreduce(n_ghost_pairs) / 2
+            nnzb = 2 * pairs + N
+        else:
+            if ctx is not None:                          # spatially ordered wrapper (farfield.real)
+                A = ctx.inner
+            nnzb = A.getInfo()["nz_used"] / 9.0          # global sum over ranks
+            if "sbaij" in A.getType():
+                nnzb = 2 * nnzb - N                      # blocks of the full matrix (upper triangle stored)
         mem = peak_memory_mb(mpi)
         g = "x".join(map(str, params.grid))
         say(f"| {N} | {size} | {setup:.2f} | {t_all:.3f} | {t_real:.3f} | {t_rec:.3f} | "
