@@ -184,7 +184,10 @@ class RealSpacePairs:
         self._build(layout, np.ascontiguousarray(positions, dtype=np.float64), box, params)
         self._x = np.zeros((self.pos.shape[0], 3))
         self._scatter = self._xg = None
-        if self.ghosts.size and layout.comm.getSize() > 1:
+        # collective (the Vec and the scatter): made on every rank of a parallel layout, also
+        # where this rank has no ghost (an empty index set), so that every rank takes the
+        # same branch here and in `mult`
+        if layout.comm.getSize() > 1:
             vec = layout.create_vec()
             iset = PETSc.IS().createBlock(3, layout.iperm[self.ghosts].astype(PETSc.IntType),
                                           comm=PETSc.COMM_SELF)
