@@ -183,3 +183,35 @@ def test_lubrication_block_coefficients_are_the_functions_bit_for_bit():
     assert np.array_equal(b_off, np.where(tog, 0.0, X12 - Y12))
     assert np.array_equal(a_diag, np.where(tog, Ys, Y11))
     assert np.array_equal(b_diag, np.where(tog, Xs - Ys, X11 - Y11))
+
+
+@pytest.mark.mpi
+def test_solver_above_the_shared_size_builds_the_same_r_lub():
+    """Above SHARED_PAIRS_MAX_N the solver builds R_lub and K's R_lub by `assemble_short_range`
+    without the far fields (M_real has its own storage there): the same R_lub as the
+    per-operator `assemble_lubrication`, product for product, with fixed spheres and a K
+    cut-off below R_lub's."""
+    from fluidbed_mpi.solver.terminal import SHARED_PAIRS_MAX_N, TerminalVelocitySolver
+    n = SHARED_PAIRS_MAX_N + 400
+    L = np.full(3, (n * 4.0 / 3.0 * np.pi / 0.25) ** (1.0 / 3.0))
+    x = rsa_positions(n, L, seed=12, min_gap=0.005)
+    fixed = np.zeros(n, bool)
+    fixed[::50] = True
+    box = Box(L)
+    s = TerminalVelocitySolver(PETSc.COMM_WORLD, x, box, fixed, tol=1e-3, lub_cutoff=5.0)
+    try:
+        assert s.pc_lub_cutoff < s.lub_cutoff
+        ref = assemble_lubrication(s.layout, x, box, s.lub_cutoff, fixed)
+        v = s.layout.create_vec()
+        v.setRandom()
+        ya, yb = s.layout.create_vec(), s.layout.create_vec()
+        s.rlub.mult(v, ya)
+        ref.mult(v, yb)
+        assert s.rlub.getInfo()["nz_used"] == ref.getInfo()["nz_used"]   # the same blocks
+        d = ya.copy()
+        d.axpy(-1.0, yb)
+        assert d.norm() <= 1e-13 * yb.norm()
+        for o in (v, ya, yb, d, ref):
+            o.destroy()
+    finally:
+        s.destroy()

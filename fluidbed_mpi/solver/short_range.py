@@ -1,6 +1,8 @@
-"""The short-ranged operators of one configuration from one neighbour search (small systems).
+"""The short-ranged operators of one configuration from one neighbour search.
 
-Up to `solver.terminal.SHARED_PAIRS_MAX_N` spheres the solver's short-ranged matrices,
+The solver builds R_lub and K's R_lub here at every N, and up to
+`solver.terminal.SHARED_PAIRS_MAX_N` spheres the real-space far fields from the same search
+(beyond, those get their own storage, `farfield.real.assemble_real_operator`).  The matrices,
 
 * R_lub (pairs closer than ``lub_cutoff``, `lubrication.assemble_lubrication`),
 * the near-field preconditioner's own R_lub (pairs closer than ``pc_lub_cutoff``), and

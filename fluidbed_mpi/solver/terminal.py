@@ -45,8 +45,8 @@ from ..distribution import ParticleLayout
 from ..errors import InputError, SolverError
 from ..farfield.parameters import MAX_TOL, choose_parameters
 from ..farfield.mobility import FarFieldMobility, _check_tol, _resolve_comm
-from ..geometry import Box, as_box, image_pairs, validate_positions, validate_vectors
-from ..nearfield.lubrication import DEFAULT_LUB_CUTOFF, assemble_lubrication
+from ..geometry import Box, as_box, validate_positions, validate_vectors
+from ..nearfield.lubrication import DEFAULT_LUB_CUTOFF
 from ..profiling import profiled
 from .dense import dense_terminal_velocity, dense_unknowns
 from .long_wave import LONG_WAVE_MODES, LongWaveCorrection, lubrication_times_modes
@@ -340,7 +340,6 @@ class TerminalVelocitySolver:
         lay, box = self.layout, self.box
         N = positions.shape[0]
         self._x_global = positions
-        pairs = None
         m_real = [None, None]
         for name in ("rlub", "_rlub_pc", "pcmat"):
             old = getattr(self, name, None)
@@ -348,13 +347,17 @@ class TerminalVelocitySolver:
                 old.destroy()
             setattr(self, name, None)
         keep_rows = self.long_wave_modes > 0
-        if self.lubrication and N <= SHARED_PAIRS_MAX_N:
-            # one neighbour search serves all short-ranged operators while the pair list is
-            # small, and one compiled pass builds them (`short_range`: each pair from one end,
-            # each distinct distance evaluated once); beyond SHARED_PAIRS_MAX_N spheres R_lub
-            # gets its own search to lub_cutoff and the real-space far fields their chunked,
-            # symmetric (SBAIJ) assembly
-            params = [self.params] + ([self.inner_params] if self.two_level else [])
+        if self.lubrication:
+            # one compiled pass builds R_lub and K's R_lub (`short_range`: each pair from one
+            # end, each distinct distance evaluated once); while the pair list is small
+            # (SHARED_PAIRS_MAX_N spheres) the same search serves the real-space far fields,
+            # beyond it they get their own storage (`farfield.real.assemble_real_operator`: the
+            # pair list, or the chunked SBAIJ).  For R_lub alone the pass is 2x faster than the
+            # per-operator assembly it replaced there (N = 1e5, lub_cutoff 6 and K's 4: 0.66
+            # against 1.50 s on 1 rank, 0.42-0.60 against 0.79 s on 2; docs/solver_benchmarks.md
+            # §21)
+            shared = N <= SHARED_PAIRS_MAX_N
+            params = ([self.params] + ([self.inner_params] if self.two_level else [])) if shared else []
             prefixes = [self.prefix + "minf_real_", self.prefix + "inner_minf_real_"]
             ops = assemble_short_range(lay, positions, box, self.lub_cutoff,
                                        pc_lub_cutoff=self.pc_lub_cutoff, fixed=self.fixed,
@@ -365,8 +368,6 @@ class TerminalVelocitySolver:
             if keep_rows:
                 self._rlub_rows, self._positions = ops.rlub_csr, positions
             del ops
-        elif self.lubrication:
-            pairs = image_pairs(positions, box, self.lub_cutoff, rows=lay.owned)
         # FarFieldMobility uses `recip` only if it fits (same parameters, same planar or 3-D kind)
         if self.far is None:
             self.far = FarFieldMobility(lay, positions, box, self.params, prefix=self.prefix + "minf_",
@@ -380,23 +381,6 @@ class TerminalVelocitySolver:
                                                   recip=inner_recip, m_real=m_real[1])
             else:
                 self.far_inner.update_positions(positions, m_real=m_real[1])
-        if pairs is not None:
-            # with the long-wave correction R_lub's block rows are kept until its set-up, which
-            # multiplies them with all the modes at once (`_bt_modes`)
-            out = assemble_lubrication(lay, positions, box, self.lub_cutoff, self.fixed,
-                                       prefix=self.prefix + "rlub_", pairs=pairs,
-                                       return_csr=keep_rows)
-            if keep_rows:
-                self.rlub, self._rlub_rows = out
-                self._positions = positions
-            else:
-                self.rlub = out
-            if self.pc_lub_cutoff < self.lub_cutoff:
-                # K's own, shorter-ranged R_lub (PC_LUB_CUTOFF): the stiff near-contact pairs
-                # that K is there for, at a fraction of the fill
-                self._rlub_pc = assemble_lubrication(lay, positions, box, self.pc_lub_cutoff,
-                                                     self.fixed, prefix=None, pairs=pairs)
-        del pairs
         self.pcmat = assemble_near_field_matrix(
             lay, self._rlub_pc if self._rlub_pc is not None else self.rlub, self.mask_m,
             self.mask_f, self.pc_scales, self.settings.formulation)
