@@ -23,6 +23,7 @@ from ..errors import InputError
 from .parameters import EwaldParameters, choose_parameters
 from .direct import ewald_mobility_matrix
 from .real import assemble_real_operator as assemble_real_space   # spatially ordered SpMV
+from .real_pairs import RealSpacePairs
 from .reciprocal import ReciprocalEwald
 from .reciprocal_planar import PlanarReciprocalEwald, common_plane
 from ..geometry import Box, as_box, validate_positions, validate_vectors
@@ -195,7 +196,7 @@ class FarFieldMobility:
     def real_storage(self) -> str:
         """How M_real is held: "pairs" (`farfield.real_pairs`), "matrix" (assembled BAIJ/SBAIJ)."""
         m = self.m_real
-        if m.getType() == "python" and type(m.getPythonContext()).__name__ == "RealSpacePairs":
+        if m.getType() == "python" and isinstance(m.getPythonContext(), RealSpacePairs):
             return "pairs"
         return "matrix"
 

@@ -25,6 +25,7 @@ from petsc4py import PETSc
 from ..block_sparse import (build_block_csr, insert_block_rows, petsc_block_matrix,
                            preallocated_block_matrix)
 from ..distribution import spatial_order
+from ..errors import InputError
 from .parameters import EwaldParameters, self_term
 from ..geometry import Box, image_pair_counts, image_pairs, pairs_within
 from ..profiling import profiled
@@ -163,10 +164,14 @@ def assemble_real_space_spatial(layout, positions: np.ndarray, box: Box, params:
 REAL_STORAGE = ("auto", "matrix", "pairs")
 
 
+def pair_list_fits(box: Box, params: EwaldParameters) -> bool:
+    """Whether the pair list (`farfield.real_pairs.RealSpacePairs`) applies: 2 x real cut-off <
+    every box length (one image a pair)."""
+    return bool(2.0 * float(params.real_cutoff) < float(np.min(box.L)))
+
+
 def real_storage(prefix: str, box: Box, params: EwaldParameters) -> str:
     """"matrix" or "pairs": the storage M_real under options ``prefix`` gets (`REAL_STORAGE`)."""
-    from .real_pairs import pair_list_fits
-    from ..errors import InputError
     choice = PETSc.Options(prefix).getString("storage", "auto") if prefix else "auto"
     if choice not in REAL_STORAGE:
         raise InputError(f"-{prefix}storage {choice}: allowed values are {REAL_STORAGE}")
@@ -189,7 +194,7 @@ def assemble_real_operator(layout, positions: np.ndarray, box: Box, params: Ewal
     if pairs is not None:
         return assemble_real_space(layout, positions, box, params, prefix=prefix, pairs=pairs)
     if real_storage(prefix, box, params) == "pairs":
-        from .real_pairs import real_space_pair_operator
+        from .real_pairs import real_space_pair_operator   # (real_pairs imports this module)
         return real_space_pair_operator(layout, positions, box, params, prefix=prefix)
     return assemble_real_space_spatial(layout, positions, box, params, prefix=prefix)
 

@@ -36,12 +36,7 @@ from petsc4py import PETSc
 from ..geometry import Box, _build_cells, _cell_geometry
 from ..profiling import profiled
 from .parameters import EwaldParameters, self_term
-from .real import real_space_FG
-
-
-def pair_list_fits(box: Box, params: EwaldParameters) -> bool:
-    """Whether `RealSpacePairs` applies: 2 x real cut-off < every box length (one image a pair)."""
-    return bool(2.0 * float(params.real_cutoff) < float(np.min(box.L)))
+from .real import pair_list_fits, real_space_FG
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -178,7 +173,6 @@ class RealSpacePairs:
         if not pair_list_fits(box, params):
             raise ValueError(f"real_cutoff {params.real_cutoff} >= L/2 of box {box.L.tolist()}: "
                              "the pair list needs one image a pair (use the assembled matrix)")
-        self.layout = layout
         self.L = np.ascontiguousarray(box.L, dtype=np.float64)
         self.shift = float(self_term(params.xi))
         self._build(layout, np.ascontiguousarray(positions, dtype=np.float64), box, params)
