@@ -82,6 +82,36 @@ def test_planar_equals_3d_operator_and_rank_independent(window):
     assert rel_err(U2, U1) < 1e-12
 
 
+@pytest.mark.mpi
+def test_in_plane_forces_skip_the_y_transforms():
+    """F_y = 0 on every sphere: the apply spreads, transforms and gathers x and z only (the
+    thesis cell's Krylov vectors); the x, z velocities are those of the three-component path
+    (forced here by a y force of 1e-300, which reaches no x or z velocity) to round-off, and
+    U_y is exactly 0."""
+    x, box = planar_config("thesis_cell", seed=13)
+    comm = PETSc.COMM_WORLD
+    lay = ParticleLayout.from_positions(comm, x, box.L)
+    params = fb.choose_parameters(box.lengths, x.shape[0], 1e-6)
+    R = PlanarReciprocalEwald(comm, box.L, params, float(x[0, 1]))
+    try:
+        xl = x[lay.owned]
+        R.set_positions(xl)
+        f = np.random.default_rng(8).standard_normal(xl.shape) * [1.0, 0.0, 1.0]
+        u2 = R.apply(f)
+        f3 = f.copy()
+        f3[:, 1] = 1e-300
+        u3 = R.apply(f3)
+        assert np.all(u2[:, 1] == 0.0)
+        scale = max(float(np.abs(u3).max()), 1e-300)
+        assert np.abs(u2[:, [0, 2]] - u3[:, [0, 2]]).max(initial=0.0) <= 1e-13 * scale
+        # and the three-component path is the one a y force takes, also after a skip
+        f3[:, 1] = f[:, 0]
+        u_y = R.apply(f3)
+        assert np.abs(u_y[:, 1]).max() > 0.0
+    finally:
+        R.destroy()
+
+
 def test_y_decouples_and_no_y_velocity_from_in_plane_forces():
     # mirror symmetry about the plane: in-plane forces give no y velocity, and a y force
     # gives only y velocities (checked on the oracle and on the planar operator)

@@ -128,6 +128,47 @@ def test_short_range_equals_per_operator_assembly(case):
             A.destroy()
 
 
+@pytest.mark.mpi
+def test_planar_monolayer_blocks_decouple_y_exactly():
+    """Every centre at y = 1 in a box one cell thick (the thesis cell): the y-images +n and -n
+    are visited as one couple of weight 2 (`_search`'s planar mode: a pair list half as long),
+    the xy and yz entries of every block are exactly 0 (so the solve's y rows decouple and the
+    planar far field skips its y transforms), and the matrices are the per-operator ones to
+    round-off (the test above, same case)."""
+    x, box, fixed = _thesis_like()
+    comm = PETSc.COMM_WORLD
+    lay = ParticleLayout.from_positions(comm, x, box.L)
+    params = choose_parameters(box.L, x.shape[0], 1e-5)
+    ops = assemble_short_range(lay, x, box, 10.0, pc_lub_cutoff=4.0, fixed=fixed,
+                               params=[params])
+    try:
+        for A in [ops.rlub, ops.rlub_pc] + ops.m_real:
+            a = _local_dense(A)
+            assert np.abs(a).max() > 0.0
+            rows = np.arange(a.shape[0]) % 3
+            cols = np.arange(a.shape[1]) % 3
+            coupled = (rows[:, None] == 1) != (cols[None, :] == 1)     # y with x or z
+            assert np.all(a[coupled] == 0.0)
+    finally:
+        for A in [ops.rlub, ops.rlub_pc] + ops.m_real:
+            A.destroy()
+    # the pair list: each mirrored couple once with weight 2, the rest once with weight 1
+    lay1 = ParticleLayout.from_positions(PETSc.COMM_SELF, x, box.L)
+    nc, D = _cell_geometry(box.L, 10.0, x.shape[0])
+    assert nc[1] == 1
+    head, nxt, cell_of = _build_cells(x, box.L, nc)
+    args = (x, box.L, nc, D, np.ascontiguousarray(lay1.owned), head, nxt, cell_of,
+            np.ascontiguousarray(lay1.iperm), 0, np.array([100.0, 16.0]), fixed)
+    full = _search(*args, 10 ** 6, False)
+    half = _search(*args, 10 ** 6, True)
+    pe_f, pe_h, pw_f, pw_h = full[6], half[6], full[12], half[12]
+    assert np.all(pw_f == 1.0)
+    assert np.array_equal(pw_h == 2.0, pe_h[:, 1] > 0.0)     # n > 0 stands for +n and -n
+    assert np.all(pe_h[:, 1] >= 0.0)
+    assert pw_h.sum() == full[0] and half[0] < 0.7 * full[0]
+    assert np.sum(pe_f[:, 1] > 0) == np.sum(pe_f[:, 1] < 0) == np.sum(pw_h == 2.0)
+
+
 def test_short_range_against_dense_lubrication():
     """R_lub (one rank: every row) against the plain-loop dense oracle."""
     for name, x, box, fixed, lub_cutoff, _ in _cases():
@@ -157,11 +198,11 @@ def test_search_counts_when_out_of_room():
     head, nxt, cell_of = _build_cells(x, L, nc)
     args = (x, L, nc, D, np.ascontiguousarray(lay.owned), head, nxt, cell_of,
             np.ascontiguousarray(lay.iperm), 0, np.array([100.0, 16.0]), fixed)
-    small = _search(*args, 10)
+    small = _search(*args, 10, False)
     n = small[0]
     assert n > 10 and small[2].size == 0
-    exact = _search(*args, n)
-    big = _search(*args, 10 * n)
+    exact = _search(*args, n, False)
+    big = _search(*args, 10 * n, False)
     assert exact[0] == big[0] == n
     for a, b in zip(exact[1:], big[1:]):
         assert np.array_equal(a, b)

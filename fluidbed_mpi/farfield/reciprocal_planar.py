@@ -94,10 +94,12 @@ def _plane_weights(x, st, h, M, PP, kind, shape, beta, idx0, wt0, idx2, wt2):
 
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
-def _spread_plane(cnt, idx0, wt0, idx2, wt2, f, norm, out):
-    """out[c, i, j] += norm f_c psi_x(i) psi_z(j) over every sphere's window (summed into).
+def _spread_plane(cnt, idx0, wt0, idx2, wt2, f, norm, out, with_y):
+    """out[c, i, j] += norm f psi_x(i) psi_z(j) over every sphere's window (summed into).
 
-    cnt, idx*, wt*: from `_plane_weights`; f (n, 3) forces; out (3, Mx, Mz).
+    cnt, idx*, wt*: from `_plane_weights`; f (n, 3) forces (x, y, z); out (3, Mx, Mz) holds the
+    components in the order x, z, y (so that x and z are one contiguous (2, Mx, Mz) block for
+    the transforms without y); ``with_y`` False: out[2] is not touched.
     """
     for p in range(cnt.shape[0]):
         f0 = norm * f[p, 0]
@@ -110,13 +112,15 @@ def _spread_plane(cnt, idx0, wt0, idx2, wt2, f, norm, out):
                 ib = idx2[p, b]
                 w = wa * wt2[p, b]
                 out[0, ia, ib] += w * f0
-                out[1, ia, ib] += w * f1
-                out[2, ia, ib] += w * f2
+                out[1, ia, ib] += w * f2
+                if with_y:
+                    out[2, ia, ib] += w * f1
 
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
-def _gather_plane(cnt, idx0, wt0, idx2, wt2, grid, norm, u):
-    """u[p, c] = norm sum over the window of grid[c, i, j] psi_x(i) psi_z(j); u (n, 3)."""
+def _gather_plane(cnt, idx0, wt0, idx2, wt2, grid, norm, u, with_y):
+    """u[p, c] = norm sum over the window of grid psi_x(i) psi_z(j); u (n, 3) in x, y, z, grid
+    in the order x, z, y (`_spread_plane`); ``with_y`` False: u[:, 1] = 0."""
     for p in range(cnt.shape[0]):
         u0 = 0.0
         u1 = 0.0
@@ -130,8 +134,9 @@ def _gather_plane(cnt, idx0, wt0, idx2, wt2, grid, norm, u):
                 ib = idx2[p, b]
                 w = wt2[p, b]
                 s0 += w * grid[0, ia, ib]
-                s1 += w * grid[1, ia, ib]
-                s2 += w * grid[2, ia, ib]
+                s2 += w * grid[1, ia, ib]
+                if with_y:
+                    s1 += w * grid[2, ia, ib]
             u0 += wt0[p, a] * s0
             u1 += wt0[p, a] * s1
             u2 += wt0[p, a] * s2
@@ -141,19 +146,21 @@ def _gather_plane(cnt, idx0, wt0, idx2, wt2, grid, norm, u):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _multiply_plane(H, Sxx, Sxz, Szz, Syy):
+def _multiply_plane(H, Sxx, Sxz, Szz, Syy, with_y):
     """H <- S H in place: (x, z) mixed by the symmetric 2 x 2 block of S(q), y scaled alone.
 
-    H (3, Mx, Mz/2+1) complex spectra of the force components; S* real (Mx, Mz/2+1).
+    H (3 or 2, Mx, Mz/2+1) complex spectra of the force components in the order x, z, y;
+    S* real (Mx, Mz/2+1); ``with_y`` False: H[2] is not touched (and need not exist).
     """
     n0, n1 = Sxx.shape
     for i in range(n0):
         for j in range(n1):
             hx = H[0, i, j]
-            hz = H[2, i, j]
+            hz = H[1, i, j]
             H[0, i, j] = Sxx[i, j] * hx + Sxz[i, j] * hz
-            H[2, i, j] = Sxz[i, j] * hx + Szz[i, j] * hz
-            H[1, i, j] = Syy[i, j] * H[1, i, j]
+            H[1, i, j] = Sxz[i, j] * hx + Szz[i, j] * hz
+            if with_y:
+                H[2, i, j] = Syy[i, j] * H[2, i, j]
 
 
 def plane_multiplier(box_lengths, params: EwaldParameters):
@@ -228,12 +235,22 @@ class PlanarReciprocalEwald:
         G = plane_multiplier(self.L, params)
         nz = np.any(np.stack(G) != 0.0, axis=0)
         self.S = tuple(np.ascontiguousarray(np.where(nz, g / np.where(nz, deconv, 1.0), 0.0)) for g in G)
+        # the grid's components in the order x, z, y: in the thesis's symmetric monolayer the
+        # y forces are exactly 0 in every Krylov vector (the mirror y -> 2 y0 - y maps every
+        # sphere onto itself, and the short-range blocks keep the decoupling exact:
+        # `solver.short_range`), and U_y = G_yy F_y decouples, so an apply with F_y = 0 spreads,
+        # transforms and gathers x and z only (plans `_fwd2`, `_bwd2` on the first two
+        # components): a third less work
         self._grid = fftw.aligned((3, Mx, Mz), dtype=np.float64)
         self._fwd = fftw.rfftn(self._grid, axes=(1, 2), flags=_FLAGS)
         self._spec = self._fwd.output_array
         # c2r destroys its input: harmless, the spectrum is recomputed by every forward transform
         self._bwd = fftw.irfftn(self._spec, s=(Mx, Mz), axes=(1, 2), flags=_FLAGS,
                                 output_array=self._grid)
+        self._fwd2 = fftw.rfftn(self._grid[:2], axes=(1, 2), flags=_FLAGS,
+                                output_array=self._spec[:2])
+        self._bwd2 = fftw.irfftn(self._spec[:2], s=(Mx, Mz), axes=(1, 2), flags=_FLAGS,
+                                 output_array=self._grid[:2])
         self._sum = np.empty_like(self._grid) if self.mpi.Get_size() > 1 else None
         self._n = 0
 
@@ -262,21 +279,29 @@ class PlanarReciprocalEwald:
     def apply(self, f_local: np.ndarray) -> np.ndarray:
         """Reciprocal-space velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""
         f = np.ascontiguousarray(f_local, dtype=np.float64)
-        g = self._grid
+        # y forces exactly 0 on every rank (one collective flag): x and z only; else all three
+        with_y = bool(f.shape[0]) and bool(np.any(f[:, 1]))
+        if self._sum is not None:
+            with_y = bool(self.mpi.allreduce(with_y, op=MPI.LOR))
+        nc = 3 if with_y else 2
+        g = self._grid[:nc]
         g[...] = 0.0
         if self._n:
-            _spread_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, f, self.wnorm, g)
+            _spread_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, f, self.wnorm,
+                          self._grid, with_y)
         if self._sum is not None:
-            self.mpi.Allreduce(g, self._sum, op=MPI.SUM)
-            g[...] = self._sum
-        self._fwd()
-        _multiply_plane(self._spec, *self.S)
-        self._bwd(normalize=True)
+            s = self._sum[:nc]
+            self.mpi.Allreduce(g, s, op=MPI.SUM)
+            g[...] = s
+        (self._fwd if with_y else self._fwd2)()
+        _multiply_plane(self._spec, *self.S, with_y)
+        (self._bwd if with_y else self._bwd2)(normalize=True)
         u = np.zeros((self._n, 3))
         if self._n:
-            _gather_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, g,
-                          self.wnorm * self.h[0] * self.h[2], u)
+            _gather_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, self._grid,
+                          self.wnorm * self.h[0] * self.h[2], u, with_y)
         return u
 
     def destroy(self):
-        self._fwd = self._bwd = self._grid = self._spec = self._sum = None
+        self._fwd = self._bwd = self._fwd2 = self._bwd2 = None
+        self._grid = self._spec = self._sum = None

@@ -68,7 +68,7 @@ def _slab_gap2(xa, t, h, margin):
 
 
 @numba.njit(cache=True)
-def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, cap):
+def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, cap, planar):
     """The image pairs of every local row within the largest cut-off, from one end, by block.
 
     Row k is sphere rows[k] of PETSc index start + k; partners j owned here with a lower
@@ -81,9 +81,15 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
       masks bmask; the pairs of a block are chained by pnext (-1 ends), in visiting order;
     * per pair: e = r/|r| (pe), the bit mask of the operators whose cut-off it is within
       (bit q: |r|^2 < cuts2[q]), and puid, the index of its distance among the block's
-      distinct ones (a later image at a bit-equal distance reuses the first one's);
+      distinct ones (a later image at a bit-equal distance reuses the first one's), and its
+      weight pw: 1, or 2 for a mirrored couple of images (``planar``);
     * per distinct distance: d, whether the pair moves together (a sphere's own image, or two
       fixed spheres), and the OR of its pairs' masks.
+
+    ``planar`` (the caller checks: every centre at one y, one cell across Ly): the images of a
+    pair at y-shifts +n and -n are mirror images (r_y of opposite sign, r_x, r_z and |r| the
+    same), so only n >= 0 is visited and an image with n > 0 stands for both (weight 2); the
+    couple's xy and yz block entries cancel exactly, `_assemble_rows` leaves them 0.
 
     Room for ``cap`` pairs: with more, only their number comes back (n_pairs; call again with
     that cap).  Arrays grown inside the loop instead made it 15x slower (numba's reference
@@ -104,6 +110,7 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
     puid = np.empty(cap, np.int64)
     pkey = np.empty(cap)
     pnext = np.empty(cap, np.int64)
+    pw = np.empty(cap)
     ud = np.empty(cap)
     utog = np.empty(cap, np.bool_)
     umask = np.empty(cap, np.int64)
@@ -145,12 +152,14 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
         for a0 in range(2 * D[0] + 1):
             c0 = tc[0, a0]
             s0 = ts[0, a0]
-            for a1 in range(2 * D[1] + 1):
+            # planar (one cell across Ly, every centre at one y): only the offset 0 along y;
+            # each candidate's y-images follow in the innermost loop, n = 0, 1, ... while
+            # within reach (|r| grows with n), n > 0 standing for +n and -n (weight 2)
+            for a1 in range(D[1] if planar else 0, D[1] + 1 if planar else 2 * D[1] + 1):
                 g01 = tg[0, a0] + tg[1, a1]
                 if g01 >= cmax2:
                     continue
                 c1 = tc[1, a1]
-                s1 = ts[1, a1]
                 for a2 in range(2 * D[2] + 1):
                     if g01 + tg[2, a2] >= cmax2:
                         continue
@@ -159,18 +168,22 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
                     j = head[(c0 * nc[1] + c1) * nc[2] + c2]
                     while j >= 0:
                         cj = col_of[j]
-                        if (start <= cj < ci) or (j == i and s0 == 0 and s1 == 0 and s2 == 0):
+                        if start <= cj < ci:
                             j = nxt[j]
                             continue
                         r0 = (x[j, 0] - xi0) + s0 * L[0]
-                        r1 = (x[j, 1] - xi1) + s1 * L[1]
                         r2 = (x[j, 2] - xi2) + s2 * L[2]
-                        rr = r0 * r0 + r1 * r1 + r2 * r2
-                        if rr < cmax2:
+                        for n in range(D[1] + 1 if planar else 1):
+                            s1 = n if planar else ts[1, a1]
+                            if j == i and s0 == 0 and s1 == 0 and s2 == 0:
+                                continue
+                            r1 = (x[j, 1] - xi1) + s1 * L[1]
+                            rr = r0 * r0 + r1 * r1 + r2 * r2
+                            if rr >= cmax2:
+                                break
                             if npair >= cap:
                                 # out of room: only count (the caller searches again)
                                 npair += 1
-                                j = nxt[j]
                                 continue
                             m = 0
                             for q in range(n_ops):
@@ -184,6 +197,7 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
                             key = (r0 * r0 + r2 * r2) + r1 * r1
                             pkey[npair] = key
                             pnext[npair] = -1
+                            pw[npair] = 2.0 if (planar and n > 0) else 1.0
                             # the same distance earlier in this block: its values serve
                             u = -1
                             if stamp[j] == k:
@@ -227,12 +241,12 @@ def _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2, fixed, 
         nb = 0
         nu = 0
     return (npair, row_bptr, bcol[:nb], bfirst[:nb], bmask[:nb], pnext[:npair], pe[:npair],
-            pmask[:npair], puid[:npair], ud[:nu], utog[:nu], umask[:nu])
+            pmask[:npair], puid[:npair], ud[:nu], utog[:nu], umask[:nu], pw[:npair])
 
 
 @numba.njit(cache=True)
-def _assemble_rows(start, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid, bit, a_off,
-                   b_off, a_diag, b_diag, has_diag, diag_shift):
+def _assemble_rows(start, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid, pw, planar,
+                   bit, a_off, b_off, a_diag, b_diag, has_diag, diag_shift):
     """Block CSR (indptr, indices, values (nnz, 3, 3)) of the full local rows of one operator.
 
     From `_search`'s one-ended blocks, the pairs with ``pmask & bit``: per pair, with u its
@@ -241,7 +255,9 @@ def _assemble_rows(start, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid,
     own images go to (i, i) whole.  Per block (i, j) the sum goes to (i, j) and its share to
     (i, i), and for a partner j owned here the same block to (j, i) (the sums are exactly
     symmetric: each term is) and the same share to (j, j).  ``diag_shift`` is added to every
-    diagonal entry first.  The diagonal block is always stored; columns sorted.
+    diagonal entry first.  The diagonal block is always stored; columns sorted.  Each term is
+    weighted by its pair's pw; ``planar``: the xy and yz entries are the exact 0 of the
+    mirrored couples (`_search`), so the y rows decouple exactly.
     """
     n_rows = row_bptr.shape[0] - 1
     end = start + n_rows
@@ -296,21 +312,29 @@ def _assemble_rows(start, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid,
                     e2 = pe[p, 2]
                     ao = a_off[u]
                     bo = b_off[u]
+                    if pw[p] != 1.0:
+                        ao *= pw[p]
+                        bo *= pw[p]
                     v00 = (v00 + ao) + bo * (e0 * e0)
                     v11 = (v11 + ao) + bo * (e1 * e1)
                     v22 = (v22 + ao) + bo * (e2 * e2)
-                    v01 = v01 + bo * (e0 * e1)
                     v02 = v02 + bo * (e0 * e2)
-                    v12 = v12 + bo * (e1 * e2)
+                    if not planar:
+                        v01 = v01 + bo * (e0 * e1)
+                        v12 = v12 + bo * (e1 * e2)
                     if has_diag:
                         ad = a_diag[u]
                         bd = b_diag[u]
+                        if pw[p] != 1.0:
+                            ad *= pw[p]
+                            bd *= pw[p]
                         w00 = (w00 + ad) + bd * (e0 * e0)
                         w11 = (w11 + ad) + bd * (e1 * e1)
                         w22 = (w22 + ad) + bd * (e2 * e2)
-                        w01 = w01 + bd * (e0 * e1)
                         w02 = w02 + bd * (e0 * e2)
-                        w12 = w12 + bd * (e1 * e2)
+                        if not planar:
+                            w01 = w01 + bd * (e0 * e1)
+                            w12 = w12 + bd * (e1 * e2)
                 p = pnext[p]
             if c == ci:
                 # the sphere's own images: all of it on the diagonal
@@ -452,14 +476,16 @@ def assemble_short_range(layout, positions: np.ndarray, box: Box, lub_cutoff: fl
         # a sphere: N/V 4/3 pi c^3, whatever the box); a denser arrangement (the thesis cell's
         # monolayer: 1.6x) may need a second search with the exact count
         cap = int(rows.size * (N / box.volume) * 4.0 / 3.0 * np.pi * max(cuts) ** 3) + 1024
+        # a monolayer one cell thick in y (the thesis cell): mirrored y-images visited once
+        planar = bool(nc[1] == 1 and N > 0 and np.all(x[:, 1] == x[0, 1]))
         while True:
             (n_pairs, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid, ud, utog,
-             umask) = _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2,
-                              fixed, cap)
+             umask, pw) = _search(x, L, nc, D, rows, head, nxt, cell_of, col_of, start, cuts2,
+                                  fixed, cap, planar)
             if n_pairs <= cap:
                 break
             cap = int(n_pairs)
-    blocks = (start, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid)
+    blocks = (start, row_bptr, bcol, bfirst, bmask, pnext, pe, pmask, puid, pw, planar)
     with event("FBLubAsm"):
         lub = (umask & 1) != 0
         # the lubrication functions of the distinct distances within lub_cutoff (the others
