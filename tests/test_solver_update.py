@@ -225,3 +225,24 @@ def test_solver_settings_are_typed_validated_and_reach_the_solver():
         sim.close()
     with pytest.raises(fb.ConfigError, match="solver.preconditioner"):
         apply_overrides(fb.load_scene("thesis_cell"), ["solver.preconditioner=jacobi"])
+
+
+def test_a_script_that_never_destroys_its_solver_exits_cleanly(tmp_path):
+    """A run's solver left alive at the end of a script (no `Simulation.close`) is freed before
+    PETSc finalizes (`solver.terminal._destroy_live_solvers`): the process ends with status 0
+    and no PETSc error, where it used to end in a segmentation fault after its work."""
+    import subprocess
+    import sys
+    script = tmp_path / "no_close.py"
+    script.write_text(
+        "import fluidbed_mpi as fb\n"
+        "from fluidbed_mpi.config import apply_overrides\n"
+        "sc = apply_overrides(fb.load_scene('thesis_cell'), ['particles.init=random'])\n"
+        "sim = fb.Simulation(sc, log_steps=False)\n"
+        "sim.run(2)\n"
+        "print('ran', sim.state.step)\n")
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "ran 2" in res.stdout
+    assert "PETSC ERROR" not in res.stderr and "SEGV" not in res.stderr, res.stderr[-2000:]

@@ -36,7 +36,9 @@ docs/solver_benchmarks.md (the section named at each).
 """
 from __future__ import annotations
 
+import atexit
 import time
+import weakref
 
 import numpy as np
 from petsc4py import PETSc
@@ -140,6 +142,23 @@ def choose_preconditioner(settings: SolverSettings, n_global: int, box: Box, *, 
     return bool(on), (t if on else None), float(n2), inner_params
 
 
+#: the solvers not yet destroyed: freed at interpreter exit, before PETSc finalizes (atexit runs
+#: its handlers last-registered first, and petsc4py registered its own when it was imported
+#: above).  A script that ends without `Simulation.close` or `destroy` would otherwise have its
+#: PETSc objects and FFT plans collected after PetscFinalize, which ends the process with a
+#: segmentation fault after all its work is done.
+_LIVE_SOLVERS: "weakref.WeakSet" = weakref.WeakSet()
+
+
+@atexit.register
+def _destroy_live_solvers() -> None:
+    for solver in list(_LIVE_SOLVERS):
+        try:
+            solver.destroy()
+        except Exception:      # noqa: BLE001 -- at exit nothing can be done about it
+            pass
+
+
 class TerminalVelocitySolver:
     """Solve for the terminal velocities of one configuration (collective).
 
@@ -181,6 +200,7 @@ class TerminalVelocitySolver:
             settings = settings.replace(**changes)
         self.settings = st = settings
         t0 = time.perf_counter()
+        _LIVE_SOLVERS.add(self)
         # what `update` needs to rebuild this solver on a new layout
         self._init_args = ((comm, None, box, fixed), dict(settings=settings))
         self.updates = 0                         # `update` calls
@@ -680,6 +700,7 @@ class TerminalVelocitySolver:
     def destroy(self):
         """Free every PETSc object of the solver (collective); the contexts' own objects (inner
         KSPs, wrapped PCs, work vectors) go with them."""
+        _LIVE_SOLVERS.discard(self)
         for obj in ([self.ksp, self.ladder, self.two_level_pc, self.op, self.op_inner,
                      self.mobility, self.mobility_inner, self.nested, self.pcmat, self.rlub,
                      self.mask_m, self.mask_f] + self.near_pcs):
