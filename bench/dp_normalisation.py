@@ -11,8 +11,9 @@ normalised in several ways; each reading below is computed on the same steady-st
                max(T/4, 3 T_bub): the zero-frequency limit of the correctly normalised spectrum;
 * ``mean2``    |sum_k U_k|^2 / n^2 over the whole steady record (an FFT divided by n twice):
                = (true D(0)) / T for a record of length T = n dt;
-* ``seg256``   the same per segment of 256 frames (a power-of-two FFT length), averaged over
-               the segments: (true D(0)) / (256 dt) for segments longer than the correlation;
+* ``segL``     the same per segment of L = 64, 128, 256 frames (power-of-two FFT lengths),
+               averaged over the segments: (true D(0)) / (L dt) for segments longer than the
+               correlation time, less where they are not;
 * ``nodt``     |sum_k U_k|^2 / n (an FFT without the time step): (true D(0)) / dt.
 
 For each reading it prints D_p and mu_e per run, and, over the u_inf line (the runs at one St,
@@ -37,6 +38,10 @@ from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.io import open_trajectory
 
 
+#: segment lengths (frames) of the per-segment reading: power-of-two FFT lengths
+SEGMENTS = (64, 128, 256)
+
+
 def readings(t: np.ndarray, U: np.ndarray, comps: list[int]) -> dict[str, tuple[float, float]]:
     """D_p (a U0) +- stderr by the three alternative normalisations; U (n, M, 3) steady frames."""
     dt = float(np.median(np.diff(t)))
@@ -49,11 +54,12 @@ def readings(t: np.ndarray, U: np.ndarray, comps: list[int]) -> dict[str, tuple[
     for name, scale in (("mean2", 1.0 / n ** 2), ("nodt", 1.0 / n)):
         v = per_particle * scale
         out[name] = (float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)))
-    L = 256
-    if n >= 2 * L:
-        segs = [0.5 * ((U[k:k + L].sum(axis=0) / L) ** 2).sum(axis=1).mean()
-                for k in range(0, n - L + 1, L)]
-        out["seg256"] = (float(np.mean(segs)), float(np.std(segs, ddof=1) / math.sqrt(len(segs))))
+    for L in SEGMENTS:
+        if n >= 2 * L:
+            segs = [0.5 * ((U[k:k + L].sum(axis=0) / L) ** 2).sum(axis=1).mean()
+                    for k in range(0, n - L + 1, L)]
+            out[f"seg{L}"] = (float(np.mean(segs)),
+                              float(np.std(segs, ddof=1) / math.sqrt(len(segs))))
     out["dt"] = (dt, 0.0)
     return out
 
@@ -85,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append({"St": s["physics.stokes"], "u_inf": s["physics.u_inf"],
                      "T_steady": s["steady_time"], **{k: list(v) for k, v in r.items()}})
     rows.sort(key=lambda r: (r["St"], r["u_inf"]))
-    names = ["welch", "mean2", "seg256", "nodt"]
+    names = ["welch", "mean2"] + [f"seg{L}" for L in SEGMENTS] + ["nodt"]
     print("| St | u_inf | steady T (a/U0) | " + " | ".join(f"D_p {n}" for n in names) +
           " | thesis D_p = u/(13.7 e^(0.113/u)) |")
     print("|---|---|---|" + "---|" * len(names) + "---|")
