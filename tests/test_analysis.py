@@ -134,6 +134,36 @@ def test_self_diffusion_after_t0_and_bad_input():
         A.self_diffusion(t ** 1.01 + t, U)
 
 
+def test_thesis_diffusion_reading_is_the_segment_mean_variance():
+    """The thesis's D_p reading: (1/2) sum_i <(segment mean of U_i)^2> over 128 a/U0 segments.
+    For a sampled OU velocity (variance s2, correlation a = exp(-dt/tau) per frame) the variance
+    of the mean of L frames is exactly (s2 / L^2) (L + 2 sum_m (L - m) a^m); for segments much
+    longer than tau that is (4.11)'s D_p / T_seg."""
+    dt, tau, s2, M = 1.0, 4.0, 1.0, 20
+    L = int(A.THESIS_DP_SEGMENT / dt)
+    rng = np.random.default_rng(11)
+    n_seg = 60
+    U = ou_velocities(rng, L * n_seg, M, dt, tau, s2)
+    t = np.arange(U.shape[0]) * dt
+    est = A.thesis_diffusion_reading(t, U)
+    a = math.exp(-dt / tau)
+    m = np.arange(1, L)
+    var_mean = s2 / L ** 2 * (L + 2.0 * np.sum((L - m) * a ** m))
+    exact = 0.5 * 2 * var_mean                  # two moving components (x, z)
+    assert est.n == n_seg and est.info["components"] == [0, 2]
+    assert abs(est.value - exact) < 4.0 * est.stderr
+    assert est.stderr < 0.15 * exact
+    # long segments: D_p / T_seg, ~1/128 of the zero-frequency D_p of the same velocities
+    assert exact * L * dt == pytest.approx(ou_dp_sampled(dt, tau, s2, 2), rel=0.07)
+    # bad input: the quantity and the reason
+    with pytest.raises(InputError, match="thesis's D_p reading.*segment"):
+        A.thesis_diffusion_reading(t[:200], U[:200])
+    with pytest.raises(InputError, match="thesis's D_p reading.*no particle velocities"):
+        A.thesis_diffusion_reading(t, np.zeros((t.size, 0, 3)))
+    with pytest.raises(InputError, match="thesis's D_p reading.*segment_time"):
+        A.thesis_diffusion_reading(t, U, segment_time=-1.0)
+
+
 def test_effective_viscosity_propagation():
     D = A.Estimate(0.5, 0.05, 7)
     mu = A.effective_viscosity(0.3, D)

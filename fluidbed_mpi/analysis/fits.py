@@ -57,6 +57,9 @@ THESIS: dict[str, dict[str, tuple[float, float | None]]] = {
     "4.6": {"u_c": (0.1, None)},                                    # "~0.1", any St, Fig 4.18
     "4.8": {"C_H": (3.087, 0.055), "D_H": (16.51, 0.14)},           # u_inf = 0.3, Fig 4.22
     "4.14": {"F": (13.7, 1.9), "E_f": (0.113, 0.017)},              # St = 10, Fig 4.25
+    # the same law fitted to mu_e from the thesis's D_p reading (`observables.
+    # thesis_diffusion_reading`, 128 a/U0 segments): the one to set beside the thesis's F
+    "4.14t": {"F": (13.7, 1.9), "E_f": (0.113, 0.017)},
 }
 
 
@@ -388,6 +391,8 @@ def plot_thesis_figures(rows: Sequence[Mapping[str, Any]], outdir: str | Path, *
           thesis_label=f"thesis: {C_H} ln St + {D_H}")
     # (4.14) mu_e(u), Fig 4.25
     f414 = attempt("4.14", lambda: fit_viscosity(*xy(u_rows, "physics.u_inf", "mu_e")))
+    if any(r.get("mu_e_thesis") not in (None, "") for r in u_rows):
+        attempt("4.14t", lambda: fit_viscosity(*xy(u_rows, "physics.u_inf", "mu_e_thesis")))
     F, E_f = THESIS["4.14"]["F"][0], THESIS["4.14"]["E_f"][0]
     panel("mu_e_vs_u.png", "physics.u_inf", "mu_e", u_rows, xlabel="u_inf (U0)",
           ylabel="mu_e (1/a)", title=f"Fig 4.25: effective viscosity, St = {u_line_St:g}",

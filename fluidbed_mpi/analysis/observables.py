@@ -656,6 +656,64 @@ def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence
     return Estimate(value, stderr, int(n_seg), info)
 
 
+#: the segment of the thesis's D_p reading (a/U0): 128 frames 1 a/U0 apart
+THESIS_DP_SEGMENT = 128.0
+
+
+def thesis_diffusion_reading(t: Any, U: Any, t0: float | None = None,
+                             components: Sequence[int] | None = None, *,
+                             segment_time: float = THESIS_DP_SEGMENT) -> Estimate:
+    """The thesis's D_p as its numbers imply it was computed (U0^2): not (4.11)'s D_p.
+
+        D_p(thesis) = (1/2) sum_i < (mean of U_i over one segment)^2 >,
+
+    averaged over the spheres and over consecutive segments of ``segment_time`` a/U0 (128: the
+    thesis's frames are 1 a/U0 apart (its Fig. 4.5) and 128 is a power-of-two FFT length), the
+    particles' mean removed as in :func:`self_diffusion`, the sum over the moving components.
+    This is the zero-frequency periodogram of each segment with the transform divided by its
+    number of frames, i.e. for segments longer than the velocity's correlation time D_p / T_seg
+    (a U0 / (a/U0) = U0^2), less where they are not.  Measured on our u_inf line at St = 10 it
+    reproduces the thesis's D_p point by point and its fit (4.14), F = 13.7 +- 0.8, E_f = 0.103 +-
+    0.011 against 13.7 +- 1.9, 0.113 +- 0.017, where (4.11)'s D_p is ~130x larger
+    (docs/results/thesis_chapter4.md, "D_p: the thesis's normalisation found").  Use it to
+    compare with the thesis's D_p and mu_e; use :func:`self_diffusion` for the physics.
+
+    Error: std over the segments / sqrt(n) (non-overlapping segments).  t: (T,) a/U0, uniform;
+    U: (T, M, 3) U0; components as in :func:`self_diffusion`.
+    """
+    q = "the thesis's D_p reading"
+    t, U = _series(t, U, q, "U")
+    if U.ndim != 3 or U.shape[2] != 3 or U.shape[1] == 0:
+        raise InputError(f"cannot estimate {q}: U has shape {U.shape}; expected (T, M, 3) with "
+                         "M >= 1 (the file holds no particle velocities)")
+    m = _after(t, t0, q, 16)
+    t, U = t[m], U[m]
+    dt = _uniform_step(t, q)
+    if not (math.isfinite(segment_time) and segment_time > 0):
+        raise InputError(f"cannot estimate {q}: segment_time = {segment_time}: must be > 0 (a/U0)")
+    U = U - U.mean(axis=(0, 1))
+    var = (U ** 2).mean(axis=(0, 1))
+    if components is None:
+        components = [i for i in range(3) if var[i] > 1e-12 * var.max()] if var.max() > 0 else []
+    comps = sorted(set(int(i) for i in components))
+    if not comps or any(i not in (0, 1, 2) for i in comps):
+        raise InputError(f"cannot estimate {q}: components = {list(components)}: need at least "
+                         "one of 0, 1, 2 (x, y, z), and the velocities must not all vanish")
+    L = int(round(segment_time / dt))
+    n_seg = t.size // L if L >= 1 else 0
+    if L < 2 or n_seg < 2:
+        raise InputError(f"cannot estimate {q}: the steady state ({t.size} frames of {dt:.6g} "
+                         f"a/U0) holds {n_seg} segment(s) of {segment_time:.6g} a/U0; at least 2 "
+                         "of 2 or more frames are needed")
+    Uc = U[:n_seg * L, :, comps].reshape(n_seg, L, U.shape[1], len(comps))
+    per_segment = 0.5 * (Uc.mean(axis=1) ** 2).mean(axis=1).sum(axis=1)        # (n_seg,)
+    value = float(per_segment.mean())
+    stderr = float(per_segment.std(ddof=1) / math.sqrt(n_seg))
+    return Estimate(value, stderr, int(n_seg),
+                    {"components": comps, "segment_time": L * dt, "frame_interval": dt,
+                     "units": "U0^2 (D_p / T_seg for long segments)"})
+
+
 def effective_viscosity(u_inf: float, D_p: Estimate) -> Estimate:
     """Effective viscosity mu_e = u_inf / D_p (thesis 4.13; 1/a in the thesis's units).
 
@@ -840,7 +898,8 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
         "physics.motion": scene.physics.motion, "seed": int(scene.particles.seed),
         "n_mobile": int(mobile.sum()), "box": [float(v) for v in scene.box.size],
         "units": {"length": "a", "velocity": "U0", "time": "a/U0", "E": "U0^2", "H": "a",
-                  "var_H": "a^2", "D_p": "a U0", "mu_e": "1/a"},
+                  "var_H": "a^2", "D_p": "a U0", "mu_e": "1/a",
+                  "D_p_thesis": "U0^2", "mu_e_thesis": "1/a"},
         "not_estimated": {}, "warnings": [],
     }
     skipped: dict[str, str] = out["not_estimated"]
@@ -881,7 +940,7 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
 
     T_bub = None if dead else attempt("T_bub", lambda: bubble_period(t, E, t0))
     if dead:
-        for key in ("T_bub", "U_bub", "D_p", "mu_e"):
+        for key in ("T_bub", "U_bub", "D_p", "mu_e", "D_p_thesis", "mu_e_thesis"):
             out[key] = None
             skipped[key] = (f"dead bed: the mean E after t0 = {t0:.6g} a/U0 is below "
                             f"{dead_E:g} U0^2 (no fluidization)")
@@ -913,7 +972,8 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
     steady = t >= t0
     moving = not dead and bool(np.any(U[steady]))
     if not dead and not moving:
-        for key in ("D_p", "mu_e", "C4_C2sq", "velocity_histogram"):
+        for key in ("D_p", "mu_e", "D_p_thesis", "mu_e_thesis", "C4_C2sq",
+                    "velocity_histogram"):
             out[key] = None
             skipped[key] = "U is zero in every steady-state frame: the file holds no velocities"
     if not dead and T_bub is not None:
@@ -955,6 +1015,19 @@ def summarize(path: Any, *, t0: float | None = None, dead_E: float = DEAD_E,
         else:
             out["mu_e"] = None
             skipped["mu_e"] = "needs D_p: " + skipped["D_p"]
+        # the thesis's own reading of D_p and the mu_e of its Figs 4.25-4.27 (the numbers to
+        # compare with the thesis's, ~1/130 of (4.11)'s D_p)
+        D_t = attempt("D_p_thesis", lambda: thesis_diffusion_reading(
+            t, U, t0, _moving_components(scene.physics.motion)))
+        if D_t is not None:
+            out["D_p_thesis"] = D_t.as_dict()
+            mu_t = attempt("mu_e_thesis",
+                           lambda: effective_viscosity(scene.physics.u_inf, D_t))
+            if mu_t is not None:
+                out["mu_e_thesis"] = mu_t.as_dict()
+        else:
+            out["mu_e_thesis"] = None
+            skipped["mu_e_thesis"] = "needs the thesis's D_p reading: " + skipped["D_p_thesis"]
         ux = U[steady, :, 0]
         c4 = attempt("C4_C2sq", lambda: non_gaussianity(ux))
         if c4 is not None:
@@ -1035,6 +1108,8 @@ _TABLE = (
     ("U_bub", "bubble rise velocity U_bub", "U0", "4.2.4, (4.4)"),
     ("D_p", "self-diffusion D_p", "a U0", "(4.9)-(4.11)"),
     ("mu_e", "effective viscosity mu_e", "1/a", "(4.13)"),
+    ("D_p_thesis", "D_p, the thesis's reading", "U0^2", "128 a/U0 segments"),
+    ("mu_e_thesis", "mu_e from it (cf. thesis)", "1/a", "Fig 4.25, (4.14)"),
     ("C4_C2sq", "non-Gaussianity C4/C2^2 of U_x", "-", "(4.15)"),
 )
 
