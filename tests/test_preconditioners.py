@@ -250,6 +250,30 @@ def test_new_preconditioners_do_not_change_the_answer(with_fixed, two_level):
 
 
 @pytest.mark.mpi
+def test_two_level_inner_operator_with_k_lubrication_keeps_the_answer():
+    """lub_cutoff 6 > pc_lub_cutoff 4: the two-level inner operator A_c takes K's R_lub (to 4 a)
+    by default, the full R_lub with -fb_inner_rlub_full.  A_c only preconditions, so both give
+    the dense answer to the tolerance, and each other's to twice it."""
+    n = 60
+    x, L = _suspension(n, 0.35, 9)
+    fixed = np.zeros(n, bool)
+    fixed[::8] = True
+    u = (0.0, 0.0, 0.4)
+    Vd = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="direct", lub_cutoff=6.0)
+    out = {}
+    for full in (0, 1):
+        with options(fb_two_level=1, fb_inner_rlub_full=full):
+            V, info = terminal_velocity(x, L, fixed=fixed, u_inf=u, method="fast", tol=1e-6,
+                                        lub_cutoff=6.0, return_info=True, comm=PETSc.COMM_WORLD)
+        assert info["reason"].startswith("CONVERGED")
+        assert info["preconditioner"] == "two_level" and info["inner_iterations"] > 0
+        assert info["inner_lub_cutoff"] == (6.0 if full else 4.0)
+        assert rel_err(V, Vd) <= 1e-6
+        out[full] = V
+    assert rel_err(out[0], out[1]) <= 2e-6
+
+
+@pytest.mark.mpi
 def test_two_level_same_on_one_and_all_ranks():
     n = 80
     x, L = _suspension(n, 0.3, 12)

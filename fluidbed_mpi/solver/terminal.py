@@ -93,6 +93,11 @@ SHARED_PAIRS_MAX_N = 2000
 GMRES_RESTART = 200
 
 
+#: the two-level inner operator takes K's R_lub (to pc_lub_cutoff) instead of the full R_lub:
+#: False.  True: the full R_lub (``-<prefix>inner_rlub_full``)
+INNER_RLUB_FULL = False
+
+
 def derived_tolerances(tol: float, solver_tol: float | None = None) -> tuple[float, float]:
     """(far-field tolerance, Krylov relative tolerance) that a solve at ``tol`` uses;
     ``solver_tol`` (if > 0) replaces the derived Krylov tolerance."""
@@ -238,6 +243,7 @@ class TerminalVelocitySolver:
         self.inner_far_tol = None
         self.long_wave_modes = 0.0
         self.pc_scales = (None, None)            # (c, c_f) of K, once it is built
+        self.inner_rlub_full = INNER_RLUB_FULL
         self._rlub_rows = self._positions = None   # R_lub's block rows, kept for `_bt_modes`
         self._x_global = positions               # every rank holds them: the dense rung's input
         if st.hydrodynamics == "stokes_drag":
@@ -249,6 +255,10 @@ class TerminalVelocitySolver:
          self.inner_params) = choose_preconditioner(st, N, box, far_tol=self.far_tol,
                                                     lubrication=self.lubrication)
         self.pc_scales = near_field_scales(self.prefix, st.formulation)
+        # the two-level inner operator's R_lub: K's (cut at pc_lub_cutoff) unless
+        # -<prefix>inner_rlub_full (see `inner_rlub`)
+        self.inner_rlub_full = PETSc.Options(self.prefix).getBool(
+            "inner_rlub_full", INNER_RLUB_FULL)
         # P_m, P_f as vectors (kept by `update`, refilled in place when the order changes)
         self.mask_f, self.mask_m = lay.create_vec(), lay.create_vec()
         self._fill_masks()
@@ -278,7 +288,7 @@ class TerminalVelocitySolver:
             self.op = python_mat(comm, lay, self.mobility)
             if self.two_level:
                 self.mobility_inner = MobilityFormOperator(lay, self.mask_m, self.mask_f)
-                self.mobility_inner.update(self.far_inner.mat, self.rlub)
+                self.mobility_inner.update(self.far_inner.mat, self.inner_rlub)
                 self.op_inner = python_mat(comm, lay, self.mobility_inner)
                 self.two_level_pc = TwoLevelPreconditioner(
                     comm, self.op_inner, self.pcmat, prefix + "inner_",
@@ -404,9 +414,20 @@ class TerminalVelocitySolver:
         self.pcmat = assemble_near_field_matrix(
             lay, self._rlub_pc if self._rlub_pc is not None else self.rlub, self.mask_m,
             self.mask_f, self.pc_scales, self.settings.formulation)
-        if self._rlub_pc is not None:
+        if self._rlub_pc is not None and not (self.two_level and not self.inner_rlub_full):
             self._rlub_pc.destroy()
             self._rlub_pc = None
+
+    @property
+    def inner_rlub(self):
+        """R_lub of the two-level preconditioner's inner operator A_c: K's, cut at
+        pc_lub_cutoff (PC_LUB_CUTOFF = 4 a), where that is shorter than lub_cutoff, else R_lub.
+        A_c is a preconditioner only (the outer operator keeps all of R_lub, so the answer is
+        the same to the solver tolerance); in a packed bed with lub_cutoff 6 a sphere has ~3x the
+        pairs within 6 a that it has within 4, and the inner R_lub products were a large part of
+        the ~60 inner applies a step (docs/solver_benchmarks.md §23).  ``-<prefix>inner_rlub_full``
+        gives A_c the full R_lub."""
+        return self._rlub_pc if self._rlub_pc is not None else self.rlub
 
     @profiled("FBSolverSetUp")
     def update(self, positions) -> None:
@@ -470,10 +491,11 @@ class TerminalVelocitySolver:
         to every KSP and PC that uses it, and reset them so that they factor it afresh on the
         next solve (PCASM keeps its overlapping subdomains across a plain operator change,
         which would freeze the first step's neighbour graph)."""
-        for ctx, far in ((self.mobility, self.far), (self.mobility_inner, self.far_inner),
-                         (self.nested, self.far)):
+        for ctx, far, rlub in ((self.mobility, self.far, self.rlub),
+                               (self.mobility_inner, self.far_inner, self.inner_rlub),
+                               (self.nested, self.far, self.rlub)):
             if ctx is not None:
-                ctx.update(far.mat, self.rlub)
+                ctx.update(far.mat, rlub)
         self.ksp.getPC().reset()
         self.ksp.setOperators(self.op, self.pcmat)
         if self.two_level_pc is not None:
@@ -539,7 +561,14 @@ class TerminalVelocitySolver:
                     updates=self.updates, rebuilds=self.rebuilds)
         if self.ksp is not None:
             info.update(ksp_type=self.ksp.getType(), pc_type=pc_type(self.ksp.getPC()))
+        info["inner_lub_cutoff"] = self._inner_lub_cutoff()
         return info
+
+    def _inner_lub_cutoff(self):
+        """The two-level inner operator's lubrication cut-off (a), None without it."""
+        if not (self.two_level and self.lubrication):
+            return None
+        return self.lub_cutoff if self.inner_rlub is self.rlub else self.pc_lub_cutoff
 
     def _inner_iterations(self) -> int:
         ctx = self.two_level_pc or self.nested
@@ -679,7 +708,8 @@ class TerminalVelocitySolver:
         out["pc"] = describe_pc(ksp.getPC())
         if self.two_level:
             out.update(inner_far_tol=self.inner_far_tol,
-                       inner_parameters=self.inner_params.to_dict())
+                       inner_parameters=self.inner_params.to_dict(),
+                       inner_lub_cutoff=self._inner_lub_cutoff())
         if self.far is not None:
             out["reciprocal"] = type(self.far.recip).__name__
             out["real_storage"] = self.far.real_storage
@@ -703,7 +733,7 @@ class TerminalVelocitySolver:
         _LIVE_SOLVERS.discard(self)
         for obj in ([self.ksp, self.ladder, self.two_level_pc, self.op, self.op_inner,
                      self.mobility, self.mobility_inner, self.nested, self.pcmat, self.rlub,
-                     self.mask_m, self.mask_f] + self.near_pcs):
+                     self._rlub_pc, self.mask_m, self.mask_f] + self.near_pcs):
             if obj is not None:
                 obj.destroy()
         for far in (self.far, self.far_inner):
@@ -711,7 +741,7 @@ class TerminalVelocitySolver:
                 far.destroy()
         self.ksp = self.ladder = self.two_level_pc = self.op = self.op_inner = None
         self.mobility = self.mobility_inner = self.nested = None
-        self.pcmat = self.rlub = self.mask_m = self.mask_f = None
+        self.pcmat = self.rlub = self._rlub_pc = self.mask_m = self.mask_f = None
         self.near_pcs = []
         self._rlub_rows = self._positions = None
 
