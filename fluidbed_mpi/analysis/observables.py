@@ -559,6 +559,29 @@ def bubble_rise_velocity(t: Any, z: Any, box: Sequence[float], t0: float | None 
 _HANN_OVERLAP_CORR = (1.0 / 6.0) ** 2
 
 
+def _steady_velocities(t: Any, U: Any, t0: float | None, components: Sequence[int] | None,
+                       q: str) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, list[int]]:
+    """The checked steady-state velocities of the D_p estimators: (t, U less its mean over
+    particles and frames, the frame interval, the variance per component (3,), the moving
+    components), or InputError naming the quantity ``q`` and why."""
+    t, U = _series(t, U, q, "U")
+    if U.ndim != 3 or U.shape[2] != 3 or U.shape[1] == 0:
+        raise InputError(f"cannot estimate {q}: U has shape {U.shape}; expected (T, M, 3) with "
+                         "M >= 1 (the file holds no particle velocities)")
+    m = _after(t, t0, q, 16)
+    t, U = t[m], U[m]
+    dt = _uniform_step(t, q)
+    U = U - U.mean(axis=(0, 1))
+    var = (U ** 2).mean(axis=(0, 1))                               # (3,) per component
+    if components is None:
+        components = [i for i in range(3) if var[i] > 1e-12 * var.max()] if var.max() > 0 else []
+    comps = sorted(set(int(i) for i in components))
+    if not comps or any(i not in (0, 1, 2) for i in comps):
+        raise InputError(f"cannot estimate {q}: components = {list(components)}: need at least "
+                         "one of 0, 1, 2 (x, y, z), and the velocities must not all vanish")
+    return t, U, dt, var, comps
+
+
 def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence[int] | None = None,
                    *, segment_time: float | None = None) -> Estimate:
     """Self-diffusion coefficient D_p (a U0) from the zero-frequency velocity spectrum (4.9-4.11).
@@ -604,21 +627,7 @@ def self_diffusion(t: Any, U: Any, t0: float | None = None, components: Sequence
     (default: those whose variance is above 1e-12 of the largest). Returns D_p in a U0.
     """
     q = "the self-diffusion coefficient D_p"
-    t, U = _series(t, U, q, "U")
-    if U.ndim != 3 or U.shape[2] != 3 or U.shape[1] == 0:
-        raise InputError(f"cannot estimate {q}: U has shape {U.shape}; expected (T, M, 3) with "
-                         "M >= 1 (the file holds no particle velocities)")
-    m = _after(t, t0, q, 16)
-    t, U = t[m], U[m]
-    dt = _uniform_step(t, q)
-    U = U - U.mean(axis=(0, 1))
-    var = (U ** 2).mean(axis=(0, 1))                               # (3,) per component
-    if components is None:
-        components = [i for i in range(3) if var[i] > 1e-12 * var.max()] if var.max() > 0 else []
-    comps = sorted(set(int(i) for i in components))
-    if not comps or any(i not in (0, 1, 2) for i in comps):
-        raise InputError(f"cannot estimate {q}: components = {list(components)}: need at least "
-                         "one of 0, 1, 2 (x, y, z), and the velocities must not all vanish")
+    t, U, dt, var, comps = _steady_velocities(t, U, t0, components, q)
     T_steady = float(t[-1] - t[0] + dt)
     seg_time = T_steady / 4.0 if segment_time is None else float(segment_time)
     L = int(round(seg_time / dt))
@@ -682,23 +691,9 @@ def thesis_diffusion_reading(t: Any, U: Any, t0: float | None = None,
     U: (T, M, 3) U0; components as in :func:`self_diffusion`.
     """
     q = "the thesis's D_p reading"
-    t, U = _series(t, U, q, "U")
-    if U.ndim != 3 or U.shape[2] != 3 or U.shape[1] == 0:
-        raise InputError(f"cannot estimate {q}: U has shape {U.shape}; expected (T, M, 3) with "
-                         "M >= 1 (the file holds no particle velocities)")
-    m = _after(t, t0, q, 16)
-    t, U = t[m], U[m]
-    dt = _uniform_step(t, q)
     if not (math.isfinite(segment_time) and segment_time > 0):
         raise InputError(f"cannot estimate {q}: segment_time = {segment_time}: must be > 0 (a/U0)")
-    U = U - U.mean(axis=(0, 1))
-    var = (U ** 2).mean(axis=(0, 1))
-    if components is None:
-        components = [i for i in range(3) if var[i] > 1e-12 * var.max()] if var.max() > 0 else []
-    comps = sorted(set(int(i) for i in components))
-    if not comps or any(i not in (0, 1, 2) for i in comps):
-        raise InputError(f"cannot estimate {q}: components = {list(components)}: need at least "
-                         "one of 0, 1, 2 (x, y, z), and the velocities must not all vanish")
+    t, U, dt, _, comps = _steady_velocities(t, U, t0, components, q)
     L = int(round(segment_time / dt))
     n_seg = t.size // L if L >= 1 else 0
     if L < 2 or n_seg < 2:
