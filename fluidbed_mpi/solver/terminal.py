@@ -19,7 +19,8 @@ alternative nested formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Si
 ``preconditioners/near_field``   K^-1, K = (I + c R_lub) P_m - c_f P_f: PCREDUNDANT / ASM, exact
                                  subdomain LU below EXACT_PC_MAX_N spheres, ILU(0) above
 ``preconditioners/two_level``    from TWO_LEVEL_MIN_N spheres: an inner GMRES (``fb_inner_``) on
-                                 A with a rough far field (``inner_far_tol``), outer FGMRES
+                                 A with a rough far field (``inner_far_tol``) and K's R_lub
+                                 (``inner_rlub_full``: all of it), outer FGMRES
 ``long_wave``                    from LONG_WAVE_MIN_N spheres: K + Q S Q^T B, the longest Fourier
                                  modes of M_inf added to K (Woodbury)
 ``recovery``                     the true-residual check and the recovery ladder (refine,
@@ -28,6 +29,7 @@ alternative nested formulation (CG on M^-1 + R_lub with an inner CG for M^-1, Si
 ``settings``                     SolverSettings: every knob, validated
 
 PETSc options under the prefix override at set-up (``-fb_two_level``, ``-fb_inner_far_tol``,
+``-fb_inner_rlub_full``,
 ``-fb_pc_long_wave_modes``, ``-fb_pc_lub_cutoff``, ``-fb_pc_mobility_scale``,
 ``-fb_pc_fixed_scale``, ``-fb_recovery``, ``-fb_ksp_*``, ``-fb_pc_*``, ``-fb_sub_*``,
 ``-fb_inner_*``, ``-fb_recovery_*``); ``-fb_ksp_view`` prints the preconditioners' own `view`;
