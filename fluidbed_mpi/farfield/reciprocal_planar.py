@@ -279,20 +279,22 @@ class PlanarReciprocalEwald:
     def apply(self, f_local: np.ndarray) -> np.ndarray:
         """Reciprocal-space velocities (n_local, 3) for forces (n_local, 3) on the owned spheres (collective)."""
         f = np.ascontiguousarray(f_local, dtype=np.float64)
-        # y forces exactly 0 on every rank (one collective flag): x and z only; else all three
+        # y forces exactly 0: the y grid is 0 and U_y = G_yy * 0 = 0, so x and z only.  On
+        # several ranks the decision is taken on the summed grid (the same on every rank, no
+        # collective of its own): a y grid that is exactly 0 gives U_y = 0 whatever the forces
         with_y = bool(f.shape[0]) and bool(np.any(f[:, 1]))
-        if self._sum is not None:
-            with_y = bool(self.mpi.allreduce(with_y, op=MPI.LOR))
-        nc = 3 if with_y else 2
-        g = self._grid[:nc]
-        g[...] = 0.0
+        g = self._grid
+        if self._sum is not None or with_y:
+            g[...] = 0.0
+        else:
+            g[:2] = 0.0
         if self._n:
             _spread_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, f, self.wnorm,
-                          self._grid, with_y)
+                          g, with_y)
         if self._sum is not None:
-            s = self._sum[:nc]
-            self.mpi.Allreduce(g, s, op=MPI.SUM)
-            g[...] = s
+            self.mpi.Allreduce(g, self._sum, op=MPI.SUM)
+            g[...] = self._sum
+            with_y = bool(np.any(g[2]))
         (self._fwd if with_y else self._fwd2)()
         _multiply_plane(self._spec, *self.S, with_y)
         (self._bwd if with_y else self._bwd2)(normalize=True)
