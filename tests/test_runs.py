@@ -94,8 +94,10 @@ def _final_state(path):
 def test_stop_signal_checkpoints_and_resume_continues_bit_identically(tmp_path):
     # SIGTERM in the middle of a run: it ends the current step, checkpoints, exits 75 with one
     # message; `fluidbed resume` then reaches the end with the same bytes as a run that was
-    # never interrupted (the checkpoint holds the whole state)
-    steps = 40
+    # never interrupted (the checkpoint holds the whole state).  400 steps: long enough that the
+    # signal, sent once 4 frames exist (polled every 0.3 s), lands inside the run loop (40
+    # steps of the thesis cell take ~0.25 s since session 13, and the signal came after them)
+    steps = 400
     a = tmp_path / "a.h5"
     p = subprocess.Popen(fluidbed("run", "thesis_cell", "--output", a, *_small_scene_args(steps)),
                          env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
