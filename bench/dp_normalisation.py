@@ -33,7 +33,7 @@ import sys
 import numpy as np
 
 from fluidbed_mpi.analysis.fits import fit_viscosity
-from fluidbed_mpi.analysis.observables import summarize
+from fluidbed_mpi.analysis.observables import summarize, thesis_diffusion_reading
 from fluidbed_mpi.errors import InputError
 from fluidbed_mpi.io import open_trajectory
 
@@ -45,6 +45,7 @@ SEGMENTS = (64, 128, 256)
 def readings(t: np.ndarray, U: np.ndarray, comps: list[int]) -> dict[str, tuple[float, float]]:
     """D_p (a U0) +- stderr by the three alternative normalisations; U (n, M, 3) steady frames."""
     dt = float(np.median(np.diff(t)))
+    U_all = U
     U = U[:, :, comps] - U[:, :, comps].mean(axis=(0, 1))
     n = U.shape[0]
     out = {}
@@ -56,10 +57,9 @@ def readings(t: np.ndarray, U: np.ndarray, comps: list[int]) -> dict[str, tuple[
         out[name] = (float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)))
     for L in SEGMENTS:
         if n >= 2 * L:
-            segs = [0.5 * ((U[k:k + L].sum(axis=0) / L) ** 2).sum(axis=1).mean()
-                    for k in range(0, n - L + 1, L)]
-            out[f"seg{L}"] = (float(np.mean(segs)),
-                              float(np.std(segs, ddof=1) / math.sqrt(len(segs))))
+            # the library's reading (`thesis_diffusion_reading`: segment means, squared)
+            est = thesis_diffusion_reading(t, U_all, components=comps, segment_time=L * dt)
+            out[f"seg{L}"] = (est.value, est.stderr)
     out["dt"] = (dt, 0.0)
     return out
 

@@ -57,10 +57,10 @@ THESIS: dict[str, dict[str, tuple[float, float | None]]] = {
     "4.6": {"u_c": (0.1, None)},                                    # "~0.1", any St, Fig 4.18
     "4.8": {"C_H": (3.087, 0.055), "D_H": (16.51, 0.14)},           # u_inf = 0.3, Fig 4.22
     "4.14": {"F": (13.7, 1.9), "E_f": (0.113, 0.017)},              # St = 10, Fig 4.25
-    # the same law fitted to mu_e from the thesis's D_p reading (`observables.
-    # thesis_diffusion_reading`, 128 a/U0 segments): the one to set beside the thesis's F
-    "4.14t": {"F": (13.7, 1.9), "E_f": (0.113, 0.017)},
 }
+#: the same law fitted to mu_e from the thesis's D_p reading (`observables.
+#: thesis_diffusion_reading`, 128 a/U0 segments): the one to set beside the thesis's F
+THESIS["4.14t"] = THESIS["4.14"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -300,7 +300,7 @@ class PlanarReciprocalEwald:
         (self._bwd if with_y else self._bwd2)(normalize=True)
         u = np.zeros((self._n, 3))
         if self._n:
-            _gather_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, self._grid,
+            _gather_plane(self._cnt, self._idx0, self._wt0, self._idx2, self._wt2, g,
                           self.wnorm * self.h[0] * self.h[2], u, with_y)
         return u
 

@@ -416,7 +416,10 @@ class TerminalVelocitySolver:
         self.pcmat = assemble_near_field_matrix(
             lay, self._rlub_pc if self._rlub_pc is not None else self.rlub, self.mask_m,
             self.mask_f, self.pc_scales, self.settings.formulation)
-        if self._rlub_pc is not None and not (self.two_level and not self.inner_rlub_full):
+        # K's R_lub is kept only where the two-level inner operator multiplies by it
+        # (`inner_rlub`)
+        inner_takes_it = self.two_level and not self.inner_rlub_full
+        if self._rlub_pc is not None and not inner_takes_it:
             self._rlub_pc.destroy()
             self._rlub_pc = None
 
