@@ -434,6 +434,10 @@ class PhysicsConfig(_Section):
             hydrodynamics stays 3D); default ``"quasi2d"``. The generator puts every initial
             position at ``y = Ly/2`` for quasi2d.
         collisions: elastic hard-core collisions between spheres; default true.
+        collision_gap: surface gap (a) at which two spheres bounce elastically, ``0 <= gap <=
+            0.1``; default 0, the thesis's smooth hard spheres.  A positive gap models surface
+            roughness (thesis sec. 3.3: collisions before the lubrication gap closes); it needs
+            inertia (``stokes > 0``) and ``collisions = true``.
         gravity: force on each mobile sphere in ``6 pi mu a U0`` (finite); default ``(0, 0, -1)``,
             so a lone sphere settles at ``-U0 e_z``.
     """
@@ -448,6 +452,8 @@ class PhysicsConfig(_Section):
     motion: str = _spec("quasi2d", "\"3d\", or \"quasi2d\": centres in the x-z plane at y = Ly/2",
                         choices=("3d", "quasi2d"))
     collisions: bool = _spec(True, "elastic hard-core collisions")
+    collision_gap: float = _spec(0.0, "surface gap of an elastic bounce (roughness), a",
+                                 rule=_Range(lo=0.0, hi=0.1))
     gravity: tuple[float, float, float] = _spec(
         (0.0, 0.0, -1.0), "force on each mobile sphere, 6 pi mu a U0")
 
@@ -458,6 +464,13 @@ class PhysicsConfig(_Section):
             raise ConfigError(f"physics.lubrication = true with physics.hydrodynamics = "
                               f"{_fmt(self.hydrodynamics)}: lubrication requires hydrodynamics = "
                               '"full" (set physics.lubrication = false)')
+        # the bounce gap is a property of the elastic collision; at St = 0 the hard core is a
+        # non-overlap constraint with its own resting gap, so a gap there would be ignored
+        if self.collision_gap > 0.0 and (not self.collisions or self.stokes == 0.0):
+            raise ConfigError(f"physics.collision_gap = {_fmt(self.collision_gap)} needs "
+                              f"elastic collisions: physics.collisions = true and "
+                              f"physics.stokes > 0 (got collisions = "
+                              f"{_fmt(self.collisions)}, stokes = {_fmt(self.stokes)})")
 
     @property
     def inertia(self) -> bool:

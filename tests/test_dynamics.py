@@ -219,6 +219,98 @@ def test_collisions_with_fixed_spheres_and_quasi2d():
     assert abs((w * w).sum() - E0) <= 1e-12 * E0
 
 
+def test_bounce_gap_head_on_exact():
+    # two spheres closing at relative speed 2 from a centre distance 2.5: with a bounce gap g
+    # they touch (2 + g) at t = (0.5 - g) / 2 and exchange velocities; the end positions are
+    # exact straight-line arithmetic (1e-13 a: a few roundings of O(1) numbers)
+    box = Box((20.0, 20.0, 20.0))
+    x = np.array([[5.0, 10.0, 10.0], [7.5, 10.0, 10.0]])
+    w = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    for g in (0.0, 0.02, 0.1):
+        res = resolve_collisions(x, w, 0.5, box, bounce_gap=g)
+        tc = (0.5 - g) / 2.0
+        assert res.mobile == 1
+        assert np.allclose(res.velocities, -w, rtol=0, atol=1e-15)
+        assert abs(res.positions[0, 0] - (5.0 + tc - (0.5 - tc))) <= 1e-13
+        assert abs(res.positions[1, 0] - (7.5 - tc + (0.5 - tc))) <= 1e-13
+    # a fixed sphere: the mobile one reflects at 2 + g from its centre
+    xf = np.array([[10.0, 10.0, 5.0]])
+    xm = np.array([[10.0, 10.0, 7.5]])
+    wm = np.array([[0.0, 0.0, -1.0]])
+    res = resolve_collisions(xm, wm, 1.0, box, xf, bounce_gap=0.05)
+    tc = 0.5 - 0.05
+    assert res.fixed == 1 and res.velocities[0, 2] == 1.0
+    assert abs(res.positions[0, 2] - (7.5 - tc + (1.0 - tc))) <= 1e-13
+
+
+def test_bounce_gap_inside_band_and_gas():
+    box = Box((16.0, 16.0, 16.0))
+    # a pair starting inside the band (gap 0.01 < g = 0.05): approaching bounces at once,
+    # separating is left alone
+    x = np.array([[5.0, 8.0, 8.0], [7.01, 8.0, 8.0]])
+    w = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    res = resolve_collisions(x, w, 0.1, box, bounce_gap=0.05)
+    assert res.mobile == 1 and np.allclose(res.positions[:, 0], [4.9, 7.11], atol=1e-13)
+    res = resolve_collisions(x, -w, 0.1, box, bounce_gap=0.05)
+    assert res.mobile == 0 and np.allclose(res.positions[:, 0], [4.9, 7.11], atol=1e-13)
+    # a gas whose gaps all start above g keeps every centre distance >= 2 + g (to round-off,
+    # 1e-12 a) while conserving energy (1e-12 relative), and it does collide
+    g = 0.05
+    n = 200
+    x = random_hard_spheres(n, Box((16.0 / 1.0252,) * 3), seed=8) * 1.0252  # gaps >= 0.0504
+    assert min_separation(x, box)[2] >= 2.0 + g
+    w = np.random.default_rng(1).normal(size=(n, 3))
+    E0 = (w * w).sum()
+    count = 0
+    for _ in range(300):
+        res = resolve_collisions(x, w, 0.02, box, bounce_gap=g)
+        x, w = wrap(res.positions, box), res.velocities
+        count += res.mobile
+        assert min_separation(x, box)[2] >= 2.0 + g - 1e-12
+    assert count > 500
+    assert abs((w * w).sum() - E0) <= 1e-12 * E0
+
+
+def test_simulation_bounces_at_collision_gap():
+    # the scene's physics.collision_gap reaches the collision pass: two free spheres (no
+    # gravity, free draining, St = 1e6 so U barely relaxes) closing at relative speed 2 from
+    # 2.5 a bounce at 2 + g instead of 2, i.e. (0.5 - g)/2 earlier, and end 2 g farther apart
+    # (1e-4 a: the relaxation over t = 1 changes the speeds by ~1e-6 relative)
+    ends = {}
+    for g in (0.0, 0.05):
+        scene = make_scene(box={"size": [20.0, 20.0, 20.0]},
+                           particles={"n_mobile": 2, "init": "random", "seed": 1},
+                           fixed_layer={"enabled": False},
+                           physics={"hydrodynamics": "stokes_drag", "lubrication": False,
+                                    "u_inf": 0.0, "stokes": 1e6, "motion": "3d",
+                                    "gravity": [0.0, 0.0, 0.0], "collision_gap": g},
+                           time={"dt": 0.01, "t_end": 1.0, "scheme": "exp1"})
+        x = np.array([[5.0, 10.0, 10.0], [7.5, 10.0, 10.0]])
+        U = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+        sim = Simulation(scene, state=State(0, 0.0, x, U, None, np.zeros(2, bool)))
+        sim.run(100)
+        ends[g] = np.diff(sim.state.positions[:, 0])[0]
+        sim.close()
+    assert abs(ends[0.0] - 3.5) <= 1e-4
+    assert abs(ends[0.05] - ends[0.0] - 0.1) <= 1e-4
+
+
+def test_bounce_gap_bad_input():
+    box = Box((16.0, 16.0, 16.0))
+    x = np.array([[5.0, 8.0, 8.0], [8.0, 8.0, 8.0]])
+    w = np.zeros((2, 3))
+    for g in (-0.01, 0.2, float("nan")):
+        with pytest.raises(ValueError, match="bounce_gap"):
+            resolve_collisions(x, w, 0.1, box, bounce_gap=g)
+    with pytest.raises(ValueError, match="bounce_gap.*constraint"):
+        resolve_collisions(x, w, 0.1, box, contact="constraint", bounce_gap=0.01)
+    for physics in ({"stokes": 0.0, "collision_gap": 0.01},
+                    {"collisions": False, "collision_gap": 0.01},
+                    {"collision_gap": -0.01}, {"collision_gap": 0.5}):
+        with pytest.raises(ConfigError, match="physics.collision_gap"):
+            make_scene(physics=physics)
+
+
 def collision_rich_scene(motion="3d"):
     if motion == "3d":
         return make_scene(box={"size": [16.0, 16.0, 16.0]},

@@ -6,8 +6,9 @@ The integrator proposes, for every mobile sphere a, a move ``d_a`` over a sub-st
 ``h`` (at most ``time.max_displacement``, so the exponential path is very nearly straight).
 Over the sub-step each sphere is moved *ballistically* along that chord, with velocity
 ``w_a = d_a / h``; fixed spheres are at rest.  Contacts along these straight paths are found
-exactly (the root of ``|r + dw t|^2 = 4``, a quadratic) and processed in time order, as in
-event-driven hard-sphere molecular dynamics:
+exactly (the root of ``|r + dw t|^2 = (2 + g)^2``, a quadratic; ``g`` = ``bounce_gap``, 0 for
+the thesis's smooth spheres) and processed in time order, as in event-driven hard-sphere
+molecular dynamics:
 
 * mobile-mobile: the normal components of the two velocities are exchanged (equal masses),
   which conserves momentum and kinetic energy exactly;
@@ -48,7 +49,7 @@ from ..profiling import profiled
 
 __all__ = ["CollisionError", "CollisionResult", "resolve_collisions", "project_overlaps",
            "collision_pairs", "min_gap", "CONTACT", "CONTACT_GAP", "CONTACT_MODES",
-           "ContactMemory", "contact_keys"]
+           "MAX_BOUNCE_GAP", "ContactMemory", "contact_keys"]
 
 #: contact centre distance of two unit spheres (a)
 CONTACT = 2.0
@@ -65,6 +66,9 @@ CONTACT_MODES = ("elastic", "constraint")
 #: settling broke down after ~100 steps with CONTACT_GAP = 1e-6).  1e-2 a is the order of the
 #: surface roughness of real particles, and of the gaps the elastic dynamics leaves
 CONTACT_GAP = 1e-2
+#: largest ``bounce_gap`` (a) of the elastic collisions (`resolve_collisions`): a roughness
+#: model, not a soft shell; beyond a tenth of a radius the spheres are no longer the model's
+MAX_BOUNCE_GAP = 0.1
 #: the elastic pass allows ELASTIC_EVENTS_BASE + ELASTIC_EVENTS_PER_SPHERE * N_m events per
 #: sub-step before it takes the cluster for jammed and falls back to the constraint; a
 #: fluidized bed needs far fewer (thesis cell: at most a few events per sphere and step)
@@ -149,8 +153,9 @@ def collision_pairs(x_all: np.ndarray, n_mobile: int, box: Box, cutoff: float,
 
 
 @numba.njit(cache=True)
-def _pair_time(k, tnow, p, tl, w, pi, pj, shift):
-    """Absolute time of the next contact of pair k from ``tnow`` on (inf if none)."""
+def _pair_time(k, tnow, p, tl, w, pi, pj, shift, bounce2):
+    """Absolute time of the next contact of pair k from ``tnow`` on (inf if none); contact is
+    the centre distance ``sqrt(bounce2)`` (a; ``(2 + bounce_gap)^2``)."""
     i = pi[k]
     j = pj[k]
     r0 = (p[j, 0] + w[j, 0] * (tnow - tl[j]) + shift[k, 0]) - (p[i, 0] + w[i, 0] * (tnow - tl[i]))
@@ -162,7 +167,7 @@ def _pair_time(k, tnow, p, tl, w, pi, pj, shift):
     b = r0 * d0 + r1 * d1 + r2 * d2
     if b >= 0.0:                    # separating (or no relative motion): no contact ahead
         return np.inf
-    c = r0 * r0 + r1 * r1 + r2 * r2 - 4.0
+    c = r0 * r0 + r1 * r1 + r2 * r2 - bounce2
     if c <= 0.0:                    # touching (to round-off) and approaching: collide now
         return tnow
     a = d0 * d0 + d1 * d1 + d2 * d2
@@ -175,7 +180,7 @@ def _pair_time(k, tnow, p, tl, w, pi, pj, shift):
 
 @numba.njit(cache=True)
 def _event_loop(p, w, cv, use_c, n_mobile, pi, pj, shift, adj_ptr, adj, h, vmax2, max_events,
-                out):
+                bounce2, out):
     """Advance ``p`` by ``w`` over ``h`` with elastic collisions (in place).
 
     Returns 0 when done (p at time h), 1 when a collision raised a speed above the pair-list
@@ -187,7 +192,7 @@ def _event_loop(p, w, cv, use_c, n_mobile, pi, pj, shift, adj_ptr, adj, h, vmax2
     tl = np.zeros(n_all)
     tp = np.empty(npair)
     for k in range(npair):
-        tp[k] = _pair_time(k, 0.0, p, tl, w, pi, pj, shift)
+        tp[k] = _pair_time(k, 0.0, p, tl, w, pi, pj, shift, bounce2)
     status = 0
     tstop = h
     nev = 0
@@ -255,7 +260,7 @@ def _event_loop(p, w, cv, use_c, n_mobile, pi, pj, shift, adj_ptr, adj, h, vmax2
                 continue
             for q in range(adj_ptr[a], adj_ptr[a + 1]):
                 kk = adj[q]
-                tp[kk] = _pair_time(kk, t, p, tl, w, pi, pj, shift)
+                tp[kk] = _pair_time(kk, t, p, tl, w, pi, pj, shift, bounce2)
         nev += 1
         si = w[i, 0] * w[i, 0] + w[i, 1] * w[i, 1] + w[i, 2] * w[i, 2]
         sj = w[j, 0] * w[j, 0] + w[j, 1] * w[j, 1] + w[j, 2] * w[j, 2]
@@ -655,7 +660,8 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
                        x_fixed: np.ndarray | None = None, *, quasi2d: bool = False,
                        carried: np.ndarray | None = None, contact: str = "elastic",
                        max_events: int | None = None,
-                       memory: ContactMemory | None = None) -> CollisionResult:
+                       memory: ContactMemory | None = None,
+                       bounce_gap: float = 0.0) -> CollisionResult:
     """Move the mobile spheres along straight paths for ``dt`` without any overlap.
 
     Parameters
@@ -682,11 +688,27 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
         of the previous sub-step (``CollisionResult.contacts``), the warm start of the velocity
         level (see `_constrained`); the answer agrees with a cold start to the constraint's
         tolerance, it is only found in fewer sweeps
+    bounce_gap : ``contact = "elastic"`` only: the surface gap (a, ``0 <= bounce_gap <=
+        MAX_BOUNCE_GAP``) at which two spheres (or a sphere and a fixed one) bounce, i.e. the
+        contact centre distance is ``2 + bounce_gap``.  0 (default) is the thesis's smooth hard
+        sphere; a positive value models surface roughness, the mechanism the thesis names
+        (sec. 3.3) for collisions that happen before the lubrication gap closes.  Pairs that
+        start inside the band and approach bounce at once; pairs inside it that separate are
+        left alone (so a configuration inside the band, e.g. a settled bed at ``CONTACT_GAP``,
+        is a valid start).
 
     Returns a `CollisionResult`; ``positions`` are start + displacement, not wrapped.
     """
     if contact not in CONTACT_MODES:
         raise ValueError(f"contact = {contact!r}: allowed values are {CONTACT_MODES}")
+    bounce_gap = float(bounce_gap)
+    if not 0.0 <= bounce_gap <= MAX_BOUNCE_GAP:
+        raise ValueError(f"bounce_gap = {bounce_gap!r}: must be in [0, {MAX_BOUNCE_GAP}] (a)")
+    if bounce_gap > 0.0 and contact != "elastic":
+        raise ValueError(f"bounce_gap = {bounce_gap!r} with contact = {contact!r}: the bounce "
+                         "gap belongs to elastic collisions (the constraint rests at "
+                         "CONTACT_GAP)")
+    bounce = CONTACT + bounce_gap
     x0 = np.ascontiguousarray(x_mobile, dtype=np.float64)
     nm = x0.shape[0]
     w = np.array(velocities, dtype=np.float64, copy=True).reshape(nm, 3)
@@ -709,7 +731,7 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
         xw = wrap(x, box)
         x_all = np.ascontiguousarray(np.vstack([xw, xf]))
         vmax = float(np.sqrt(np.einsum("ij,ij->i", w, w).max()))
-        cutoff = CONTACT + 2.0 * vmax * t_left * (1.0 + 1e-9) + 1e-9
+        cutoff = bounce + 2.0 * vmax * t_left * (1.0 + 1e-9) + 1e-9
         pi, pj, shift = collision_pairs(x_all, nm, box, cutoff, quasi2d)
         adj_ptr, adj = _adjacency(pi, pj, nm)
         searches += 1
@@ -719,7 +741,8 @@ def resolve_collisions(x_mobile: np.ndarray, velocities: np.ndarray, dt: float, 
         status = _event_loop(p, w_all, c_all, carried is not None, nm, pi, pj,
                              np.ascontiguousarray(shift), adj_ptr, adj, t_left,
                              (vmax * (1.0 + 1e-12)) ** 2,
-                             max(1, int(max_events - counts[0] - counts[1])), counts)
+                             max(1, int(max_events - counts[0] - counts[1])),
+                             bounce * bounce, counts)
         x = x + (p[:nm] - xw)
         w = w_all[:nm].copy()
         cv = c_all[:nm].copy()

@@ -222,6 +222,7 @@ class Simulation:
         self.quasi2d = ph.motion == "quasi2d"
         self.collisions = bool(ph.collisions)
         self.contact = "constraint" if self.stokes == 0.0 else "elastic"
+        self.bounce_gap = float(ph.collision_gap)   # elastic bounce at 2 + gap (a)
         self._contact_fallbacks = 0           # elastic sub-steps resolved by the constraint
         self._contact_corrections = 0         # pair corrections of the constraint
         self.u_inf = np.array([0.0, 0.0, float(ph.u_inf)])
@@ -413,7 +414,8 @@ class Simulation:
         constraint = self.contact == "constraint"
         res = resolve_collisions(x0, dx / h, h, self.box, self.x_fixed, quasi2d=self.quasi2d,
                                  carried=carried, contact=self.contact,
-                                 memory=self._contacts if constraint else None)
+                                 memory=self._contacts if constraint else None,
+                                 bounce_gap=self.bounce_gap)
         if final and constraint and res.contacts is not None:
             self._contacts = res.contacts
         self._contact_fallbacks += int(res.fallback)
