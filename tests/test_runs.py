@@ -227,5 +227,5 @@ def test_info_reports_what_the_solver_used(tmp_path):
         with open_trajectory(out) as tr:
             rec = tr.solver_info["solver"]
             assert rec["n_spheres"] == 266 and rec["pc_lub_cutoff"] == 4.0
-    assert "gmres + asm(sub lu)" in lines["default"], lines["default"]
+    assert "gmres + redundant" in lines["default"], lines["default"]
     assert "gmres + asm(sub ilu)" in lines["ilu"], lines["ilu"]

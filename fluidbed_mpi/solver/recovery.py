@@ -152,7 +152,7 @@ class RecoveryLadder:
             ksp.setOperators(self.op, self.K)
             ksp.setTolerances(rtol=self.rtol, atol=1e-50, max_it=self.max_iterations)
             defaults = {pre + "ksp_gmres_cgs_refinement_type": "refine_ifneeded"}
-            if k_whole_on_every_rank(self.n_global, self.comm.getSize()):
+            if k_whole_on_every_rank(self.n_global):
                 # K whole on every rank (as the default solve there)
                 ksp.getPC().setType(PETSc.PC.Type.REDUNDANT)
             else:

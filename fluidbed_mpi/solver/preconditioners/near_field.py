@@ -9,9 +9,10 @@ sparse (MATMPIBAIJ), with R_lub cut at PC_LUB_CUTOFF.  Lubrication makes R ~ 1/g
 exactly those stiff terms, so iteration counts stay flat as gaps close.  K^-1 is applied by a
 PETSc PC under the solver's prefix (``-fb_pc_asm_overlap``, ``-fb_sub_pc_type``,
 ``-fb_sub_pc_factor_levels``, ``-fb_redundant_pc_type`` reach it; ``-fb_pc_type`` replaces the
-whole preconditioner): below EXACT_PC_MAX_N spheres on several ranks K factored whole on every
-rank (PCREDUNDANT, LU); else additive Schwarz with overlap 2, its subdomains factored exactly
-(LU) below EXACT_PC_MAX_N spheres and by ILU(0) above (and always ILU(0) inside the two-level
+whole preconditioner): below EXACT_PC_MAX_N spheres K factored whole on every rank
+(PCREDUNDANT, LU in a quotient-minimum-degree ordering); else additive Schwarz with overlap 2,
+its subdomains factored by ILU(0) (and by LU below EXACT_PC_MAX_N spheres when the user asks for
+subdomains with ``-fb_sub_pc_type``; always ILU(0) inside the two-level
 solve and under the long-wave correction).
 
 The solver facade (`solver.terminal`) assembles K (`assemble_near_field_matrix`) once per
@@ -49,13 +50,22 @@ EXACT_PC_MAX_N = 1000
 ASM_OVERLAP = 2
 
 
-def k_whole_on_every_rank(n_global: int, comm_size: int) -> bool:
-    """Whether K is factored whole on every rank (PCREDUNDANT) instead of by ASM subdomains:
-    below EXACT_PC_MAX_N spheres on several ranks.  Why: ASM's subdomains (overlap 2 in K's
+def k_whole_on_every_rank(n_global: int) -> bool:
+    """Whether K is factored whole on every rank (PCREDUNDANT, LU) instead of by ASM subdomains:
+    below EXACT_PC_MAX_N spheres.  Why, on several ranks: ASM's subdomains (overlap 2 in K's
     graph) cut the stiff near-contact clusters at the slab boundary once K holds R_lub only to
     PC_LUB_CUTOFF; the stored breakdown states (tests/test_solver_recovery.py) then broke down
-    on 2 ranks (400 iterations; 57-60 with the whole K)."""
-    return n_global < EXACT_PC_MAX_N and comm_size > 1
+    on 2 ranks (400 iterations; 57-60 with the whole K).  On one rank ASM's one subdomain is K
+    itself: the same LU without ASM's index sets and sub-matrix copy (thesis cell: K's set-up
+    and factorisation 1.02 -> 0.89 ms, docs/solver_benchmarks.md §24)."""
+    return n_global < EXACT_PC_MAX_N
+
+
+#: fill-reducing ordering of K's whole LU (``-<prefix>redundant_pc_factor_mat_ordering_type``
+#: changes it): quotient minimum degree leaves 30 % less fill than PETSc's nested-dissection
+#: default in the thesis cell (38.2k against 54.5k block entries' worth of nonzeros) and halves
+#: the numeric factorisation (0.77 -> 0.35 ms; docs/solver_benchmarks.md §24)
+WHOLE_K_ORDERING = "qmd"
 
 
 def near_field_scales(prefix: str, formulation: str) -> tuple[float, float]:
@@ -156,9 +166,19 @@ class NearFieldPreconditioner:
 
     def __init__(self, comm, K, prefix: str, n_global: int, *, exact: bool = True):
         self.prefix = prefix
-        self.whole = exact and k_whole_on_every_rank(n_global, comm.getSize())
-        self.setup_defaults = ({prefix + "sub_pc_type": "lu"}
-                               if exact and not self.whole and n_global < EXACT_PC_MAX_N else {})
+        # asking for a subdomain PC (-<prefix>sub_pc_type, -<prefix>sub_pc_factor_levels) asks
+        # for ASM's subdomains: then they are kept even where K would be factored whole
+        opts = PETSc.Options()
+        asks_subdomains = (opts.hasName(prefix + "sub_pc_type")
+                           or opts.hasName(prefix + "sub_pc_factor_levels"))
+        self.whole = exact and k_whole_on_every_rank(n_global) and not asks_subdomains
+        if self.whole:
+            self.setup_defaults = {prefix + "redundant_pc_factor_mat_ordering_type":
+                                   WHOLE_K_ORDERING}
+        elif exact and n_global < EXACT_PC_MAX_N:
+            self.setup_defaults = {prefix + "sub_pc_type": "lu"}
+        else:
+            self.setup_defaults = {}
         pc = PETSc.PC().create(comm=comm)
         pc.setOptionsPrefix(prefix)
         pc.setOperators(K, K)
