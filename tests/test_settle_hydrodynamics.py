@@ -140,3 +140,20 @@ def test_model_settle_stops_on_its_criterion():
     assert res.mean_speed < SETTLE_TOL and res.step_speed < 1e-2 * SETTLE_TOL
     rec = res.record()
     assert rec["window"] == SETTLE_WINDOW and rec["step_speed"] == res.step_speed
+
+
+def test_collision_gap_does_not_reach_the_settling():
+    # the settled bed is prepared at St = 0 with the non-overlap constraint, which has no bounce
+    # gap: a scene with physics.collision_gap > 0 settles (it once raised ConfigError: "needs
+    # stokes > 0"), to the same bed as without the gap (same key, same positions bit for bit:
+    # the gap never reaches the settling run)
+    sc = scene_from_dict({"box": {"size": [8.0, 8.0, 14.0]},
+                          "particles": {"n_mobile": 12, "init": "settled", "seed": 3,
+                                        "region_z": [3.0, 12.0], "settle_steps": 10},
+                          "fixed_layer": {"arrangement": "lattice", "count": [4, 4]},
+                          "physics": {"motion": "3d"}, "solver": {"method": "direct"}})
+    gap = apply_overrides(sc, ["physics.collision_gap=0.05"])
+    assert settle_key(gap, 10, 1e-3) == settle_key(sc, 10, 1e-3)
+    a = settle_bed(sc, None, fixed_layer_positions(sc), max_steps=10, cache=False)
+    b = settle_bed(gap, None, fixed_layer_positions(gap), max_steps=10, cache=False)
+    assert np.array_equal(a.positions, b.positions)

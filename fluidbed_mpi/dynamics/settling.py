@@ -283,7 +283,9 @@ def settle_bed(scene: Scene, x_mobile: np.ndarray | None, x_fixed: np.ndarray, c
     folder = settle_cache_dir() if cache else None
     path = None if folder is None else folder / f"{settle_key(s, max_steps, tol)}.npz"
     t_start = time.perf_counter()
-    settle_phys = dataclasses.replace(s.physics, u_inf=0.0, stokes=0.0, collisions=True)
+    # St = 0: the hard core is the non-overlap constraint, which has no bounce gap
+    settle_phys = dataclasses.replace(s.physics, u_inf=0.0, stokes=0.0, collisions=True,
+                                      collision_gap=0.0)
     if s.particles.settle_hydrodynamics == "stokes_drag":
         # free draining: the solver's own R = I path (V = F + u_inf, u_inf = 0 here)
         settle_phys = dataclasses.replace(settle_phys, hydrodynamics="stokes_drag",
