@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 from fluidbed_mpi import cli
+from fluidbed_mpi.campaign.runner import other_fluidbed_runs, oversubscription_warning
 from fluidbed_mpi.campaign.spec import (ATTEMPTS_FILE, campaign_from_dict, list_campaigns,
                                    load_campaign, load_resolved_campaign, point_id)
 from fluidbed_mpi.config import apply_overrides
@@ -741,3 +742,26 @@ def test_points_sharing_a_settled_bed_settle_it_once(tmp_path, monkeypatch):
     # the file the sweep waited for is the one the run wrote
     monkeypatch.setenv("FLUIDBED_CACHE_DIR", e["FLUIDBED_CACHE_DIR"])
     assert settle_cache_file(first.scene) == cached[0]
+
+
+def test_other_fluidbed_runs_are_seen_and_warned_about():
+    # a process whose command line is that of a sweep's point (python -m fluidbed_mpi.cli run
+    # ...) is found by its pid, and is gone from the list once it ends
+    fake = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)",
+                             "fluidbed_mpi.cli", "run", "scene.toml"])
+    try:
+        deadline = time.time() + 10
+        while fake.pid not in other_fluidbed_runs() and time.time() < deadline:
+            time.sleep(0.05)
+        assert fake.pid in other_fluidbed_runs()
+    finally:
+        fake.kill()
+        fake.wait()
+    assert fake.pid not in other_fluidbed_runs()
+    assert os.getpid() not in other_fluidbed_runs()
+    # the warning: only when the others and this sweep's K x R exceed the cores
+    assert oversubscription_warning([], 2, 1, 2) is None
+    assert oversubscription_warning([11], 1, 1, 2) is None
+    text = oversubscription_warning([11, 12], 1, 2, 2)
+    assert text.startswith("warning: 2 other fluidbed run process(es)") and "pid 11, 12" in text
+    assert "1 x 2" in text and "2 cores" in text and "docs/campaigns.md" in text

@@ -38,7 +38,8 @@ from .directory import (DirectoryLock, append_line, check_writable_dir,
 from ..errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, InputError
 
 __all__ = ["Sweep", "add_sweep_parser", "sweep_command", "child_environment",
-           "mpi_launcher", "available_cores", "settle_cache_file"]
+           "mpi_launcher", "available_cores", "settle_cache_file", "other_fluidbed_runs",
+           "oversubscription_warning"]
 
 # Running here
 
@@ -56,6 +57,48 @@ def available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
+
+
+def other_fluidbed_runs() -> list[int]:
+    """Process ids of the fluidbed runs on this machine that are not this process: every
+    process whose command line is ``... fluidbed_mpi.cli run|resume ...`` (a sweep's point, one
+    per MPI rank) or ``... fluidbed run|resume ...`` (a user's run).  Read from /proc (Linux);
+    [] where there is none."""
+    me = os.getpid()
+    pids = []
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return []
+    for name in entries:
+        if not name.isdigit() or int(name) == me:
+            continue
+        try:
+            with open(f"/proc/{name}/cmdline", "rb") as fh:
+                argv = fh.read().split(b"\0")
+        except OSError:                 # gone, or not ours to read
+            continue
+        for a, b in zip(argv, argv[1:]):
+            if (a.endswith(b"fluidbed_mpi.cli") or a.endswith(b"/fluidbed")) and \
+                    b in (b"run", b"resume"):
+                pids.append(int(name))
+                break
+    return sorted(pids)
+
+
+def oversubscription_warning(others: list[int], jobs: int, ranks: int, cores: int) -> str | None:
+    """The warning `Sweep.run` prints when the fluidbed runs already on the machine (``others``,
+    process ids) and this sweep's K x R processes are more than the cores, else None.  Why:
+    Open MPI's ranks poll while they wait, so a multi-rank run that shares its cores slows
+    down several-fold (measured: a 2-rank bed3d_1e4 run 1.1 s a step alone, 5-9 s with one
+    1-rank run beside it on 2 cores; docs/campaigns.md)."""
+    if not others or len(others) + jobs * ranks <= cores:
+        return None
+    shown = ", ".join(str(p) for p in others[:8]) + (", ..." if len(others) > 8 else "")
+    return (f"warning: {len(others)} other fluidbed run process(es) on this machine (pid "
+            f"{shown}); with this sweep's {jobs} x {ranks} that is more processes than the "
+            f"{cores} cores, and MPI runs that share cores slow down several-fold "
+            f"(docs/campaigns.md): wait for them, or lower --jobs")
 
 
 def child_environment() -> dict[str, str]:
@@ -361,6 +404,10 @@ class Sweep:
             self.say(f"campaign {self.campaign.name!r}: {n} point(s), {n - len(todo)} done, "
                      f"{len(todo)} to run, {self.jobs} at a time on {self.ranks} rank(s) each "
                      f"({self.cores} cores) -> {self.out}")
+            warning = oversubscription_warning(other_fluidbed_runs(), min(self.jobs, len(todo)),
+                                               self.ranks, self.cores) if todo else None
+            if warning:
+                self.say(warning)
             for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
                 handlers[s] = signal.signal(s, self._on_signal)
             rows = write_summary(self.campaign, self.out)
