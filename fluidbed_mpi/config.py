@@ -42,6 +42,7 @@ from typing import Any, ClassVar, Iterable, Mapping
 from .errors import InputError
 # the choice tuples of the modules that own them (none of these imports PETSc)
 from .farfield.parameters import PRECISIONS
+from .dynamics.collisions import MAX_BOUNCE_GAP
 from .dynamics.integrator import SCHEMES
 from .solver.settings import HYDRODYNAMICS, METHODS, PRECONDITIONERS
 from .farfield.windows import WINDOWS
@@ -453,7 +454,7 @@ class PhysicsConfig(_Section):
                         choices=("3d", "quasi2d"))
     collisions: bool = _spec(True, "elastic hard-core collisions")
     collision_gap: float = _spec(0.0, "surface gap of an elastic bounce (roughness), a",
-                                 rule=_Range(lo=0.0, hi=0.1))
+                                 rule=_Range(lo=0.0, hi=MAX_BOUNCE_GAP))
     gravity: tuple[float, float, float] = _spec(
         (0.0, 0.0, -1.0), "force on each mobile sphere, 6 pi mu a U0")
 
